@@ -1,0 +1,1 @@
+"""Correspondence evaluation: geodesic errors, the FAUST protocol, reports."""

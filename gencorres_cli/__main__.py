@@ -1,0 +1,3 @@
+from gencorres_cli.cli import main
+
+main()

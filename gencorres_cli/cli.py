@@ -1,0 +1,260 @@
+"""The `gencorres` command line.
+
+Exit codes: 0 success, 1 a failed run (one-line reason; the traceback with --debug),
+2 a usage error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import click
+
+from gencorres_cli import __version__, progress
+from gencorres_cli.errors import GencorresError
+
+log = logging.getLogger("gencorres")
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+@click.group(context_settings=CONTEXT)
+@click.version_option(__version__, "--version", prog_name="gencorres")
+@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug level).")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors; no progress bars.")
+@click.option("--debug", is_flag=True, help="Show the Python traceback of a failure.")
+def cli(verbose: int, quiet: bool, debug: bool):
+    """Dense, consistent correspondences across a collection of deformable shapes
+    (GenCorres, ICLR 2024).
+
+    \b
+    Typical session:
+      gencorres inspect scans/                  check every file before any work
+      gencorres synth data/ --n 20 --seed 0     make a ground-truth set of humans
+      gencorres eval faust data/ --maps maps/   score map files Y__X.txt
+
+    Run `gencorres COMMAND --help` for the options of each command.
+    """
+    level = logging.ERROR if quiet else [logging.WARNING, logging.INFO, logging.DEBUG][
+        min(verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    progress.QUIET = quiet
+
+
+def echo(msg: str = ""):
+    click.echo(msg)
+
+
+# ----------------------------------------------------------------------------- inspect
+
+@cli.command()
+@click.argument("scans", nargs=-1, required=True, type=click.Path(path_type=Path))
+def inspect(scans):
+    """Check shape files: one line per file with its kind, counts, size and problems.
+
+    SCANS are folders or files (.ply .obj .off .stl meshes; .ply .pcd .xyz .pts .npy point
+    clouds). Exits with 1 if any file is unusable, naming each and the reason."""
+    from gencorres_cli.io import file_size_str, scan_folder
+
+    bad = 0
+    for target in scans:
+        report = scan_folder(target)
+        width = max([len(p.name) for p, _ in report.entries] + [8])
+        for path, shape in report.entries:
+            if shape is None:
+                reasons = "; ".join(report.problems[str(path)])
+                echo(f"{path.name:<{width}}  {'-':<6}  {'':>8}  {'':>8}  "
+                     f"{file_size_str(path):>9}  UNUSABLE: {reasons}")
+                bad += 1
+            else:
+                faces = f"{len(shape.F)} f" if shape.F is not None else "-"
+                echo(f"{path.name:<{width}}  {shape.kind:<6}  {len(shape.V):>6} v  "
+                     f"{faces:>8}  {file_size_str(path):>9}  ok")
+        for path in report.ignored:
+            echo(f"{path.name:<{width}}  ignored: not a shape format")
+        for where, reasons in report.problems.items():
+            if where == str(target) and not report.entries:
+                echo(f"{target}: UNUSABLE: {'; '.join(reasons)}")
+                bad += 1
+    if bad:
+        raise GencorresError(f"{bad} unusable file(s)")
+
+
+# ----------------------------------------------------------------------------- synth
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--n", "n", type=click.IntRange(1), default=20, show_default=True,
+              help="Number of shapes.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Random seed: the same seed gives the same files.")
+@click.option("--points", is_flag=True,
+              help="Also write noisy point clouds (points/NAME.ply) as the inputs to fit.")
+@click.option("--noise", type=click.FloatRange(0), default=None,
+              help="Gaussian noise in metres [default: 0.003 with --points, else 0].")
+@click.option("--vertices", type=click.IntRange(500), default=5000, show_default=True,
+              help="Approximate vertex count of each re-meshed body.")
+@click.option("--force", is_flag=True, help="Replace an earlier synthetic set in OUT.")
+def synth(out, n, seed, points, noise, vertices, force):
+    """Make a deformable-human collection with ground truth, offline, from `anny`.
+
+    Writes the FAUST_r layout: OUT/off/NAME.off, OUT/corres/NAME.vts (1-based vertex per
+    template sample), OUT/corres/NAME.sym.vts (for the mirrored template), OUT/meta.json.
+    Bodies vary in gender, age (adults), weight, muscle, height and proportions; poses in
+    limbs, spine and neck, with some arms-up, squat and step poses. The first run builds
+    anny's model cache (about a minute)."""
+    from gencorres_cli.synth import synthesize
+
+    _prepare_synth_dir(out, force)
+    bars = []
+
+    def step(i, total):  # the bar starts once the body model is loaded
+        if not bars:
+            bars.append(progress.bar(total, "synth", unit="shape"))
+        bars[0].update(1)
+
+    try:
+        meta = synthesize(out, n, seed, points=points, noise=noise, target_vertices=vertices,
+                          progress=step)
+    finally:
+        for b in bars:
+            b.close()
+    t = meta["_timing"]
+    echo(f"wrote {n} shapes to {out} ({meta['template_samples']} template samples; "
+         f"{t['per_shape_s']:.2f} s per shape, model {t['model_s']:.1f} s)")
+
+
+def _prepare_synth_dir(out: Path, force: bool):
+    import json
+    import shutil
+
+    if not out.exists() or not any(out.iterdir()):
+        return
+    meta = out / "meta.json"
+    ours = False
+    if meta.is_file():
+        try:
+            ours = "synth" in json.loads(meta.read_text()).get("generator", "")
+        except ValueError:
+            ours = False
+    if not ours:
+        raise GencorresError(f"{out} is not empty and holds no synthetic set; choose another "
+                             "folder")
+    if not force:
+        raise GencorresError(f"{out} already holds a synthetic set; pass --force to replace it")
+    for sub in ("off", "points", "corres"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+    meta.unlink()
+
+
+# ----------------------------------------------------------------------------- eval
+
+@cli.group("eval")
+def eval_group():
+    """Score correspondences against ground truth (geodesic errors)."""
+
+
+@eval_group.command("faust")
+@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--maps", "mapdir", required=True,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Folder of map files Y__X.txt (line i: 0-based vertex of X for vertex i "
+                   "of Y) or Y__X.npy.")
+@click.option("--shapes", default=None,
+              help="Shapes to use: 'all', 'A,B,C', or a number range '80..99' on the names' "
+                   "trailing numbers [default: 80..99 for FAUST names, else all].")
+@click.option("--pairs", default="190", show_default=True,
+              help="190 (unordered i<j, map Y=i -> X=j), 380 (ordered), 400 (with i=j), or a "
+                   "file of 'Y X' lines.")
+@click.option("--geodesics", type=click.Choice(["heat", "exact", "dijkstra"]), default="heat",
+              show_default=True, help="Geodesic distances: heat method (near-exact, fast), "
+                                      "exact MMP (slow), edge-graph Dijkstra (the floor).")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="Report folder [default: MAPS/eval].")
+def eval_faust(data, mapdir, shapes, pairs, geodesics, out):
+    """The standard protocol: geodesic error / sqrt(area) x100 over template samples.
+
+    DATA is in the FAUST_r layout (DATA/off/NAME.off, DATA/corres/NAME.vts). Writes
+    report.json, pairs.csv and curve.png (the cumulative error curve) to --out."""
+    from gencorres_cli.dataset import gt_names, load_gt, load_maps, read_meta, unit_to_cm
+    from gencorres_cli.fsutil import atomic_path, write_json, write_text
+    from eval.protocol import make_pairs, score_pairs, select_shapes, summarize
+    from eval.report import curve_png, pairs_csv
+
+    names = gt_names(data)
+    if not names:
+        raise GencorresError(f"{data}: no shape has both a mesh and a corres/NAME.vts file")
+    try:
+        chosen = select_shapes(shapes, names)
+        pair_list = make_pairs(chosen, pairs)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc))
+    needed = sorted({n for p in pair_list for n in p})
+    unknown = [n for n in needed if n not in names]
+    if unknown:
+        raise click.BadParameter(f"pairs name unknown shapes: {', '.join(unknown[:5])}",
+                                 param_hint="--pairs")
+    kind = {"190": "unordered", "380": "ordered", "400": "ordered, with self-pairs"}.get(
+        pairs, f"from {pairs}")
+    echo(f"pairs: {len(pair_list)} ({kind}) over {len(chosen)} shapes "
+         f"({chosen[0]} .. {chosen[-1]}); geodesics: {geodesics}")
+    t0 = time.perf_counter()
+    meshes, gt = load_gt(data, needed)
+    maps = load_maps(mapdir, pair_list, meshes)
+    targets = sorted({X for _, X in pair_list})
+    bar = progress.bar(len(targets), "geodesics", unit="shape")
+    try:
+        errors = score_pairs(meshes, gt, maps, geodesics, progress=lambda _: bar.update(1))
+    finally:
+        bar.close()
+    meta = read_meta(data)
+    summary = summarize(errors, pair_list, unit_to_cm(meta))
+    summary.update(geodesics=geodesics, shapes=chosen, pairs_spec=pairs,
+                   data=str(data), maps=str(mapdir), seconds=round(time.perf_counter() - t0, 2))
+    out = out or (mapdir / "eval")
+    write_json(out / "report.json", summary)
+    write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
+    import numpy as np
+
+    all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
+    with atomic_path(out / "curve.png") as tmp:
+        tmp.write_bytes(curve_png({mapdir.name: all_err}, f"{data.name}: {len(pair_list)} pairs"))
+    line = (f"mean {summary['mean_x100']:.2f}  median {summary['median_x100']:.2f}  "
+            f"share > 10: {100 * summary['share_above_10']:.1f}%")
+    if "mean_cm" in summary:
+        line += f"  (mean {summary['mean_cm']:.2f} cm)"
+    echo(line)
+    echo(f"report: {out}/report.json, pairs.csv, curve.png")
+
+
+# ----------------------------------------------------------------------------- entry point
+
+def main(argv=None):
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args
+    try:
+        rc = cli.main(args=args, prog_name="gencorres", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:  # usage errors: exit 2
+        exc.show()
+        sys.exit(exc.exit_code)
+    except (click.Abort, KeyboardInterrupt):
+        click.echo("gencorres: interrupted", err=True)
+        sys.exit(130)
+    except GencorresError as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(f"gencorres: error: {exc}", err=True)
+        sys.exit(1)
+    except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
+        if debug:
+            traceback.print_exc()
+        click.echo(f"gencorres: error: {type(exc).__name__}: {exc} "
+                   "(run with --debug for the traceback)", err=True)
+        sys.exit(1)
+    sys.exit(rc if isinstance(rc, int) else 0)

@@ -1,0 +1,1 @@
+"""Geometry helpers shared by several packages (numpy/scipy only)."""

@@ -1,0 +1,105 @@
+"""Triangle-mesh basics, numpy in and numpy out.
+
+Shapes: ``V`` is (n, 3) float vertex positions, ``F`` is (m, 3) int vertex indices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+
+def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area of every triangle. (n,3), (m,3) -> (m,)"""
+    e1 = V[F[:, 1]] - V[F[:, 0]]  # (m, 3)
+    e2 = V[F[:, 2]] - V[F[:, 0]]  # (m, 3)
+    return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+
+def surface_area(V: np.ndarray, F: np.ndarray) -> float:
+    """Total area of the mesh."""
+    return float(face_areas(V, F).sum())
+
+
+def unique_edges(F: np.ndarray) -> np.ndarray:
+    """Undirected edges, each once, as (e, 2) with i < j."""
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=0)  # (3m, 2)
+    E = np.sort(E, axis=1)
+    return np.unique(E, axis=0)
+
+
+def edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
+    """Symmetric sparse (n, n) matrix of edge lengths (the Dijkstra graph)."""
+    E = unique_edges(F)
+    w = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    n = len(V)
+    G = sp.coo_matrix((w, (E[:, 0], E[:, 1])), shape=(n, n)).tocsr()
+    return (G + G.T).tocsr()
+
+
+def components(n: int, F: np.ndarray) -> np.ndarray:
+    """Connected-component label of every vertex (isolated vertices get their own)."""
+    E = unique_edges(F)
+    A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
+    _, labels = connected_components(A, directed=False)
+    return labels
+
+
+def submesh(V: np.ndarray, F: np.ndarray, keep: np.ndarray):
+    """Keep the vertices where ``keep`` (bool (n,)) holds and the faces made of them only.
+
+    Returns (V_kept, F_reindexed, kept_indices)."""
+    kept = np.flatnonzero(keep)
+    new_index = -np.ones(len(V), dtype=np.int64)
+    new_index[kept] = np.arange(len(kept))
+    F_new = new_index[F]
+    F_new = F_new[(F_new >= 0).all(axis=1)]
+    return V[kept], F_new, kept
+
+
+def largest_component(V: np.ndarray, F: np.ndarray):
+    """The connected component with most vertices. Returns (V, F, kept_indices)."""
+    labels = components(len(V), F)
+    return submesh(V, F, labels == np.bincount(labels).argmax())
+
+
+def remove_degenerate_faces(F: np.ndarray) -> np.ndarray:
+    """Drop faces that repeat a vertex."""
+    ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])
+    return F[ok]
+
+
+def adjacency(n: int, F: np.ndarray) -> sp.csr_matrix:
+    """Boolean (n, n) vertex adjacency of the mesh edges."""
+    E = unique_edges(F)
+    A = sp.coo_matrix((np.ones(len(E), dtype=bool), (E[:, 0], E[:, 1])), shape=(n, n))
+    return (A + A.T).tocsr()
+
+
+def k_ring(n: int, F: np.ndarray, k: int) -> sp.csr_matrix:
+    """Boolean (n, n): row i marks every vertex within k edges of i (i included)."""
+    A = adjacency(n, F).astype(np.int32)
+    R = sp.identity(n, dtype=np.int32, format="csr")
+    for _ in range(k):
+        R = R + R @ A
+    R.data[:] = 1
+    return R.astype(bool).tocsr()
+
+
+def nearest_in_rows(R: sp.csr_matrix, rows: np.ndarray, V: np.ndarray,
+                    points: np.ndarray) -> np.ndarray:
+    """For each query q, the column j of row ``rows[q]`` of R nearest to ``points[q]``.
+
+    R: (r, n) sparse candidate sets, rows: (q,), V: (n, 3) candidate positions,
+    points: (q, 3) -> (q,) int. Vectorized over all (query, candidate) pairs."""
+    R = R.tocsr()
+    starts, counts = R.indptr[rows], np.diff(R.indptr)[rows]  # (q,), (q,)
+    offsets = np.cumsum(counts) - counts  # (q,) start of each query's block
+    flat = np.repeat(starts - offsets, counts) + np.arange(counts.sum())  # (sum counts,)
+    cand = R.indices[flat]
+    query = np.repeat(np.arange(len(rows)), counts)
+    d = np.linalg.norm(V[cand] - points[query], axis=1)
+    order = np.lexsort((d, query))  # by query, then distance
+    first = order[offsets]  # the nearest candidate of each query
+    return cand[first]

@@ -1,0 +1,1 @@
+"""Placeholder: filled by the stage issues (see ../shared/DESIGN.md)."""

@@ -1,0 +1,38 @@
+"""Shared test fixtures: small analytic shapes made on the fly (no data is downloaded)."""
+
+import numpy as np
+import pytest
+
+
+def sphere(radius=1.0, resolution=20):
+    """A triangulated sphere (Open3D's UV sphere): V (n,3), F (m,3)."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=resolution)
+    return np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64).copy()
+
+
+def grid(n=20, size=1.0):
+    """A flat triangulated square in the z = 0 plane: V (n*n,3), F."""
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return V, F
+
+
+@pytest.fixture
+def sphere_mesh():
+    return sphere()
+
+
+@pytest.fixture(scope="session")
+def synth_set(tmp_path_factory):
+    """Six synthetic humans from anny (skipped where the synth extra is not installed)."""
+    pytest.importorskip("anny")
+    from gencorres_cli.synth import synthesize
+
+    out = tmp_path_factory.mktemp("synth6")
+    synthesize(out, 6, seed=0)
+    return out

@@ -1,0 +1,60 @@
+"""The synthetic humans: deterministic, valid ground truth, a protocol floor near zero and
+left-right flips far from it."""
+
+import filecmp
+import json
+
+import numpy as np
+import pytest
+
+from eval.protocol import ground_truth_map, make_pairs, score_pairs, summarize
+from gencorres_cli.dataset import gt_names, load_gt
+from gencorres_cli.io import read_shape, read_vts
+
+pytest.importorskip("anny")
+
+
+def test_same_seed_same_files(synth_set, tmp_path):
+    from gencorres_cli.synth import synthesize
+
+    synthesize(tmp_path / "again", 6, seed=0)
+    cmp = filecmp.dircmp(synth_set, tmp_path / "again")
+    assert not cmp.diff_files and not cmp.left_only and not cmp.right_only
+    for sub in ("off", "corres"):
+        c = filecmp.dircmp(synth_set / sub, tmp_path / "again" / sub)
+        _, mismatch, errors = filecmp.cmpfiles(synth_set / sub, tmp_path / "again" / sub,
+                                               c.common_files, shallow=False)
+        assert not mismatch and not errors
+    synthesize(tmp_path / "other", 1, seed=1)
+    assert (tmp_path / "other/off/anny_000.off").read_bytes() != (
+        synth_set / "off/anny_000.off").read_bytes()
+
+
+def test_every_vts_line_is_a_valid_vertex_and_shapes_differ(synth_set):
+    meta = json.loads((synth_set / "meta.json").read_text())
+    assert meta["units"] == "metres" and meta["seed"] == 0
+    sizes = set()
+    for name in gt_names(synth_set):
+        shape = read_shape(synth_set / "off" / f"{name}.off")
+        n = len(shape.V)
+        sizes.add(n)
+        assert 4000 < n < 6000
+        for f in (f"{name}.vts", f"{name}.sym.vts"):
+            idx = read_vts(synth_set / "corres" / f, n)  # raises when out of 1..n
+            assert len(idx) == meta["template_samples"]
+        height = np.ptp(shape.V[:, 2])
+        assert 1.0 < height < 2.2  # metres, standing or squatting adults
+    assert len(sizes) > 1, "each body must be re-meshed on its own"
+
+
+def test_ground_truth_floor_and_flipped_maps(synth_set):
+    names = gt_names(synth_set)
+    meshes, gt = load_gt(synth_set, names)
+    sym = {n: read_vts(synth_set / "corres" / f"{n}.sym.vts") for n in names}
+    pairs = make_pairs(names, "190")[:5]
+    truth = {(Y, X): ground_truth_map(gt[Y], gt[X], meshes[Y][0]) for Y, X in pairs}
+    flip = {(Y, X): ground_truth_map(gt[Y], sym[X], meshes[Y][0]) for Y, X in pairs}
+    s_truth = summarize(score_pairs(meshes, gt, truth), pairs)
+    s_flip = summarize(score_pairs(meshes, gt, flip), pairs)
+    assert s_truth["mean_x100"] < 1.0
+    assert s_flip["mean_x100"] > 20.0
