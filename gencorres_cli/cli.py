@@ -180,10 +180,10 @@ def eval_faust(data, mapdir, shapes, pairs, geodesics, out):
 
     DATA is in the FAUST_r layout (DATA/off/NAME.off, DATA/corres/NAME.vts). Writes
     report.json, pairs.csv and curve.png (the cumulative error curve) to --out."""
-    from gencorres_cli.dataset import gt_names, load_gt, load_maps, read_meta, unit_to_cm
-    from gencorres_cli.fsutil import atomic_path, write_json, write_text
     from eval.protocol import make_pairs, score_pairs, select_shapes, summarize
     from eval.report import curve_png, pairs_csv
+    from gencorres_cli.dataset import gt_names, load_gt, load_maps, read_meta, unit_to_cm
+    from gencorres_cli.fsutil import atomic_path, write_json, write_text
 
     names = gt_names(data)
     if not names:

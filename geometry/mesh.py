@@ -103,3 +103,16 @@ def nearest_in_rows(R: sp.csr_matrix, rows: np.ndarray, V: np.ndarray,
     order = np.lexsort((d, query))  # by query, then distance
     first = order[offsets]  # the nearest candidate of each query
     return cand[first]
+
+
+def graph_laplacian(n: int, F: np.ndarray) -> sp.csr_matrix:
+    """Combinatorial graph Laplacian L (n, n): L_ii = degree of i, L_ij = -1 on edges."""
+    A = adjacency(n, F).astype(np.float64)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    return (sp.diags(deg) - A).tocsr()
+
+
+def directed_edges(F: np.ndarray) -> np.ndarray:
+    """Every edge in both directions, (2e, 2): rows (i, j) for j in the 1-ring N_i of i."""
+    E = unique_edges(F)
+    return np.concatenate([E, E[:, ::-1]], axis=0)

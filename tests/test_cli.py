@@ -4,8 +4,8 @@ import subprocess
 import sys
 
 import numpy as np
-
 from conftest import sphere
+
 from gencorres_cli.io import write_off
 
 

@@ -4,11 +4,18 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import grid, sphere
+
 from eval.geodesic import geodesic_rows
-from eval.protocol import (FAUST_TEST, cumulative_curve, ground_truth_map, make_pairs,
-                           score_pairs, select_shapes, summarize)
+from eval.protocol import (
+    FAUST_TEST,
+    cumulative_curve,
+    ground_truth_map,
+    make_pairs,
+    score_pairs,
+    select_shapes,
+    summarize,
+)
 
 
 def test_geodesics_on_a_plane_are_euclidean():

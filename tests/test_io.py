@@ -2,12 +2,23 @@
 
 import numpy as np
 import pytest
-
 from conftest import sphere
+
 from gencorres_cli.errors import GencorresError, ShapeError
-from gencorres_cli.io import (Normalization, estimate_normals, fit_normalization, read_map,
-                              read_shape, read_vts, scan_folder, require_folder, write_map,
-                              write_off, write_ply, write_vts)
+from gencorres_cli.io import (
+    Normalization,
+    estimate_normals,
+    fit_normalization,
+    read_map,
+    read_shape,
+    read_vts,
+    require_folder,
+    scan_folder,
+    write_map,
+    write_off,
+    write_ply,
+    write_vts,
+)
 
 
 def _o3d():

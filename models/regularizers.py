@@ -1,0 +1,271 @@
+"""The induced-correspondence regularizers of GenCorres (paper section 4, appendix A).
+
+A mesh with vertices g (n, 3) discretizes f(x, z) = 0. Moving the latent by eps*v moves the
+surface; the induced displacement d^v (3n,) of the vertices is the most rigid/conformal one
+that stays on the moving surface (``Eq:Quad:Programming``):
+
+    d^v = argmin_d  d^T L_bar d + mu |d|^2   s.t.  C d = -eps F v
+    d^v = -eps G v,   G = L_mu^-1 C^T (C L_mu^-1 C^T)^-1 F       (``Eq:Displacement:Defn``)
+
+with L_bar = alpha L_arap + L_acap (alpha = 10; appendix A.1, A.2), C (n, 3n) the block
+diagonal of the normals df/dx(g_i, z)^T and F (n, d) the rows df/dz(g_i, z)^T (appendix A.3).
+
+    r_geo = Tr(E)  (or sum sqrt eig E),  E = F^T (C L_mu^-1 C^T)^-1 F   (``Eq:Geo:Regu:Term``,
+                                                                        ``Eq:Geo:Regu:Loss``)
+    r_cyc = |dG/dz e_i|_F^2 by finite differences        (``Eq:3:Cycle:Consistency``,
+                                                           ``Eq:Corres:Consistency``)
+
+How it is computed (never a dense 3n x 3n inverse): L_bar is assembled sparse from its
+blocks; the saddle-point (KKT) system [[L_mu, C^T], [C, 0]] is factorized once per
+evaluation (scipy SuperLU) and solved for the d columns of F, or for a few random latent
+directions (Hutchinson) when ``n_dirs`` is set. The gradient reaches the decoder through C
+and F only (L_bar is a constant of the mesh, as in the paper): a custom autograd function
+back-propagates through the solve with one more KKT solve (adjoint method), and C and F are
+themselves gradients of f built with ``create_graph=True`` (double backprop).
+
+``dense_reference`` is the paper's formula with dense matrices, kept small and exact, for the
+tests and the benchmark to compare against.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from geometry.mesh import directed_edges, graph_laplacian
+
+ALPHA = 10.0
+MU = 1e-4
+
+
+# ----------------------------------------------------------------------------- L_bar
+
+def cross_matrix(e: np.ndarray) -> np.ndarray:
+    """[e]x, the matrix of the cross product e x ., for each row: (m, 3) -> (m, 3, 3)."""
+    X = np.zeros(e.shape[:-1] + (3, 3))
+    X[..., 0, 1], X[..., 0, 2] = -e[..., 2], e[..., 1]
+    X[..., 1, 0], X[..., 1, 2] = e[..., 2], -e[..., 0]
+    X[..., 2, 0], X[..., 2, 1] = -e[..., 1], e[..., 0]
+    return X
+
+
+def block_sparse(rows: np.ndarray, cols: np.ndarray, blocks: np.ndarray,
+                 shape_blocks: tuple[int, int]) -> sp.csr_matrix:
+    """Sparse matrix from (b, p, q) blocks placed at block positions (rows[k], cols[k]);
+    repeated positions add up. Shape (shape_blocks[0] p, shape_blocks[1] q)."""
+    b, p, q = blocks.shape
+    r = (rows[:, None, None] * p + np.arange(p)[None, :, None]) + np.zeros((1, 1, q), int)
+    c = (cols[:, None, None] * q + np.arange(q)[None, None, :]) + np.zeros((1, p, 1), int)
+    M = sp.coo_matrix((blocks.ravel(), (r.ravel(), c.ravel())),
+                      shape=(shape_blocks[0] * p, shape_blocks[1] * q))
+    return M.tocsr()
+
+
+def _hessian(g: np.ndarray, F: np.ndarray, conformal: bool) -> sp.csr_matrix:
+    """2 L (x) I_3 - B D B^T of appendix A.1 (ARAP) or A.2 (ACAP, conformal=True)."""
+    n = len(g)
+    E = directed_edges(F)  # (2e, 2): j in N_i
+    i, j = E[:, 0], E[:, 1]
+    e = g[i] - g[j]  # (2e, 3) e_ij
+    ee = e[:, :, None] * e[:, None, :]  # (2e, 3, 3)
+    sq = (e * e).sum(axis=1)  # (2e,)
+    if conformal:  # B_ij = (-e_ij, [e_ij]x) (3 x 4); D_ii^-1 = sum |e|^2 I_4 - diag(0, e e^T)
+        Bij = np.concatenate([-e[:, :, None], cross_matrix(e)], axis=2)  # (2e, 3, 4)
+        Dinv_terms = sq[:, None, None] * np.eye(4)
+        Dinv_terms[:, 1:, 1:] -= ee
+        k = 4
+    else:  # B_ij = [e_ij]x; D_ii^-1 = sum |e|^2 I_3 - e e^T
+        Bij = cross_matrix(e)  # (2e, 3, 3)
+        Dinv_terms = sq[:, None, None] * np.eye(3) - ee
+        k = 3
+    Dinv = np.zeros((n, k, k))
+    np.add.at(Dinv, i, Dinv_terms)
+    D = np.linalg.pinv(Dinv)  # (n, k, k); pinv: a 1-ring of parallel edges is rank-deficient
+    Bii = np.zeros((n, 3, k))
+    np.add.at(Bii, i, Bij)
+    ar = np.arange(n)
+    B = block_sparse(np.concatenate([ar, i]), np.concatenate([ar, j]),
+                     np.concatenate([Bii, Bij]), (n, n))  # (3n, kn)
+    Dm = block_sparse(ar, ar, D, (n, n))  # (kn, kn)
+    L = sp.kron(graph_laplacian(n, F), sp.identity(3), format="csr")
+    return (2.0 * L - B @ Dm @ B.T).tocsr()
+
+
+def arap_hessian(g: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
+    """L_bar^arap (3n, 3n): d^T L_bar^arap d = sum_i min_c sum_j |c x e_ij - (d_i - d_j)|^2
+    (``Eq:ARAP:Implicit:Obj``). Infinitesimal rigid motions are its null space."""
+    return _hessian(np.asarray(g, np.float64), F, conformal=False)
+
+
+def acap_hessian(g: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
+    """L_bar^acap (3n, 3n) (``Eq:ACAP:Implicit:Obj``): infinitesimal similarities are its
+    null space."""
+    return _hessian(np.asarray(g, np.float64), F, conformal=True)
+
+
+def deformation_hessian(g: np.ndarray, F: np.ndarray, alpha: float = ALPHA,
+                        arap_only: bool = False) -> sp.csr_matrix:
+    """L_bar = alpha L_arap + L_acap (3n, 3n), or L_arap alone for the paper's ablation."""
+    if arap_only:
+        return arap_hessian(g, F)
+    return (alpha * arap_hessian(g, F) + acap_hessian(g, F)).tocsr()
+
+
+# ----------------------------------------------------------------------------- the solve
+
+def constraint_matrix(normals: np.ndarray) -> sp.csr_matrix:
+    """C (n, 3n): row i holds df/dx(g_i)^T in columns 3i..3i+2."""
+    n = len(normals)
+    return sp.csr_matrix((normals.ravel(), np.arange(3 * n), np.arange(0, 3 * n + 1, 3)),
+                         shape=(n, 3 * n))
+
+
+class InducedSystem:
+    """The per-mesh constant L_mu = L_bar + mu I and its lazily built factorization."""
+
+    def __init__(self, L_bar: sp.csr_matrix, mu: float = MU):
+        self.L_mu = (L_bar + mu * sp.identity(L_bar.shape[0])).tocsc()
+        self.mu = mu
+        self._L_lu = None
+
+    @property
+    def n(self) -> int:
+        return self.L_mu.shape[0] // 3
+
+    def solve_L(self, R: np.ndarray) -> np.ndarray:
+        """L_mu^-1 R, R (3n, m)."""
+        if self._L_lu is None:
+            self._L_lu = spla.splu(self.L_mu)
+        return self._L_lu.solve(R)
+
+    def kkt(self, normals: np.ndarray):
+        """Factorization of K = [[L_mu, C^T], [C, 0]] (4n, 4n) for these normals."""
+        C = constraint_matrix(normals)
+        K = sp.bmat([[self.L_mu, C.T], [C, None]], format="csc")
+        return spla.splu(K)
+
+
+def _kkt_solve(lu, n: int, W: np.ndarray):
+    """Solve K [d; lam] = [0; -W]: lam = S^-1 W (n, m) and u = -d = L^-1 C^T lam (3n, m),
+    with S = C L_mu^-1 C^T."""
+    rhs = np.zeros((4 * n, W.shape[1]))
+    rhs[3 * n:] = -W
+    sol = lu.solve(rhs)
+    return sol[3 * n:], -sol[:3 * n]
+
+
+class _Induced(torch.autograd.Function):
+    """(normals (n,3), W (n,m)) -> (Y = S^-1 W (n,m), G = L_mu^-1 C^T Y (n,3,m)).
+
+    With W = F this is Eq:Displacement:Defn: G is the map v -> -d^v / eps and
+    F^T Y = E. Backward: the adjoint KKT solve (see the module docstring)."""
+
+    @staticmethod
+    def forward(ctx, normals, W, system):
+        n = normals.shape[0]
+        nrm = normals.detach().cpu().double().numpy()
+        Wn = W.detach().cpu().double().numpy()
+        lu = system.kkt(nrm)
+        Y, U = _kkt_solve(lu, n, Wn)  # (n, m), (3n, m)
+        ctx.system, ctx.lu, ctx.nrm, ctx.Y, ctx.U = system, lu, nrm, Y, U
+        ctx.dtypes = (normals.dtype, normals.device, W.dtype, W.device)
+        like = dict(dtype=W.dtype, device=W.device)
+        return torch.as_tensor(Y, **like), torch.as_tensor(U.reshape(n, 3, -1), **like)
+
+    @staticmethod
+    def backward(ctx, gY, gG):
+        n, nrm, Y, U = ctx.nrm.shape[0], ctx.nrm, ctx.Y, ctx.U
+        gY = np.zeros_like(Y) if gY is None else gY.detach().cpu().double().numpy()
+        grad_nrm = np.zeros_like(nrm)
+        if gG is not None:  # G = L^-1 C^T Y: Q = L^-1 gG feeds C (via Y Q^T) and Y (via C Q)
+            Q = ctx.system.solve_L(gG.detach().cpu().double().numpy().reshape(3 * n, -1))
+            Q3 = Q.reshape(n, 3, -1)
+            grad_nrm += np.einsum("ik,iak->ia", Y, Q3)
+            gY = gY + np.einsum("ia,iak->ik", nrm, Q3)
+        P, UP = _kkt_solve(ctx.lu, n, gY)  # P = S^-1 gY, UP = L^-1 C^T P
+        grad_nrm -= np.einsum("ik,iak->ia", P, U.reshape(n, 3, -1))
+        grad_nrm -= np.einsum("ik,iak->ia", Y, UP.reshape(n, 3, -1))
+        nd, ndev, wd, wdev = ctx.dtypes
+        return (torch.as_tensor(grad_nrm, dtype=nd, device=ndev),
+                torch.as_tensor(P, dtype=wd, device=wdev), None)
+
+
+def induced(normals: torch.Tensor, W: torch.Tensor, system: InducedSystem):
+    """Y = (C L_mu^-1 C^T)^-1 W (n, m) and G = L_mu^-1 C^T Y (n, 3, m), differentiable in
+    normals (n, 3) = df/dx at the vertices and W (n, m) (F, or F times latent directions)."""
+    return _Induced.apply(normals, W, system)
+
+
+def latent_directions(d: int, n_dirs: int | None, generator: torch.Generator | None = None,
+                      dtype=torch.float64) -> torch.Tensor:
+    """V (d, m): the identity when n_dirs is None (exact traces), else m Rademacher columns
+    scaled by 1/sqrt(m) so that tr(V^T E V) estimates tr(E) (Hutchinson)."""
+    if n_dirs is None or n_dirs >= d:
+        return torch.eye(d, dtype=dtype)
+    V = torch.randint(0, 2, (d, n_dirs), generator=generator).to(dtype) * 2 - 1
+    return V / np.sqrt(n_dirs)
+
+
+def r_geo(normals: torch.Tensor, Fz: torch.Tensor, system: InducedSystem,
+          norm: str = "trace", V: torch.Tensor | None = None) -> torch.Tensor:
+    """r_geo of one latent (``Eq:Geo:Regu:Term``, ``Eq:Geo:Regu:Loss``, without the constant
+    Vol(B_d)/d): Tr(E) with norm='trace', sum_k sqrt(lambda_k(E)) with norm='nuclear' (the
+    authors' code). normals (n, 3), Fz (n, d); V (d, m) latent directions (trace only)."""
+    if norm == "nuclear":
+        Y, _ = induced(normals, Fz, system)
+        E = Fz.T @ Y  # (d, d)
+        lam = torch.linalg.eigvalsh(0.5 * (E + E.T))
+        return lam.clamp_min(1e-12).sqrt().sum()
+    if norm != "trace":
+        raise ValueError(f"unknown norm {norm!r}: 'trace' or 'nuclear'")
+    W = Fz if V is None else Fz @ V.to(Fz.dtype)  # (n, m)
+    Y, _ = induced(normals, W, system)
+    return (W * Y).sum()
+
+
+def r_cyc(normals0: torch.Tensor, Fz0: torch.Tensor, normals1: torch.Tensor,
+          Fz1: torch.Tensor, system: InducedSystem, eps: float,
+          V: torch.Tensor | None = None) -> torch.Tensor:
+    """|G(z + eps e_i) - G(z)|_F^2 / eps^2, the finite-difference estimate of
+    |dG/dz e_i|_F^2 (``Eq:Corres:Consistency``), both G on the mesh of z. The paper's text
+    divides by eps once; we use the derivative's eps^2, which only rescales lambda_cyc."""
+    W0 = Fz0 if V is None else Fz0 @ V.to(Fz0.dtype)
+    W1 = Fz1 if V is None else Fz1 @ V.to(Fz1.dtype)
+    _, G0 = induced(normals0, W0, system)
+    _, G1 = induced(normals1, W1, system)
+    return ((G1 - G0) ** 2).sum() / eps ** 2
+
+
+# ----------------------------------------------------------------------------- C and F
+
+def implicit_jacobians(decoder, g: torch.Tensor, z: torch.Tensor, create_graph: bool = True):
+    """normals = df/dx (n, 3) and F = df/dz (n, d) at mesh vertices g (n, 3) for latent z (d,),
+    kept differentiable in the decoder's parameters (double backprop)."""
+    x = g.detach().clone().requires_grad_(True)
+    zr = z.detach().reshape(1, -1).expand(len(g), -1).clone().requires_grad_(True)
+    out = decoder(x, zr).reshape(-1)
+    nrm, Fz = torch.autograd.grad(out.sum(), (x, zr), create_graph=create_graph)
+    return nrm, Fz
+
+
+# ----------------------------------------------------------------------------- reference
+
+def dense_reference(normals: torch.Tensor, Fz: torch.Tensor, L_bar: np.ndarray,
+                    mu: float = MU):
+    """The paper's formulas with dense matrices (for tests and benchmarks only):
+    returns (G (n, 3, d), E (d, d)) with L_mu = L_bar + mu I, or pseudo-inverses when mu = 0."""
+    n, d = Fz.shape
+    Lb = torch.as_tensor(np.asarray(L_bar.todense() if sp.issparse(L_bar) else L_bar),
+                         dtype=Fz.dtype)
+    C = (torch.eye(n, dtype=Fz.dtype)[:, :, None] * normals[:, None, :]).reshape(n, 3 * n)
+    if mu > 0:
+        Linv = torch.linalg.inv(Lb + mu * torch.eye(3 * n, dtype=Fz.dtype))
+        S_pinv = torch.linalg.inv(C @ Linv @ C.T)
+    else:
+        Linv = torch.linalg.pinv(Lb, hermitian=True)
+        S_pinv = torch.linalg.pinv(C @ Linv @ C.T, hermitian=True)
+    G = Linv @ C.T @ S_pinv @ Fz  # (3n, d)
+    E = Fz.T @ S_pinv @ Fz
+    return G.reshape(n, 3, d), E
