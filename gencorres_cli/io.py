@@ -5,9 +5,9 @@ STL, PCD, XYZ and PTS go through Open3D; PLY, OFF, OBJ and NPY are parsed with n
 because Open3D's PLY reader crashes the process on some malformed files, its OFF reader
 returns uninitialized memory on a bad number, and its OBJ reader may reorder vertices
 (every vertex map depends on the file's vertex order). Every file is checked before it is
-parsed: a header
-that declares more elements than the file can hold is refused without allocating, so a
-truncated or hostile file gives a clear error, never a huge allocation or a hang.
+parsed: a header that declares more elements than the file can hold is refused without
+allocating, so a truncated or hostile file gives a clear error, never a huge allocation or
+a hang.
 
 A file with vertices but no faces is read as a point cloud, whatever its format.
 """
