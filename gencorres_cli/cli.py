@@ -231,6 +231,134 @@ def eval_faust(data, mapdir, shapes, pairs, geodesics, out):
     echo(f"report: {out}/report.json, pairs.csv, curve.png")
 
 
+# ----------------------------------------------------------------------------- stage I
+
+def _profile_options(f):
+    f = click.option("--profile", type=click.Choice(["quick", "paper", "tiny"]), default="quick",
+                     show_default=True, help="Sizes: quick (this CPU), paper (GPUs), tiny "
+                                             "(tests).")(f)
+    f = click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False,
+                                                                 path_type=Path),
+                     help="TOML file overriding any value of the profile (see "
+                          "RUN/config.toml for every key).")(f)
+    f = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                     show_default=True, help="Where the networks run.")(f)
+    return f
+
+
+@cli.command()
+@click.argument("scans", type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The run folder.")
+@_profile_options
+@click.option("--resume", is_flag=True, help="Continue from the last checkpoint.")
+@click.option("--force", is_flag=True, help="Start stage I over (or reuse a non-run folder).")
+@click.option("--no-geo", is_flag=True, help="Ablation: without r_geo.")
+@click.option("--no-cycle", is_flag=True, help="Ablation: without r_cyc.")
+@click.option("--arap-only", is_flag=True, help="Ablation: L_bar = L_arap (no ACAP term).")
+@click.option("--epochs", type=click.IntRange(1), default=None, help="Override the epochs.")
+def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no_cycle,
+             arap_only, epochs):
+    """Stage I: learn the implicit shape generator of SCANS (a folder of meshes or point
+    clouds) with the induced-correspondence regularizers r_geo and r_cyc.
+
+    Every file is validated first. Writes RUN/stage1/: cached samples, checkpoint.pt,
+    loss.csv (the losses per epoch), latents.npz and report.json (reconstruction Chamfer
+    per shape, in % of its height). A finished stage is not redone unless --force."""
+    from gencorres_cli import config as config_mod
+    from gencorres_cli.io import require_folder
+    from gencorres_cli.run import Run
+    from gencorres_cli import stage1
+
+    over = {}
+    if no_geo:
+        over["geo"] = False
+    if no_cycle:
+        over["cycle"] = False
+    if arap_only:
+        over["arap_only"] = True
+    if epochs:
+        over["epochs"] = epochs
+    cfg = config_mod.resolve(profile, config_file, {"stage1": over})
+    shapes = require_folder(scans, load_normals=False)
+    run = Run(out)
+    run.initialize(shapes, cfg, force=force)
+    with run.lock():
+        if force and run.stage(1).exists():
+            for p in ("checkpoint.pt", "done.json", "report.json", "latents.npz", "loss.csv"):
+                (run.stage(1) / p).unlink(missing_ok=True)
+        elif stage1.stage_done(run) and not resume:
+            rep = stage1.stage_done(run)
+            echo(f"stage I already done in {out} (mean Chamfer "
+                 f"{rep['mean_chamfer_pct_height']:.2f}% of height); --force to redo")
+            return
+        from gencorres_cli.fsutil import write_text
+
+        write_text(run.path / "config.toml", config_mod.to_toml(cfg))
+        report = stage1.train(run, cfg, resume=resume, device=device)
+    mc = report["mean_chamfer_pct_height"]
+    echo(f"stage I done in {report['train_seconds']:.0f} s: {report['shapes']} shapes, mean "
+         f"Chamfer {mc:.2f}% of height" if mc is not None else "stage I done: no surfaces")
+    if report["no_surface"]:
+        echo(f"warning: no surface decoded for {', '.join(report['no_surface'])}")
+
+
+@cli.command()
+@click.argument("run_dir", metavar="RUN", type=click.Path(exists=True, file_okay=False,
+                                                          path_type=Path))
+@click.argument("a")
+@click.argument("b")
+@click.option("--steps", type=click.IntRange(2), default=8, show_default=True,
+              help="Shapes along the latent line, A and B included.")
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="Folder for the meshes (interp_KK.ply) and strip.png.")
+@click.option("--grid", type=click.IntRange(8), default=None,
+              help="Marching-cubes grid [default: the run's].")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True)
+def interpolate(run_dir, a, b, steps, out, grid, device):
+    """Decode shapes on the latent line from A to B (names of shapes in RUN), in the inputs'
+    frame, plus one PNG strip of them."""
+    import numpy as np
+    import torch
+
+    from gencorres_cli import stage1
+    from gencorres_cli.fsutil import atomic_path
+    from gencorres_cli.io import write_ply
+    from gencorres_cli.render import mesh_strip_png
+    from gencorres_cli.run import Run
+    from models.meshing import extract_surface
+    from models.regularizers import decoder_as_numpy
+
+    run = Run(run_dir)
+    model, names, mu, c, dev = stage1.load_model(run, device)
+    for n in (a, b):
+        if n not in names:
+            raise click.BadParameter(f"{n!r} is not a shape of {run_dir} (shapes: "
+                                     f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''})")
+    za, zb = mu[names.index(a)], mu[names.index(b)]
+    norm = run.normalization()
+    meshes, titles = [], []
+    bar = progress.bar(steps, "interpolate", unit="shape")
+    for k, t in enumerate(np.linspace(0.0, 1.0, steps)):
+        z = torch.as_tensor((1 - t) * za + t * zb, device=dev, dtype=torch.float32)
+        mesh = extract_surface(decoder_as_numpy(model.decoder, z), resolution=grid or c["grid"])
+        bar.update(1)
+        if mesh is None:
+            log.warning("t = %.2f: no surface", t)
+            continue
+        V = norm.to_input(mesh[0])
+        write_ply(out / f"interp_{k:02d}.ply", V, mesh[1])
+        meshes.append((V, mesh[1]))
+        titles.append(f"t={t:.2f}")
+    bar.close()
+    if not meshes:
+        raise GencorresError("no surface along the whole line")
+    with atomic_path(out / "strip.png") as tmp:
+        tmp.write_bytes(mesh_strip_png(meshes, titles))
+    echo(f"wrote {len(meshes)} meshes and strip.png to {out}")
+
+
 # ----------------------------------------------------------------------------- entry point
 
 def main(argv=None):

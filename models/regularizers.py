@@ -269,3 +269,53 @@ def dense_reference(normals: torch.Tensor, Fz: torch.Tensor, L_bar: np.ndarray,
     G = Linv @ C.T @ S_pinv @ Fz  # (3n, d)
     E = Fz.T @ S_pinv @ Fz
     return G.reshape(n, 3, d), E
+
+
+# ----------------------------------------------------------------------------- one latent
+
+def decoder_as_numpy(decoder, z: torch.Tensor):
+    """f(., z) as a numpy callable (P, 3) float32 -> (P,), for marching cubes (no grad)."""
+    p0 = next(decoder.parameters())
+
+    def f(pts):
+        with torch.no_grad():
+            x = torch.as_tensor(pts, dtype=p0.dtype, device=p0.device)
+            zz = z.detach().reshape(1, -1).to(p0.dtype).expand(len(x), -1)
+            return decoder(x, zz).cpu().numpy()
+
+    return f
+
+
+def induced_losses(decoder, z: torch.Tensor, grid: int = 32, faces: int = 2000,
+                   alpha: float = ALPHA, mu: float = MU, arap_only: bool = False,
+                   norm: str = "trace", n_dirs: int | None = None, eps_cyc: float = 1e-3,
+                   geo: bool = True, cycle: bool = True,
+                   generator: torch.Generator | None = None) -> dict | None:
+    """r_geo and r_cyc of the synthetic shape f(x, z) = 0, z (d,).
+
+    The surface is meshed (coarse-to-fine marching cubes on a ``grid``^3 grid, simplified to
+    ``faces`` faces), L_bar is built on that mesh, and C, F come from autograd at its
+    vertices. Returns {'r_geo': tensor, 'r_cyc': tensor, 'n': vertices}, or None when the
+    latent has no surface (the caller logs it and goes on)."""
+    from models.meshing import extract_surface
+
+    mesh = extract_surface(decoder_as_numpy(decoder, z), resolution=grid, target_faces=faces)
+    if mesh is None or len(mesh[0]) < 8:
+        return None
+    g, F = mesh
+    system = InducedSystem(deformation_hessian(g, F, alpha, arap_only), mu)
+    p0 = next(decoder.parameters())
+    gt = torch.as_tensor(g, dtype=p0.dtype, device=p0.device)
+    nrm, Fz = implicit_jacobians(decoder, gt, z)
+    d = Fz.shape[1]
+    V = latent_directions(d, n_dirs or None, generator, dtype=Fz.dtype).to(Fz.device)
+    out: dict = {"n": len(g)}
+    if geo:
+        out["r_geo"] = r_geo(nrm, Fz, system, norm, V if norm == "trace" else None)
+    if cycle:
+        i = int(torch.randint(0, d, (1,), generator=generator))
+        e_i = torch.zeros_like(z)
+        e_i.reshape(-1)[i] = 1.0
+        nrm1, Fz1 = implicit_jacobians(decoder, gt, z + eps_cyc * e_i)
+        out["r_cyc"] = r_cyc(nrm, Fz, nrm1, Fz1, system, eps_cyc, V)
+    return out

@@ -1,0 +1,112 @@
+"""Profiles and configuration: every value has a default in a profile, any can be
+overridden in a TOML file (``--config``), and the resolved configuration is written to the
+run folder with every default spelled out."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+from gencorres_cli.errors import GencorresError
+
+_STAGE1_QUICK = {
+    "latent": 64,  # latent dimension d
+    "width": 192,  # decoder width
+    "layers": 6,  # decoder hidden layers (skip connection at the middle)
+    "encoder_width": 128,
+    "n_surface": 8192,  # cached surface samples per shape
+    "n_query": 16384,  # cached off-surface samples per shape
+    "enc_points": 1024,  # points given to the encoder per step
+    "batch_points": 1536,  # query points per shape per step
+    "batch": 8,  # shapes per step
+    "epochs": 600,
+    "lr": 5e-4,
+    "grad_weight": 0.1,  # SALD gradient term
+    "kl_weight": 1e-3,  # SALD latent regularizer
+    "geo": True,  # r_geo
+    "cycle": True,  # r_cyc
+    "arap_only": False,  # L_bar = L_arap (the paper's ablation)
+    "lambda_geo": 1e-3,
+    "lambda_cyc": 1e-4,
+    "eps_cyc": 1e-3,
+    "alpha": 10.0,  # L_bar = alpha L_arap + L_acap
+    "mu": 1e-4,  # damping of the quadratic program
+    "norm": "trace",  # 'trace' (the paper) or 'nuclear' (the authors' code)
+    "n_dirs": 0,  # latent directions for Hutchinson traces; 0 = exact traces
+    "reg_start": 0.5,  # fraction of the epochs trained before the regularizers start
+    "reg_every": 4,  # steps between regularizer evaluations
+    "reg_grid": 32,  # marching-cubes grid for the regularizer's meshes
+    "reg_faces": 2000,  # faces of the simplified regularizer mesh (the paper: 2000)
+    "grid": 64,  # marching-cubes grid for outputs
+    "checkpoint_every": 50,  # epochs between checkpoints
+    "seed": 0,
+    "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
+}
+
+PROFILES = {
+    "quick": {"stage1": _STAGE1_QUICK},
+    "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
+                         "enc_points": 8192, "batch_points": 8192, "batch": 16,
+                         "epochs": 2000, "reg_start": 0.25, "reg_every": 1, "reg_grid": 64}},
+    "tiny": {"stage1": {**_STAGE1_QUICK, "latent": 8, "width": 32, "layers": 4,
+                        "encoder_width": 32, "n_surface": 1024, "n_query": 2048,
+                        "enc_points": 256, "batch_points": 256, "batch": 4, "epochs": 6,
+                        "reg_start": 0.3, "reg_every": 1, "reg_grid": 16, "reg_faces": 300,
+                        "grid": 24, "checkpoint_every": 2}},
+}
+
+
+def resolve(profile: str = "quick", config_file=None, overrides: dict | None = None) -> dict:
+    """Profile defaults, then the TOML file, then command-line overrides {section: {k: v}}."""
+    if profile not in PROFILES:
+        raise GencorresError(f"unknown profile {profile!r}; choose from {', '.join(PROFILES)}")
+    cfg = copy.deepcopy(PROFILES[profile])
+    cfg["profile"] = profile
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            user = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise GencorresError(f"{path}: cannot read the configuration ({exc})")
+        _merge(cfg, user, str(path))
+    for section, values in (overrides or {}).items():
+        cfg.setdefault(section, {}).update(values)
+    return cfg
+
+
+def _merge(cfg: dict, user: dict, where: str):
+    for section, values in user.items():
+        if section == "profile":
+            continue
+        if section not in cfg or not isinstance(values, dict):
+            raise GencorresError(f"{where}: unknown section [{section}]")
+        for key, value in values.items():
+            if key not in cfg[section]:
+                raise GencorresError(f"{where}: unknown key {key!r} in [{section}]")
+            default = cfg[section][key]
+            if isinstance(default, bool) != isinstance(value, bool) or (
+                    isinstance(default, (int, float)) and not isinstance(value, (int, float))) or (
+                    isinstance(default, str) and not isinstance(value, str)):
+                raise GencorresError(f"{where}: [{section}] {key} = {value!r} should be like "
+                                     f"{default!r}")
+            cfg[section][key] = type(default)(value) if not isinstance(default, bool) else value
+
+
+def to_toml(cfg: dict) -> str:
+    """The resolved configuration as TOML (flat sections of scalars)."""
+
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return repr(v)
+
+    lines = [f"profile = {fmt(cfg.get('profile', 'quick'))}", ""]
+    for section, values in cfg.items():
+        if isinstance(values, dict):
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {fmt(v)}" for k, v in values.items()]
+            lines.append("")
+    return "\n".join(lines)

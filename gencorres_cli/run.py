@@ -1,0 +1,125 @@
+"""The run folder: its layout, the inputs it was made for, and the lock against two writers.
+
+    RUN/config.toml      the resolved configuration
+    RUN/inputs.json      each shape: name, source path, checksum, kind, counts; normalization
+    RUN/stage1/          samples/NAME.npz, checkpoint.pt, loss.csv, latents.npz, report.json
+    RUN/.lock            the pid of the command writing the folder
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from gencorres_cli.config import to_toml
+from gencorres_cli.errors import GencorresError
+from gencorres_cli.fsutil import write_json, write_text
+from gencorres_cli.io import Normalization, Shape, fit_normalization, read_shape
+
+
+def sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Run:
+    def __init__(self, path):
+        self.path = Path(path)
+
+    @property
+    def inputs_file(self) -> Path:
+        return self.path / "inputs.json"
+
+    def stage(self, k: int) -> Path:
+        return self.path / f"stage{k}"
+
+    def exists(self) -> bool:
+        return self.inputs_file.is_file()
+
+    def inputs(self) -> dict:
+        if not self.exists():
+            raise GencorresError(f"{self.path} is not a gencorres run (no inputs.json); run "
+                                 "`gencorres implicit SCANS --out RUN` first")
+        try:
+            return json.loads(self.inputs_file.read_text())
+        except ValueError as exc:
+            raise GencorresError(f"{self.inputs_file}: unreadable ({exc})")
+
+    def normalization(self) -> Normalization:
+        return Normalization.from_dict(self.inputs()["normalization"])
+
+    def names(self) -> list[str]:
+        return [s["name"] for s in self.inputs()["shapes"]]
+
+    def load_shapes(self) -> list[Shape]:
+        """The input shapes, re-read from their sources and checked against the checksums."""
+        shapes = []
+        for entry in self.inputs()["shapes"]:
+            src = Path(entry["source"])
+            if not src.is_file() or sha256(src) != entry["sha256"]:
+                raise GencorresError(f"{src}: the input changed or disappeared since the run "
+                                     "started; start a new run")
+            shapes.append(read_shape(src, entry["name"]))
+        return shapes
+
+    def initialize(self, shapes: list[Shape], cfg: dict, force: bool = False):
+        """Write inputs.json and config.toml for a new run, or check that an existing run
+        was made for the same inputs."""
+        entries = [{"name": s.name, "source": str(Path(s.path).resolve()),
+                    "sha256": sha256(s.path), "kind": s.kind, "vertices": int(len(s.V)),
+                    "faces": 0 if s.F is None else int(len(s.F))} for s in shapes]
+        if self.exists():
+            old = self.inputs()
+            same = [(e["name"], e["sha256"]) for e in old["shapes"]] == [
+                (e["name"], e["sha256"]) for e in entries]
+            if not same and not force:
+                raise GencorresError(f"{self.path} is a run made for other inputs; choose "
+                                     "another --out (or --force to start it over)")
+            if same:
+                return
+        elif self.path.exists() and any(self.path.iterdir()) and not force:
+            raise GencorresError(f"{self.path} is not empty and is not a gencorres run; "
+                                 "choose another --out (or --force)")
+        norm = fit_normalization(shapes)
+        write_text(self.path / "config.toml", to_toml(cfg))
+        write_json(self.inputs_file, {"shapes": entries, "normalization": norm.to_dict()})
+
+    @contextlib.contextmanager
+    def lock(self):
+        """Refuse a second writer on the same run folder; a stale lock (dead pid) is taken."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        lock = self.path / ".lock"
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and _alive(pid):
+                raise GencorresError(f"{self.path} is in use by another gencorres process "
+                                     f"(pid {pid}); wait for it or stop it")
+            lock.unlink(missing_ok=True)
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        try:
+            yield
+        finally:
+            lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -1,0 +1,284 @@
+"""Stage I over a run folder: training samples, VAE training with the induced-correspondence
+regularizers, checkpoints and resume, latents and the reconstruction report."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import time
+
+import numpy as np
+import torch
+
+from gencorres_cli import progress
+from gencorres_cli.errors import GencorresError
+from gencorres_cli.fsutil import atomic_path, write_json, write_text
+from gencorres_cli.run import Run
+from models.implicit import ImplicitVAE, latent_regularizer, sald_loss
+from models.meshing import extract_surface
+from models.regularizers import decoder_as_numpy, induced_losses
+from models.sampling import sald_samples
+
+log = logging.getLogger("gencorres")
+
+LOG_FIELDS = ["epoch", "step", "loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc",
+              "reg_evals", "reg_skipped", "seconds"]
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise GencorresError("--device cuda: no CUDA device is available here")
+    return torch.device(name)
+
+
+def build_model(c: dict) -> ImplicitVAE:
+    return ImplicitVAE(latent=c["latent"], width=c["width"], layers=c["layers"],
+                       encoder_width=c["encoder_width"])
+
+
+# ----------------------------------------------------------------------------- samples
+
+def ensure_samples(run: Run, c: dict) -> dict:
+    """SALD samples of every input in the normalized frame, cached in stage1/samples/."""
+    folder = run.stage(1) / "samples"
+    names = run.names()
+    todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
+    if todo:
+        norm = run.normalization()
+        shapes = {s.name: s for s in run.load_shapes()}
+        from gencorres_cli.io import estimate_normals
+
+        bar = progress.bar(len(todo), "samples", unit="shape")
+        for name in todo:
+            s = shapes[name]
+            V = norm.to_unit(s.V)
+            N = s.N
+            if s.F is None and N is None:
+                N = estimate_normals(s.V)
+            rng = np.random.default_rng([c["seed"], names.index(name)])
+            data = sald_samples(V, s.F, N, c["n_surface"], c["n_query"], rng=rng)
+            data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
+            with atomic_path(folder / f"{name}.npz") as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **data)
+            bar.update(1)
+        bar.close()
+    out = {}
+    for n in names:
+        with np.load(folder / f"{n}.npz") as z:
+            out[n] = {k: z[k] for k in z.files}
+    return out
+
+
+# ----------------------------------------------------------------------------- training
+
+def _save_checkpoint(path, state: dict):
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def _write_log(path, rows: list[dict]):
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
+    """Train the implicit generator; returns the stage report. Resumes from the last
+    checkpoint when ``resume``; refuses to overwrite one otherwise."""
+    c = cfg["stage1"]
+    dev = pick_device(device)
+    st = run.stage(1)
+    ckpt_path = st / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
+                             "start stage I over")
+    if c.get("threads"):
+        torch.set_num_threads(c["threads"])
+    torch.manual_seed(c["seed"])
+    samples = ensure_samples(run, c)
+    names = run.names()
+    model = build_model(c).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
+    rng = np.random.default_rng(c["seed"])
+    gen = torch.Generator().manual_seed(c["seed"])
+    epoch0, step, rows = 0, 0, []
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        epoch0, step, rows = state["epoch"], state["step"], state["log"]
+        rng.bit_generator.state = state["numpy_rng"]
+        gen.set_state(state["torch_gen"])
+        torch.set_rng_state(state["torch_rng"])
+        log.info("resuming stage I at epoch %d", epoch0)
+
+    to_t = lambda a: torch.as_tensor(a, device=dev)  # noqa: E731
+    surf = to_t(np.stack([samples[n]["surface"] for n in names]))  # (S, Ns, 3)
+    nrms = to_t(np.stack([samples[n]["normals"] for n in names]))  # (S, Ns, 3)
+    qry = to_t(np.stack([samples[n]["query"] for n in names]))  # (S, Nq, 3)
+    dst = to_t(np.stack([samples[n]["dist"] for n in names]))  # (S, Nq)
+    grd = to_t(np.stack([samples[n]["grad"] for n in names]))  # (S, Nq, 3)
+    S, Ns, Nq = len(names), surf.shape[1], qry.shape[1]
+    B = min(c["batch"], S)
+    reg_from = int(c["reg_start"] * c["epochs"])
+    n_surf_q = c["batch_points"] // 4
+
+    t0 = time.perf_counter()
+    bar = progress.bar(c["epochs"], "stage I", unit="epoch")
+    bar.update(epoch0)
+    for epoch in range(epoch0, c["epochs"]):
+        order = rng.permutation(S)
+        acc = {k: 0.0 for k in ("loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc")}
+        n_steps, reg_evals, reg_skipped = 0, 0, 0
+        for b0 in range(0, S, B):
+            idx = torch.as_tensor(order[b0:b0 + B], device=dev)
+            if len(idx) < 2 and S >= 2:  # keep pairs for the interpolated latents
+                idx = torch.as_tensor(order[:B], device=dev)
+            pe = torch.as_tensor(rng.integers(0, Ns, c["enc_points"]), device=dev)
+            z, mu, logvar = model.encode(surf[idx][:, pe])
+            pq = torch.as_tensor(rng.integers(0, Nq, c["batch_points"] - n_surf_q), device=dev)
+            ps = torch.as_tensor(rng.integers(0, Ns, n_surf_q), device=dev)
+            q = torch.cat([qry[idx][:, pq], surf[idx][:, ps]], dim=1)
+            d = torch.cat([dst[idx][:, pq], torch.zeros(len(idx), n_surf_q, device=dev)], 1)
+            gq = torch.cat([grd[idx][:, pq], nrms[idx][:, ps]], dim=1)
+            rec, v_term, g_term = sald_loss(model.decoder, z, q, d, gq, c["grad_weight"])
+            lat = latent_regularizer(mu, logvar)
+            loss = rec + c["kl_weight"] * lat
+            if (epoch >= reg_from and (c["geo"] or c["cycle"])
+                    and step % c["reg_every"] == 0):
+                a, b = rng.choice(len(idx), 2, replace=len(idx) < 2)
+                t = float(rng.random())
+                zr = ((1 - t) * z[a] + t * z[b]).detach()
+                reg = induced_losses(model.decoder, zr, c["reg_grid"], c["reg_faces"],
+                                     c["alpha"], c["mu"], c["arap_only"], c["norm"],
+                                     c["n_dirs"] or None, c["eps_cyc"], c["geo"], c["cycle"],
+                                     gen)
+                if reg is None:
+                    reg_skipped += 1
+                    log.warning("epoch %d: a latent with no surface; regularizers skipped",
+                                epoch)
+                else:
+                    reg_evals += 1
+                    if "r_geo" in reg:
+                        loss = loss + c["lambda_geo"] * reg["r_geo"].to(loss.dtype)
+                        acc["r_geo"] += float(reg["r_geo"].detach())
+                    if "r_cyc" in reg:
+                        loss = loss + c["lambda_cyc"] * reg["r_cyc"].to(loss.dtype)
+                        acc["r_cyc"] += float(reg["r_cyc"].detach())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            n_steps += 1
+            for k, val in (("loss", loss), ("sald_value", v_term), ("sald_grad", g_term),
+                           ("latent", lat)):
+                acc[k] += float(val.detach())
+        row = {"epoch": epoch + 1, "step": step, "reg_evals": reg_evals,
+               "reg_skipped": reg_skipped, "seconds": round(time.perf_counter() - t0, 2)}
+        for k in ("loss", "sald_value", "sald_grad", "latent"):
+            row[k] = round(acc[k] / max(n_steps, 1), 6)
+        for k in ("r_geo", "r_cyc"):
+            row[k] = round(acc[k] / reg_evals, 6) if reg_evals else ""
+        rows.append(row)
+        bar.set_postfix(loss=f"{row['loss']:.4f}", r_geo=row["r_geo"] or "-")
+        bar.update(1)
+        last = epoch + 1 == c["epochs"]
+        if (epoch + 1) % c["checkpoint_every"] == 0 or last:
+            _save_checkpoint(ckpt_path, {
+                "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "epoch": epoch + 1, "step": step, "log": rows,
+                "numpy_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
+                "torch_rng": torch.get_rng_state(), "config": c})
+            _write_log(st / "loss.csv", rows)
+    bar.close()
+    train_s = time.perf_counter() - t0
+    return finish(run, cfg, model, samples, dev, train_s)
+
+
+def encode_all(model: ImplicitVAE, samples: dict, names: list[str], c: dict,
+               dev) -> np.ndarray:
+    """mu of every input (S, d), from a fixed subset of its surface samples."""
+    rng = np.random.default_rng(c["seed"] + 1)
+    with torch.no_grad():
+        mus = []
+        for n in names:
+            P = samples[n]["surface"]
+            pick = rng.choice(len(P), min(c["enc_points"], len(P)), replace=False)
+            _, mu, _ = model.encode(torch.as_tensor(P[pick][None], device=dev), sample=False)
+            mus.append(mu[0].cpu().numpy())
+    return np.stack(mus)
+
+
+def chamfer(A: np.ndarray, B: np.ndarray) -> float:
+    """Symmetric mean nearest-neighbour distance between point sets (Open3D KNN)."""
+    import open3d as o3d
+
+    pa = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A))
+    pb = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
+    return 0.5 * (np.mean(pa.compute_point_cloud_distance(pb))
+                  + np.mean(pb.compute_point_cloud_distance(pa)))
+
+
+def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> dict:
+    """Latents, reconstructions and their Chamfer to the inputs (% of the shape's height)."""
+    c = cfg["stage1"]
+    names = run.names()
+    st = run.stage(1)
+    mus = encode_all(model, samples, names, c, dev)
+    with atomic_path(st / "latents.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, names=np.array(names), mu=mus)
+    norm = run.normalization()
+    per_shape, empty = {}, []
+    bar = progress.bar(len(names), "reconstruct", unit="shape")
+    for n, mu in zip(names, mus):
+        mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(mu, device=dev)),
+                               resolution=c["grid"])
+        bar.update(1)
+        if mesh is None:
+            empty.append(n)
+            continue
+        V = norm.to_input(mesh[0])
+        P = norm.to_input(samples[n]["surface"].astype(np.float64))
+        ch = chamfer(V, P)
+        per_shape[n] = {"chamfer": ch, "chamfer_pct_height": 100 * ch / float(
+            samples[n]["height"]), "vertices": int(len(V))}
+    bar.close()
+    vals = [v["chamfer_pct_height"] for v in per_shape.values()]
+    report = {"train_seconds": round(train_s, 1), "shapes": len(names),
+              "no_surface": empty, "mean_chamfer_pct_height": float(np.mean(vals)) if vals
+              else None, "max_chamfer_pct_height": float(np.max(vals)) if vals else None,
+              "per_shape": per_shape, "config": c}
+    write_json(st / "report.json", report)
+    write_json(st / "done.json", {"epochs": c["epochs"]})
+    return report
+
+
+def load_model(run: Run, device: str = "auto"):
+    """The trained model and the latents: (model, names, mu (S, d), cfg section)."""
+    st = run.stage(1)
+    if not (st / "done.json").is_file():
+        raise GencorresError(f"{run.path}: stage I is not finished (run `gencorres implicit`)")
+    dev = pick_device(device)
+    state = torch.load(st / "checkpoint.pt", map_location=dev, weights_only=False)
+    c = state["config"]
+    model = build_model(c).to(dev)
+    model.load_state_dict(state["model"])
+    model.eval()
+    with np.load(st / "latents.npz") as z:
+        names, mu = [str(x) for x in z["names"]], z["mu"]
+    return model, names, mu, c, dev
+
+
+def stage_done(run: Run) -> dict | None:
+    p = run.stage(1) / "report.json"
+    if (run.stage(1) / "done.json").is_file() and p.is_file():
+        return json.loads(p.read_text())
+    return None

@@ -1,0 +1,216 @@
+"""Discretize the zero level set of an implicit function into a triangle mesh.
+
+``f`` is any callable that takes (P, 3) float32 points and returns (P,) values of a
+signed-distance-like function: negative inside, positive outside, roughly 1-Lipschitz
+(a SALD decoder at a fixed latent, wrapped so it takes and returns numpy).
+
+The grid covers the cube [-bound, bound]^3 with ``resolution`` cells per axis, that is
+``resolution + 1`` points per axis. Coarse-to-fine (see :func:`extract_surface`) avoids
+evaluating f at the points far from the surface, which are most of the dense grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geometry.mesh import largest_component
+
+_OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8, 3)
+
+
+def grid_points(resolution: int, bound: float = 1.0) -> np.ndarray:
+    """The 1-D coordinates of a regular grid with ``resolution`` cells on [-bound, bound].
+
+    -> (resolution + 1,) float64"""
+    return np.linspace(-bound, bound, resolution + 1)
+
+
+def evaluate(f, X: np.ndarray, batch: int = 65536) -> np.ndarray:
+    """f at the points X, ``batch`` points per call. (P, 3) -> (P,) float32"""
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    out = np.empty(len(X), dtype=np.float32)
+    for s in range(0, len(X), batch):  # a loop over batches, not over points
+        out[s:s + batch] = np.asarray(f(X[s:s + batch]), dtype=np.float32).reshape(-1)
+    return out
+
+
+def evaluate_grid(f, resolution: int, bound: float = 1.0, batch: int = 65536) -> np.ndarray:
+    """f at every point of the grid. -> (r+1, r+1, r+1) float32, indexed [x, y, z]"""
+    g = grid_points(resolution, bound)
+    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    return evaluate(f, X, batch).reshape((resolution + 1,) * 3)
+
+
+def cell_extrema(values: np.ndarray):
+    """Min, max and max |.| of the 8 corner values of every grid cell.
+
+    values: (a+1, b+1, c+1) point values -> three (a, b, c) arrays."""
+    a, b, c = (n - 1 for n in values.shape)
+    corners = np.stack([values[i:i + a, j:j + b, k:k + c] for i, j, k in _OFFSETS])  # (8,a,b,c)
+    return corners.min(axis=0), corners.max(axis=0), np.abs(corners).max(axis=0)
+
+
+def surface_cells(values: np.ndarray, spacing: float, safety: float = 1.5) -> np.ndarray:
+    """Cells of a grid of f values that may contain a zero of f.
+
+    A cell is kept when its corners change sign (or touch 0), or when every corner has
+    |f| < safety * diagonal. For an L-Lipschitz f with L <= safety, a corner with
+    |f| >= safety * diagonal proves that the whole cell (inside the ball of radius
+    |f| / L around that corner) holds no zero, so dropping the other cells is exact.
+
+    values: (a+1, b+1, c+1), spacing: cell edge length -> (a, b, c) bool"""
+    lo, hi, amax = cell_extrema(values)
+    diagonal = np.sqrt(3.0) * spacing
+    return ((lo <= 0) & (hi >= 0)) | (amax < safety * diagonal)
+
+
+def refine_cells(coarse_cells: np.ndarray, resolution: int) -> np.ndarray:
+    """Fine cells that overlap a marked coarse cell (per axis a fine cell overlaps at most
+    two coarse cells; the grids need not be nested).
+
+    coarse_cells: (c, c, c) bool with c <= resolution -> (resolution,)*3 bool"""
+    c = coarse_cells.shape[0]
+    i = np.arange(resolution)
+    lo = (i * c) // resolution  # (r,) first coarse cell a fine cell overlaps
+    hi = np.minimum(((i + 1) * c + resolution - 1) // resolution - 1, c - 1)  # (r,) last one
+    fine = coarse_cells
+    for axis in range(3):  # separable: "any overlapped cell" one axis at a time
+        fine = np.take(fine, lo, axis=axis) | np.take(fine, hi, axis=axis)
+    return fine
+
+
+def cell_corners(cells: np.ndarray) -> np.ndarray:
+    """Grid points that are a corner of a marked cell. (a, b, c) bool -> (a+1, b+1, c+1) bool"""
+    a, b, c = cells.shape
+    points = np.zeros((a + 1, b + 1, c + 1), dtype=bool)
+    for i, j, k in _OFFSETS:
+        points[i:i + a, j:j + b, k:k + c] |= cells
+    return points
+
+
+def linear_weights(n_from: int, n_to: int) -> np.ndarray:
+    """Linear interpolation from n_from to n_to regular samples of one interval.
+
+    -> (n_to, n_from) float64, two nonzeros a row"""
+    t = np.linspace(0.0, n_from - 1.0, n_to)  # (n_to,) source coordinates
+    i = np.minimum(np.floor(t).astype(np.int64), n_from - 2)
+    W = np.zeros((n_to, n_from))
+    W[np.arange(n_to), i] = 1.0 - (t - i)
+    W[np.arange(n_to), i + 1] = t - i
+    return W
+
+
+def upsample(coarse_values: np.ndarray, n: int) -> np.ndarray:
+    """Trilinear upsampling of a (c, c, c) grid of values to (n, n, n) points on the same
+    cube (separable: one small matrix product per axis). -> (n, n, n) float32"""
+    W = linear_weights(coarse_values.shape[0], n)  # (n, c)
+    U = np.einsum("ai,ijk->ajk", W, coarse_values.astype(np.float64))
+    U = np.einsum("bj,ajk->abk", W, U)
+    return np.einsum("ck,abk->abc", W, U).astype(np.float32)
+
+
+def sampled_volume(f, resolution: int, bound: float = 1.0, coarse: int | None = None,
+                   safety: float = 1.5, batch: int = 65536, stats: dict | None = None):
+    """f on the fine grid, evaluated coarse-to-fine.
+
+    The coarse grid (``coarse`` points per axis, default resolution // 4 + 1) is evaluated
+    first; the fine grid is evaluated only at the corners of fine cells that overlap a coarse
+    cell kept by :func:`surface_cells`. Every other fine point gets the trilinear upsampling
+    of the coarse values, pushed away from 0 by at least one fine spacing (its sign is right
+    for a Lipschitz f: it lies in a coarse cell whose corners share one sign).
+    ``coarse`` < 2 (e.g. 0) or > resolution evaluates the dense grid.
+
+    Returns (values (r+1,)*3 float32 indexed [x, y, z], evaluated (r+1,)*3 bool).
+    ``stats`` (a dict) receives evaluated, coarse, fine, dense point counts."""
+    dense = (resolution + 1) ** 3
+    if coarse is None:
+        coarse = resolution // 4 + 1
+    if coarse < 2 or coarse > resolution:  # nothing to gain: evaluate every point
+        values = evaluate_grid(f, resolution, bound, batch)
+        if stats is not None:
+            stats.update(evaluated=dense, coarse=0, fine=dense, dense=dense)
+        return values, np.ones_like(values, dtype=bool)
+    coarse_values = evaluate_grid(f, coarse - 1, bound, batch)  # (c+1,)*3
+    coarse_cells = surface_cells(coarse_values, 2.0 * bound / (coarse - 1), safety)
+    evaluated = cell_corners(refine_cells(coarse_cells, resolution))  # (r+1,)*3
+    values = np.empty((resolution + 1,) * 3, dtype=np.float32)
+    g = grid_points(resolution, bound)
+    values[evaluated] = evaluate(f, g[np.argwhere(evaluated)], batch)
+    fill = upsample(coarse_values, resolution + 1)[~evaluated]
+    floor = np.float32(2.0 * bound / resolution)
+    values[~evaluated] = np.where(fill < 0, np.minimum(fill, -floor), np.maximum(fill, floor))
+    if stats is not None:
+        n_fine = int(evaluated.sum())
+        stats.update(evaluated=coarse ** 3 + n_fine, coarse=coarse ** 3, fine=n_fine,
+                     dense=dense)
+    return values, evaluated
+
+
+def marching_cubes(values: np.ndarray, bound: float = 1.0, mask: np.ndarray | None = None):
+    """The zero level set of a grid of values on [-bound, bound]^3, in world coordinates.
+
+    values: (r+1,)*3 indexed [x, y, z], negative inside; mask: (r+1,)*3 bool, the points
+    evaluated. scikit-image processes a cell only where the mask holds at one corner of it
+    (in 0.26 its highest-index corner); every corner of a cell that may hold the surface is
+    evaluated, so the mask skips only cells without a crossing, whichever corner is tested.
+    Faces are oriented outwards (towards positive values); zero-area faces are removed.
+    Returns (V (n, 3) float64, F (m, 3) int64), or None when there is no zero crossing."""
+    from skimage.measure import marching_cubes as skimage_mc
+
+    if not (values.min() < 0 < values.max()):
+        return None
+    spacing = 2.0 * bound / (values.shape[0] - 1)
+    try:
+        V, F, _, _ = skimage_mc(values, level=0.0, spacing=(spacing,) * 3,
+                                allow_degenerate=False, mask=mask)
+    except RuntimeError:  # "No surface found": the crossings lie outside the mask
+        return None
+    if len(F) == 0:
+        return None
+    return V.astype(np.float64) - bound, np.ascontiguousarray(F, dtype=np.int64)
+
+
+def simplify(V: np.ndarray, F: np.ndarray, target_faces: int):
+    """Quadric decimation to at most about ``target_faces`` faces (fast-simplification).
+
+    (n, 3), (m, 3) -> (V (n', 3) float64, F (m', 3) int64); unchanged if m <= target_faces."""
+    if len(F) <= target_faces:
+        return V, F
+    import fast_simplification
+
+    V2, F2 = fast_simplification.simplify(np.ascontiguousarray(V, dtype=np.float64),
+                                          np.ascontiguousarray(F, dtype=np.int32),
+                                          target_count=int(target_faces))
+    return np.asarray(V2, dtype=np.float64), np.asarray(F2, dtype=np.int64)
+
+
+def extract_surface(f, resolution: int = 64, bound: float = 1.0, coarse: int | None = None,
+                    target_faces: int | None = None, keep_largest: bool = True,
+                    batch: int = 65536, safety: float = 1.5, stats: dict | None = None):
+    """Mesh the surface f(x) = 0 inside [-bound, bound]^3.
+
+    f: callable, (P, 3) float32 -> (P,) signed-distance-like values, negative inside.
+    resolution: cells per axis of the fine grid (resolution + 1 points per axis).
+    coarse: points per axis of the coarse grid (default resolution // 4 + 1; 0 = dense).
+    safety: the Lipschitz bound assumed when discarding coarse cells (see surface_cells).
+    target_faces: simplify to at most this many faces (the paper uses ~2000).
+    keep_largest: keep only the connected component with most vertices.
+    batch: points per call of f. stats: dict that receives the point counts
+    (``evaluated`` = coarse + fine points, ``dense`` = (resolution + 1)**3, ...).
+
+    Steps: :func:`sampled_volume` (coarse-to-fine), scikit-image marching cubes restricted
+    to the evaluated points, largest component, fast-simplification.
+    Returns (V (n, 3) float64, F (m, 3) int64), faces oriented outwards, or None when f has
+    no zero crossing on the grid (a latent code with no surface) or the mesh is empty."""
+    values, evaluated = sampled_volume(f, resolution, bound, coarse, safety, batch, stats)
+    mesh = marching_cubes(values, bound, None if evaluated.all() else evaluated)
+    if mesh is None:
+        return None
+    V, F = mesh
+    if keep_largest:
+        V, F, _ = largest_component(V, F)
+    if target_faces is not None:
+        V, F = simplify(V, F, target_faces)
+    if len(F) == 0:
+        return None
+    return V, F

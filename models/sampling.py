@@ -1,0 +1,159 @@
+"""SALD training data for one shape: surface samples with normals, and off-surface queries
+with their unsigned distance to the shape and its gradient.
+
+Shapes are already normalized into the unit ball (radius 0.9); the implicit grid covers
+[-1, 1]^3. Meshes use Open3D's ``RaycastingScene`` for exact closest points; point clouds
+use the nearest input point (Open3D KNN search). Numpy in, numpy (float32) out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from geometry.mesh import face_areas
+
+
+def sample_mesh_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator):
+    """Points uniformly distributed by area on a triangle mesh, with their face normals.
+
+    Faces are drawn with probability proportional to area, then a uniform point in each
+    drawn triangle (barycentric (u, v) folded back into the triangle when u + v > 1).
+    V: (v, 3), F: (m, 3), n: number of samples -> (P (n, 3) float64, N (n, 3) unit float64)"""
+    V = np.asarray(V, dtype=np.float64)
+    areas = face_areas(V, F)  # (m,)
+    faces = rng.choice(len(F), size=n, p=areas / areas.sum())  # (n,)
+    uv = rng.random((n, 2))
+    fold = uv.sum(axis=1) > 1.0
+    uv[fold] = 1.0 - uv[fold]
+    a, b, c = V[F[faces, 0]], V[F[faces, 1]], V[F[faces, 2]]  # (n, 3) each
+    P = a + uv[:, :1] * (b - a) + uv[:, 1:] * (c - a)
+    normals = np.cross(b - a, c - a)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)  # drawn faces have area > 0
+    return P, normals
+
+
+def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Generator):
+    """A random subset of a point cloud with its normals (without replacement when the cloud
+    has at least n points, with replacement otherwise).
+
+    V: (v, 3), N: (v, 3) normals -> (P (n, 3) float64, N (n, 3) unit float64)"""
+    idx = rng.choice(len(V), size=n, replace=n > len(V))
+    P = np.asarray(V, dtype=np.float64)[idx]
+    normals = np.asarray(N, dtype=np.float64)[idx]
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return P, normals
+
+
+def local_sigmas(P: np.ndarray, k: int = 50) -> np.ndarray:
+    """Distance from every point to its k-th nearest neighbour among P (itself excluded).
+
+    (n, 3) -> (n,) float64; k is capped at n - 1."""
+    k = max(1, min(k, len(P) - 1))
+    d, _ = cKDTree(P).query(P, k=[k + 1], workers=-1)  # column 0 would be the point itself
+    return d[:, 0]
+
+
+def sald_queries(P: np.ndarray, n: int, k_local: int = 50, sigma_global: float = 0.3,
+                 uniform_fraction: float = 1 / 16, rng: np.random.Generator | None = None):
+    """Off-surface query points around the surface samples P, as in SALD.
+
+    - n // 2 "local" queries: P[i] + N(0, s_i^2 I) for surface samples i drawn uniformly
+      with replacement, where s_i is the distance from P[i] to its k_local-th nearest
+      neighbour among P (:func:`local_sigmas`);
+    - round(uniform_fraction * n) queries uniform in the grid cube [-1, 1]^3;
+    - the rest "global": P[i] + N(0, sigma_global^2 I), i drawn uniformly with replacement.
+    Queries are not clipped to the cube. The order is local, global, uniform.
+    P: (s, 3) -> (n, 3) float64"""
+    rng = np.random.default_rng(rng)
+    n_local = n // 2
+    n_uniform = min(int(round(uniform_fraction * n)), n - n_local)
+    n_global = n - n_local - n_uniform
+    sig = local_sigmas(P, k_local)  # (s,)
+    i = rng.integers(0, len(P), size=n_local)
+    local = P[i] + rng.standard_normal((n_local, 3)) * sig[i, None]
+    j = rng.integers(0, len(P), size=n_global)
+    glob = P[j] + rng.standard_normal((n_global, 3)) * sigma_global
+    uniform = rng.uniform(-1.0, 1.0, size=(n_uniform, 3))
+    return np.concatenate([local, glob, uniform], axis=0)
+
+
+def _distance_and_gradient(Q: np.ndarray, C: np.ndarray, fallback: np.ndarray):
+    """|Q - C| and (Q - C) / |Q - C|, or the normalized ``fallback`` (q, 3) where Q lies on C.
+
+    Q, C: (q, 3) -> (dist (q,), grad (q, 3))"""
+    diff = Q - C
+    dist = np.linalg.norm(diff, axis=1)
+    on = dist < 1e-12
+    fallback = fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12)
+    grad = np.where(on[:, None], fallback, diff / np.where(on, 1.0, dist)[:, None])
+    return dist, grad
+
+
+def mesh_distance(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
+    """Unsigned distance from each query to a triangle mesh and its gradient (the unit
+    direction from the closest surface point to the query; the closest face's normal for a
+    query on the surface). Closest points by Open3D's RaycastingScene (float32 inside).
+
+    V: (v, 3), F: (m, 3), Q: (q, 3) -> (dist (q,) float64, grad (q, 3) float64)"""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(F, dtype=np.uint32)))
+    ans = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(Q, np.float32)))
+    C = ans["points"].numpy().astype(np.float64)  # (q, 3)
+    normals = ans["primitive_normals"].numpy().astype(np.float64)
+    return _distance_and_gradient(np.asarray(Q, dtype=np.float64), C, normals)
+
+
+def points_distance(V: np.ndarray, Q: np.ndarray, N: np.ndarray | None = None):
+    """Unsigned distance from each query to its nearest point of a point cloud and its
+    gradient (the unit direction from that point to the query; the point's normal N, or
+    +z without normals, for a query on a point). Nearest points by Open3D's KNN search
+    (nanoflann; about 3x faster than cKDTree for queries far from the cloud).
+
+    V: (v, 3), Q: (q, 3), N: (v, 3) or None -> (dist (q,) float64, grad (q, 3) float64)"""
+    import open3d as o3d
+
+    V = np.asarray(V, dtype=np.float64)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(V.astype(np.float32)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float32)), 1)
+    nearest = idx.numpy()[:, 0].astype(np.int64)  # (q,)
+    fallback = (np.asarray(N, dtype=np.float64)[nearest] if N is not None
+                else np.tile([0.0, 0.0, 1.0], (len(Q), 1)))
+    return _distance_and_gradient(np.asarray(Q, dtype=np.float64), V[nearest], fallback)
+
+
+def sald_samples(V: np.ndarray, F: np.ndarray | None = None, N: np.ndarray | None = None,
+                 n_surface: int = 8192, n_query: int = 16384, k_local: int = 50,
+                 sigma_global: float = 0.3, rng=None, uniform_fraction: float = 1 / 16) -> dict:
+    """SALD training samples of one shape (a mesh when F is given, else a point cloud).
+
+    V: (v, 3) vertices or points; F: (m, 3) faces or None; N: (v, 3) point normals,
+    required for a point cloud (ignored for a mesh, whose face normals are used).
+    Surface: a mesh is sampled uniformly by area (:func:`sample_mesh_surface`); a point
+    cloud gives a random subset of its points (:func:`sample_point_cloud`).
+    Queries (:func:`sald_queries`): half of them are surface samples plus Gaussian noise of
+    per-sample sigma = distance to the k_local-th nearest surface sample; a fraction
+    ``uniform_fraction`` (1/16) is uniform in [-1, 1]^3; the rest are surface samples plus
+    Gaussian noise of sigma_global. Distances: exact closest points on the mesh (Open3D
+    RaycastingScene), or the nearest point of the whole cloud (Open3D KNN).
+    rng: np.random.Generator (or a seed); the same generator state gives the same arrays.
+
+    Returns a dict of float32 arrays: ``surface`` (S, 3), ``normals`` (S, 3) unit,
+    ``query`` (Q, 3), ``dist`` (Q,) unsigned distance to the shape, ``grad`` (Q, 3) unit
+    gradient of that distance (from the closest surface point towards the query)."""
+    rng = np.random.default_rng(rng)
+    if F is not None:
+        P, normals = sample_mesh_surface(V, F, n_surface, rng)
+    elif N is None:
+        raise ValueError("a point cloud needs normals N (estimate them when reading it)")
+    else:
+        P, normals = sample_point_cloud(V, N, n_surface, rng)
+    Q = sald_queries(P, n_query, k_local, sigma_global, uniform_fraction, rng)
+    dist, grad = mesh_distance(V, F, Q) if F is not None else points_distance(V, Q, N)
+    return {"surface": P.astype(np.float32), "normals": normals.astype(np.float32),
+            "query": Q.astype(np.float32), "dist": dist.astype(np.float32),
+            "grad": grad.astype(np.float32)}

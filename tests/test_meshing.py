@@ -1,0 +1,140 @@
+"""Marching cubes of analytic SDFs: accuracy, topology, coarse-to-fine savings, edge cases."""
+
+import numpy as np
+import pytest
+
+from geometry.mesh import components, unique_edges
+from models.meshing import extract_surface, refine_cells, sampled_volume, surface_cells
+
+
+def ball(center=(0.0, 0.0, 0.0), radius=0.5):
+    """The exact signed distance to a sphere: (P, 3) float32 -> (P,)"""
+    c = np.asarray(center, dtype=np.float32)
+    return lambda X: np.linalg.norm(X - c, axis=1) - radius
+
+
+def euler(V, F):
+    return len(V) - len(unique_edges(F)) + len(F)
+
+
+def n_components(V, F):
+    return len(np.unique(components(len(V), F)))
+
+
+def edge_face_counts(F):
+    """How many faces hold each undirected edge: 2 everywhere for a closed manifold."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    return np.unique(E, axis=0, return_counts=True)[1]
+
+
+def signed_volume(V, F):
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+
+
+@pytest.fixture(scope="module")
+def sphere64():
+    stats = {}
+    V, F = extract_surface(ball(), resolution=64, stats=stats)
+    return V, F, stats
+
+
+def test_sphere_is_accurate_and_closed(sphere64):
+    V, F, _ = sphere64
+    assert V.dtype == np.float64 and F.dtype == np.int64
+    assert V.shape[1] == 3 and F.shape[1] == 3 and F.max() < len(V)
+    r = np.linalg.norm(V, axis=1)
+    assert abs(r.mean() - 0.5) < 0.005 * 0.5
+    assert np.abs(r - 0.5).max() < 2.0 / 64  # within a cell of the sphere
+    assert n_components(V, F) == 1
+    assert euler(V, F) == 2
+    assert (edge_face_counts(F) == 2).all()
+    assert signed_volume(V, F) == pytest.approx(4 / 3 * np.pi * 0.5**3, rel=0.02)  # outwards
+
+
+def test_coarse_to_fine_evaluates_few_points_and_loses_nothing(sphere64):
+    V, F, stats = sphere64
+    assert stats["dense"] == 65**3
+    assert stats["evaluated"] == stats["coarse"] + stats["fine"]
+    assert stats["evaluated"] < 0.3 * stats["dense"]
+    dense = {}
+    Vd, Fd = extract_surface(ball(), resolution=64, coarse=0, stats=dense)
+    assert dense["evaluated"] == dense["dense"]
+    assert len(Vd) == len(V) and len(Fd) == len(F)  # the same mesh as from the dense grid
+    assert np.allclose(np.sort(Vd, axis=0), np.sort(V, axis=0), atol=1e-6)
+
+
+def test_fill_values_have_the_right_sign():
+    g = np.linspace(-1, 1, 33)
+    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    truth = ball()(X).reshape((33,) * 3)
+    values, evaluated = sampled_volume(ball(), 32, coarse=9)
+    assert not evaluated.all()
+    assert np.allclose(values[evaluated], truth[evaluated], atol=1e-6)
+    assert (np.sign(values) == np.sign(truth)).all()
+
+
+def test_refine_cells_on_grids_that_do_not_nest():
+    coarse = np.zeros((3, 3, 3), dtype=bool)
+    coarse[1, 1, 1] = True  # the middle third of the cube
+    fine = refine_cells(coarse, 5)  # fine cells of 1/5: cells 1..3 overlap the middle third
+    expect = np.zeros((5, 5, 5), dtype=bool)
+    expect[1:4, 1:4, 1:4] = True
+    assert (fine == expect).all()
+
+
+def test_surface_cells_keep_crossings_and_drop_far_cells():
+    values = np.full((3, 3, 3), 5.0, dtype=np.float32)
+    values[0, 0, 0] = -1.0  # a sign change in cell (0, 0, 0) only
+    cells = surface_cells(values, spacing=0.1)
+    assert cells[0, 0, 0] and cells.sum() == 1
+
+
+def test_uneven_coarse_grid_gives_the_sphere():
+    V, F = extract_surface(ball(), resolution=40, coarse=7)  # 6 coarse cells, 40 fine
+    assert abs(np.linalg.norm(V, axis=1).mean() - 0.5) < 0.005
+    assert euler(V, F) == 2
+
+
+def test_no_surface_returns_none():
+    stats = {}
+    assert extract_surface(lambda X: np.ones(len(X)), resolution=64, stats=stats) is None
+    assert stats["fine"] == 0  # nothing near a surface: only the coarse grid was evaluated
+    assert extract_surface(lambda X: np.full(len(X), 0.01), resolution=16) is None
+    assert extract_surface(lambda X: -np.ones(len(X)), resolution=16) is None
+
+
+def test_simplified_to_target_faces():
+    V, F = extract_surface(ball(), resolution=64, target_faces=2000)
+    assert len(F) <= 2000 and len(F) > 1500
+    r = np.linalg.norm(V, axis=1)
+    assert abs(r.mean() - 0.5) < 0.005 and np.abs(r - 0.5).max() < 0.02
+    assert n_components(V, F) == 1 and euler(V, F) == 2
+    assert np.unique(F).size == len(V)  # no unreferenced vertices
+
+
+def test_keep_largest_of_two_spheres():
+    big, small = ball((0.4, 0, 0), 0.4), ball((-0.65, 0, 0), 0.2)
+
+    def two(X):
+        return np.minimum(big(X), small(X))
+
+    V, F = extract_surface(two, resolution=48)
+    assert n_components(V, F) == 1
+    assert np.abs(np.linalg.norm(V - [0.4, 0, 0], axis=1) - 0.4).max() < 2.0 / 48
+    V2, F2 = extract_surface(two, resolution=48, keep_largest=False)
+    assert n_components(V2, F2) == 2 and len(V2) > len(V)
+
+
+def test_batches_do_not_change_the_result():
+    calls = []
+
+    def f(X):
+        calls.append(len(X))
+        assert X.dtype == np.float32 and X.ndim == 2 and X.shape[1] == 3
+        return ball()(X)
+
+    V, F = extract_surface(f, resolution=32, batch=1000)
+    assert max(calls) <= 1000
+    V1, F1 = extract_surface(ball(), resolution=32)
+    assert np.array_equal(V, V1) and np.array_equal(F, F1)
