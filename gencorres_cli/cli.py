@@ -266,9 +266,9 @@ def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no
     loss.csv (the losses per epoch), latents.npz and report.json (reconstruction Chamfer
     per shape, in % of its height). A finished stage is not redone unless --force."""
     from gencorres_cli import config as config_mod
+    from gencorres_cli import stage1
     from gencorres_cli.io import require_folder
     from gencorres_cli.run import Run
-    from gencorres_cli import stage1
 
     over = {}
     if no_geo:

@@ -5,8 +5,9 @@ run folder with every default spelled out."""
 from __future__ import annotations
 
 import copy
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 from gencorres_cli.errors import GencorresError
 

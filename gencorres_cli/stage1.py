@@ -238,7 +238,7 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> di
     norm = run.normalization()
     per_shape, empty = {}, []
     bar = progress.bar(len(names), "reconstruct", unit="shape")
-    for n, mu in zip(names, mus):
+    for n, mu in zip(names, mus, strict=True):
         mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(mu, device=dev)),
                                resolution=c["grid"])
         bar.update(1)

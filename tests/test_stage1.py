@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import sphere
+
 from gencorres_cli.cli import cli
 from gencorres_cli.io import write_off
 
