@@ -20,7 +20,7 @@ def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int = 2,
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     k = len(meshes)
-    fig = plt.figure(figsize=(size * k, size * 1.6), dpi=110)
+    fig = plt.figure(figsize=(size * k, size * 1.5), dpi=110)
     allV = np.concatenate([m[0] for m in meshes])
     radius = 0.55 * np.ptp(allV, axis=0).max()
     light = np.array([0.3, -0.8, 0.5])
@@ -42,7 +42,7 @@ def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int = 2,
         ax.set_xlim(c[0] - radius, c[0] + radius)
         ax.set_ylim(c[1] - radius, c[1] + radius)
         ax.set_zlim(c[2] - radius, c[2] + radius)
-        ax.set_box_aspect((1, 1, 1))
+        ax.set_box_aspect((1, 1, 1), zoom=1.6)
         ax.view_init(elev=5, azim=-90)
         ax.set_axis_off()
         if titles:

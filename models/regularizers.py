@@ -123,22 +123,15 @@ def constraint_matrix(normals: np.ndarray) -> sp.csr_matrix:
 
 
 class InducedSystem:
-    """The per-mesh constant L_mu = L_bar + mu I and its lazily built factorization."""
+    """The per-mesh constant L_mu = L_bar + mu I (3n, 3n)."""
 
     def __init__(self, L_bar: sp.csr_matrix, mu: float = MU):
         self.L_mu = (L_bar + mu * sp.identity(L_bar.shape[0])).tocsc()
         self.mu = mu
-        self._L_lu = None
 
     @property
     def n(self) -> int:
         return self.L_mu.shape[0] // 3
-
-    def solve_L(self, R: np.ndarray) -> np.ndarray:
-        """L_mu^-1 R, R (3n, m)."""
-        if self._L_lu is None:
-            self._L_lu = spla.splu(self.L_mu)
-        return self._L_lu.solve(R)
 
     def kkt(self, normals: np.ndarray):
         """Factorization of K = [[L_mu, C^T], [C, 0]] (4n, 4n) for these normals."""
@@ -147,49 +140,47 @@ class InducedSystem:
         return spla.splu(K)
 
 
-def _kkt_solve(lu, n: int, W: np.ndarray):
-    """Solve K [d; lam] = [0; -W]: lam = S^-1 W (n, m) and u = -d = L^-1 C^T lam (3n, m),
-    with S = C L_mu^-1 C^T."""
-    rhs = np.zeros((4 * n, W.shape[1]))
-    rhs[3 * n:] = -W
-    sol = lu.solve(rhs)
-    return sol[3 * n:], -sol[:3 * n]
+def _kkt_solve(lu, n: int, top: np.ndarray, bottom: np.ndarray):
+    """K [x; y] = [top; bottom] for (3n, m) and (n, m) right-hand sides."""
+    sol = lu.solve(np.concatenate([top, bottom], axis=0))
+    return sol[:3 * n], sol[3 * n:]
 
 
 class _Induced(torch.autograd.Function):
-    """(normals (n,3), W (n,m)) -> (Y = S^-1 W (n,m), G = L_mu^-1 C^T Y (n,3,m)).
+    """(normals (n,3), W (n,m)) -> (Y = S^-1 W (n,m), G = L_mu^-1 C^T Y (n,3,m)),
+    S = C L_mu^-1 C^T, from one KKT solve: K [d; lam] = [0; -W] gives lam = Y, d = -G.
 
-    With W = F this is Eq:Displacement:Defn: G is the map v -> -d^v / eps and
-    F^T Y = E. Backward: the adjoint KKT solve (see the module docstring)."""
+    With W = F this is Eq:Displacement:Defn: G is the map v -> -d^v / eps and F^T Y = E.
+    Backward (adjoint method), K being symmetric: a = K^-1 [dl/dd; dl/dlam], then
+    dl/dW = -a_lam and dl/dC = -(lam a_d^T + a_lam d^T), of which only C's blocks (the
+    normals) are kept. One more solve with the same factorization."""
 
     @staticmethod
     def forward(ctx, normals, W, system):
+        ctx.set_materialize_grads(False)
         n = normals.shape[0]
         nrm = normals.detach().cpu().double().numpy()
         Wn = W.detach().cpu().double().numpy()
         lu = system.kkt(nrm)
-        Y, U = _kkt_solve(lu, n, Wn)  # (n, m), (3n, m)
-        ctx.system, ctx.lu, ctx.nrm, ctx.Y, ctx.U = system, lu, nrm, Y, U
-        ctx.dtypes = (normals.dtype, normals.device, W.dtype, W.device)
+        d, lam = _kkt_solve(lu, n, np.zeros((3 * n, Wn.shape[1])), -Wn)
+        ctx.lu, ctx.d, ctx.lam = lu, d, lam
+        ctx.meta = (normals.dtype, normals.device, W.dtype, W.device)
         like = dict(dtype=W.dtype, device=W.device)
-        return torch.as_tensor(Y, **like), torch.as_tensor(U.reshape(n, 3, -1), **like)
+        return torch.as_tensor(lam, **like), torch.as_tensor(-d.reshape(n, 3, -1), **like)
 
     @staticmethod
     def backward(ctx, gY, gG):
-        n, nrm, Y, U = ctx.nrm.shape[0], ctx.nrm, ctx.Y, ctx.U
-        gY = np.zeros_like(Y) if gY is None else gY.detach().cpu().double().numpy()
-        grad_nrm = np.zeros_like(nrm)
-        if gG is not None:  # G = L^-1 C^T Y: Q = L^-1 gG feeds C (via Y Q^T) and Y (via C Q)
-            Q = ctx.system.solve_L(gG.detach().cpu().double().numpy().reshape(3 * n, -1))
-            Q3 = Q.reshape(n, 3, -1)
-            grad_nrm += np.einsum("ik,iak->ia", Y, Q3)
-            gY = gY + np.einsum("ia,iak->ik", nrm, Q3)
-        P, UP = _kkt_solve(ctx.lu, n, gY)  # P = S^-1 gY, UP = L^-1 C^T P
-        grad_nrm -= np.einsum("ik,iak->ia", P, U.reshape(n, 3, -1))
-        grad_nrm -= np.einsum("ik,iak->ia", Y, UP.reshape(n, 3, -1))
-        nd, ndev, wd, wdev = ctx.dtypes
+        d, lam = ctx.d, ctx.lam
+        n, m = lam.shape
+        g_d = np.zeros_like(d) if gG is None else -gG.detach().cpu().double().numpy().reshape(
+            3 * n, m)
+        g_lam = np.zeros_like(lam) if gY is None else gY.detach().cpu().double().numpy()
+        a_d, a_lam = _kkt_solve(ctx.lu, n, g_d, g_lam)
+        grad_nrm = -(np.einsum("ik,iak->ia", lam, a_d.reshape(n, 3, m))
+                     + np.einsum("ik,iak->ia", a_lam, d.reshape(n, 3, m)))
+        nd, ndev, wd, wdev = ctx.meta
         return (torch.as_tensor(grad_nrm, dtype=nd, device=ndev),
-                torch.as_tensor(P, dtype=wd, device=wdev), None)
+                torch.as_tensor(-a_lam, dtype=wd, device=wdev), None)
 
 
 def induced(normals: torch.Tensor, W: torch.Tensor, system: InducedSystem):
