@@ -101,16 +101,20 @@ def rigid_icp(VY: np.ndarray, FY: np.ndarray, VX: np.ndarray, FX: np.ndarray) ->
 
 
 def zoomout(VY: np.ndarray, FY: np.ndarray, VX: np.ndarray, FX: np.ndarray,
-            k_init: int = 30, k_final: int = 100, step: int = 5, n_descr: int = 100,
+            k_init: int = 20, k_final: int = 100, step: int = 5, n_descr: int = 100,
             w_orient: float = 1.0) -> np.ndarray:
     """Functional map (pyFM) refined by ZoomOut, as a vertex map Y -> X.
 
     Both meshes are scaled to unit area and centred. Spectrum: ``k_final`` eigenpairs of
     the cotangent Laplacian; ``n_descr`` WKS descriptors (every second one kept) from the
     same eigenpairs; a (k_init, k_init) map fitted with pyFM's README weights, including the
-    orientation-preserving term (``w_orient`` > 0, ``orient_reversing=False``), without
-    which left and right are often swapped; then ZoomOut in steps of ``step`` up to
-    (k_final, k_final) and the nearest-neighbour conversion to a pointwise map.
+    orientation-preserving term (``w_orient`` > 0, ``orient_reversing=False``; pyFM's README
+    warns that without it maps often come out symmetry-flipped); then ZoomOut in steps of
+    ``step`` up to (k_final, k_final) and the nearest-neighbour conversion to a pointwise map.
+    The result depends much on ``k_init``: on the 15 pairs of ``gencorres synth --n 6
+    --seed 0`` the mean error x100 is 8.1 with k_init = 30 (pyFM's README value), 3.4 with
+    20 and 3.8 with 50; the difference is a few pairs with partly swapped limbs. We use 20,
+    the stronger peer (chosen on that 6-shape set, not on the 20-shape benchmark).
 
     pyFM's direction: FM_12 (k2, k1) carries functions of mesh1 to mesh2, and the pointwise
     map it gives goes the other way, mesh2 -> mesh1 (``p2p_21``). So mesh1 = X, mesh2 = Y.
@@ -135,8 +139,9 @@ def zoomout(VY: np.ndarray, FY: np.ndarray, VX: np.ndarray, FX: np.ndarray,
 
 # Stages (ws, wl, wn, max_iter) of nricp_amberg: smoothness ws from stiff (nearly one affine
 # map) to looser, no landmarks (wl = 0), normal-compatibility weight wn = 1 (cos^wn), five
-# iterations each. Chosen on three pairs of anny bodies in different poses: looser stages
-# (ws < 1) and a one-sided closest-point term shrink Y into part of X and lose accuracy.
+# iterations each. Chosen on three pairs of posed anny bodies (a stopgap set, not the
+# benchmark's): looser stages (ws < 1) let the one-sided closest-point term shrink Y into
+# part of X, which loses accuracy.
 NRICP_STEPS = (
     (10.0, 0.0, 1.0, 5),
     (3.0, 0.0, 1.0, 5),

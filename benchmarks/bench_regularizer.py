@@ -23,9 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def mesh_with(n: int):
-    import numpy as np
-
     import fast_simplification
+    import numpy as np
 
     try:
         sys.path.insert(0, str(ROOT))
@@ -49,8 +48,14 @@ def one(method: str, mesh_file: str, latent: int) -> dict:
     import torch
 
     from models.implicit import ImplicitDecoder
-    from models.regularizers import (InducedSystem, dense_reference, deformation_hessian,
-                                     implicit_jacobians, r_cyc, r_geo)
+    from models.regularizers import (
+        InducedSystem,
+        deformation_hessian,
+        dense_reference,
+        implicit_jacobians,
+        r_cyc,
+        r_geo,
+    )
 
     torch.set_num_threads(1)  # one core: no oversubscription when the machine is shared
     torch.manual_seed(0)

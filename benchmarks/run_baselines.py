@@ -1,7 +1,7 @@
 """Run the baseline correspondence methods on a FAUST_r-layout collection and score them.
 
     python benchmarks/run_baselines.py DATA --out OUT [--methods rigid,zoomout,nricp]
-        [--shapes SPEC] [--pairs 190] [--geodesics heat] [--jobs 2] [--threads 1]
+        [--shapes SPEC] [--pairs 190] [--geodesics heat] [--jobs 1] [--threads 1]
 
 For every method and every pair (Y, X) of ``make_pairs`` the map Y -> X is written to
 OUT/<method>/Y__X.txt (one 0-based vertex of X per vertex of Y). Pairs whose file exists
@@ -9,7 +9,8 @@ are skipped, so a rerun resumes. Each method runs in fresh child processes (``--
 most 2), which time every pair and report their own peak resident memory; the timings are
 kept in OUT/<method>/timings.json. BLAS/OpenMP are limited to ``--threads`` per child: on
 our 2-core machine multithreaded OpenBLAS made ARPACK (the Laplacian spectrum of zoomout)
-15-30x slower.
+15-30x slower. ``--jobs 2`` gave no throughput there (two busy processes each ran at half
+speed) and doubled every per-pair time, hence the default of 1.
 
 Scoring follows eval.protocol: the geodesic rows of each target shape are computed once
 for all methods together. An "oracle" row scores the map that the .vts ground truth itself
@@ -37,17 +38,17 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.baselines import IMPORTS, METHODS
-from eval.geodesic import METHODS as GEODESICS
-from eval.protocol import (
+from benchmarks.baselines import IMPORTS, METHODS  # noqa: E402
+from eval.geodesic import METHODS as GEODESICS  # noqa: E402
+from eval.protocol import (  # noqa: E402
     ground_truth_map,
     make_pairs,
     score_pairs,
     select_shapes,
     summarize,
 )
-from eval.report import curve_png
-from gencorres_cli.dataset import (
+from eval.report import curve_png  # noqa: E402
+from gencorres_cli.dataset import (  # noqa: E402
     gt_names,
     load_gt,
     load_maps,
@@ -55,9 +56,9 @@ from gencorres_cli.dataset import (
     read_meta,
     unit_to_cm,
 )
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json, write_text
-from gencorres_cli.io import write_map
+from gencorres_cli.errors import GencorresError  # noqa: E402
+from gencorres_cli.fsutil import atomic_path, write_json, write_text  # noqa: E402
+from gencorres_cli.io import write_map  # noqa: E402
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 THRESHOLD = 10.0  # x100 units: the "% points > 10" column
@@ -110,10 +111,11 @@ def run_shard(method: str, data: str, pairs: list, outdir: str) -> dict:
 
 # --------------------------------------------------------------------------- parent
 
-def run_method(method: str, data, pairs: list, outdir: Path, jobs: int) -> dict:
+def run_method(method: str, data, pairs: list, outdir: Path, jobs: int, threads: int) -> dict:
     """Compute the missing maps of one method in ``jobs`` fresh child processes and merge
-    the timings into outdir/timings.json. Returns its content:
-    dict(seconds={"Y__X": s}, peak_mb, base_mb, failed={"Y__X": message})."""
+    the timings into outdir/timings.json. Returns its content: dict(seconds={"Y__X": s},
+    peak_mb, base_mb, failed={"Y__X": message}, settings=[{jobs, threads}, ...] of the runs
+    that computed maps)."""
     outdir.mkdir(parents=True, exist_ok=True)
     tpath = outdir / "timings.json"
     record = json.loads(tpath.read_text()) if tpath.is_file() else {}
@@ -124,6 +126,13 @@ def run_method(method: str, data, pairs: list, outdir: Path, jobs: int) -> dict:
           f"{len(todo)}", file=sys.stderr, flush=True)
     if not todo:
         return record
+    settings = {"jobs": jobs, "threads": threads}
+    record.setdefault("settings", [])
+    if settings not in record["settings"]:
+        if record["settings"]:
+            print(f"{method}: warning: earlier pairs were timed with {record['settings']}, "
+                  f"these with {settings}", file=sys.stderr)
+        record["settings"].append(settings)
     shards = [todo[i::jobs] for i in range(min(jobs, len(todo)))]
     peaks, bases = [], []
     with ProcessPoolExecutor(max_workers=len(shards), mp_context=get_context("spawn")) as ex:
@@ -212,7 +221,8 @@ def parse_args(argv=None):
     ap.add_argument("--shapes", default=None, help="None (default set), 'all', 'A,B,C' or 'LO..HI'")
     ap.add_argument("--pairs", default="190", help="190, 380, 400 or a file of pairs")
     ap.add_argument("--geodesics", default="heat", choices=GEODESICS)
-    ap.add_argument("--jobs", type=int, default=2, choices=(1, 2), help="child processes")
+    ap.add_argument("--jobs", type=int, default=1, choices=(1, 2),
+                    help="child processes at a time (default 1: per-pair times stay clean)")
     ap.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child")
     args = ap.parse_args(argv)
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -245,12 +255,13 @@ def main(argv=None) -> int:
 
         rows, maps_by_method = {}, {}
         for m in args.methods:
-            rec = run_method(m, args.data, pairs, args.out / m, args.jobs)
+            rec = run_method(m, args.data, pairs, args.out / m, args.jobs, args.threads)
             have = [p for p in pairs if map_path(args.out / m, *p) is not None]
             maps_by_method[m] = load_maps(args.out / m, have, meshes) if have else {}
             secs = [rec["seconds"][pair_key(p)] for p in have if pair_key(p) in rec["seconds"]]
             rows[m] = {"seconds_per_pair": float(np.mean(secs)) if secs else None,
                        "peak_mb": rec.get("peak_mb"), "base_mb": rec.get("base_mb"),
+                       "timing_settings": rec.get("settings", []),
                        "failed": rec.get("failed", {}), "pairs_scored": have,
                        "seconds": {pair_key(p): rec["seconds"].get(pair_key(p)) for p in have}}
         maps_by_method[ORACLE] = {(Y, X): ground_truth_map(gt[Y], gt[X], meshes[Y][0])

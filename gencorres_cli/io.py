@@ -529,15 +529,6 @@ def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
     return N
 
 
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals of a mesh. (n,3), (m,3) -> (n,3)"""
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # (m, 3), |fn| = 2 area
-    N = np.zeros_like(V)
-    for c in range(3):
-        np.add.at(N, F[:, c], fn)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-30)
-
-
 # --------------------------------------------------------------------------- normalization
 
 @dataclass

@@ -34,8 +34,8 @@ import numpy as np
 from gencorres_cli import __version__
 from gencorres_cli.errors import GencorresError
 from gencorres_cli.fsutil import write_json
-from gencorres_cli.io import vertex_normals, write_off, write_ply, write_vts
-from geometry.mesh import k_ring, largest_component, nearest_in_rows
+from gencorres_cli.io import write_off, write_ply, write_vts
+from geometry.mesh import k_ring, largest_component, nearest_in_rows, vertex_normals
 
 N_TEMPLATE_SAMPLES = 5000
 POSE_KINDS = ("relaxed", "arms_up", "squat", "step", "reach", "twist")

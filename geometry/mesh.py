@@ -116,3 +116,12 @@ def directed_edges(F: np.ndarray) -> np.ndarray:
     """Every edge in both directions, (2e, 2): rows (i, j) for j in the 1-ring N_i of i."""
     E = unique_edges(F)
     return np.concatenate([E, E[:, ::-1]], axis=0)
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals of a mesh. (n,3), (m,3) -> (n,3)"""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # (m, 3), |fn| = 2 area
+    N = np.zeros_like(V, dtype=np.float64)
+    for c in range(3):
+        np.add.at(N, F[:, c], fn)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-30)

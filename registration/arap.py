@@ -1,0 +1,148 @@
+"""Non-rigid ARAP ICP: deform a source mesh onto a target mesh or point cloud.
+
+    E(x) = w_point sum_i |x_i - c_i|^2 + w_plane sum_i ((x_i - c_i) . n_i)^2      source -> target
+         + w_reverse sum_t |x_v(t) - t|^2                                        target -> source
+         + w_arap sum_i sum_{j in N_i} |(x_i - x_j) - R_i (p_i - p_j)|^2          ARAP (Sorkine-Alexa)
+
+c_i is the closest target point of deformed vertex x_i, v(t) the closest deformed vertex
+of target point t (Open3D KNN both ways); pairs farther than ``max_dist`` or whose normals
+disagree by more than ``max_angle`` are dropped. Minimized by alternation: per-vertex
+rotations R_i by Procrustes (batched SVD), then positions by one sparse SPD solve of
+(2 w_arap L (x) I_3 + D_data) x = b, with L the graph Laplacian. ``w_arap`` is relaxed
+along a schedule (stiff first, then more and more data-driven).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from geometry.mesh import directed_edges, graph_laplacian, unique_edges, vertex_normals
+
+log = logging.getLogger("gencorres")
+
+DEFAULT_SCHEDULE = (50.0, 20.0, 8.0, 3.0, 1.0)
+
+
+@dataclass
+class ArapResult:
+    V: np.ndarray  # (n, 3) deformed source
+    residual: float  # mean distance source -> target of the kept pairs, last iteration
+    coverage: float  # share of source vertices with a kept pair
+    distortion: float  # mean |log(edge length ratio)| over the source's edges
+    history: list = field(default_factory=list)
+
+
+class _Nearest:
+    """Nearest neighbours in a fixed point set (Open3D's KNN)."""
+
+    def __init__(self, P: np.ndarray):
+        import open3d as o3d
+
+        self.o3d = o3d
+        self.nns = o3d.core.nns.NearestNeighborSearch(
+            o3d.core.Tensor(np.ascontiguousarray(P, dtype=np.float64)))
+        self.nns.knn_index()
+
+    def __call__(self, Q: np.ndarray):
+        """(q, 3) -> (indices (q,), distances (q,))."""
+        idx, d2 = self.nns.knn_search(
+            self.o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float64)), 1)
+        return idx.numpy()[:, 0].astype(np.int64), np.sqrt(d2.numpy()[:, 0])
+
+
+def procrustes_rotations(P: np.ndarray, X: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Per-vertex best rotations R_i (n, 3, 3) mapping rest edges p_i - p_j onto deformed
+    edges x_i - x_j over the 1-ring. E: (2e, 2) directed edges."""
+    n = len(P)
+    i, j = E[:, 0], E[:, 1]
+    S = np.zeros((n, 3, 3))
+    np.add.at(S, i, (P[i] - P[j])[:, :, None] * (X[i] - X[j])[:, None, :])  # sum e_p e_x^T
+    U, _, Vt = np.linalg.svd(S)
+    R = np.einsum("nji,nkj->nik", Vt, U)  # V U^T
+    flip = np.linalg.det(R) < 0
+    if flip.any():
+        U[flip, :, 2] *= -1
+        R[flip] = np.einsum("nji,nkj->nik", Vt[flip], U[flip])
+    return R
+
+
+def edge_distortion(P: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
+    """Mean |log(|x_i - x_j| / |p_i - p_j|)| over the mesh edges (0 for an isometry)."""
+    E = unique_edges(F)
+    lp = np.linalg.norm(P[E[:, 0]] - P[E[:, 1]], axis=1)
+    lx = np.linalg.norm(X[E[:, 0]] - X[E[:, 1]], axis=1)
+    ok = lp > 0
+    return float(np.mean(np.abs(np.log(np.maximum(lx[ok], 1e-12) / lp[ok]))))
+
+
+def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
+             target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
+             schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
+             w_plane: float = 1.0, w_reverse: float = 0.5, max_dist: float | None = None,
+             max_angle: float = 60.0, tol: float = 0.05) -> ArapResult:
+    """Deform the source mesh (V (n,3), F (m,3)), starting from ``init`` (default V), onto
+    target points (N, 3) with optional unit normals (N, 3). ``max_dist`` defaults to 10
+    mean edge lengths of the source. Returns the deformed vertices and fit statistics."""
+    P = np.asarray(V, dtype=np.float64)
+    X = P.copy() if init is None else np.asarray(init, dtype=np.float64).copy()
+    T = np.asarray(target, dtype=np.float64)
+    n = len(P)
+    E = directed_edges(F)
+    Eu = unique_edges(F)
+    h = float(np.mean(np.linalg.norm(P[Eu[:, 0]] - P[Eu[:, 1]], axis=1)))
+    max_dist = 10.0 * h if max_dist is None else max_dist
+    cos_max = np.cos(np.radians(max_angle))
+    L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csr")  # (3n, 3n)
+    to_target = _Nearest(T)
+    history = []
+    residual, coverage = np.inf, 0.0
+    for w_arap in schedule:
+        for it in range(iters):
+            NX = vertex_normals(X, F)
+            # source -> target
+            ci, cd = to_target(X)
+            C = T[ci]
+            Nn = target_normals[ci] if target_normals is not None else NX
+            keep = cd < max_dist
+            if target_normals is not None:
+                keep &= np.einsum("ij,ij->i", NX, target_normals[ci]) > cos_max
+            # target -> source
+            vi, vd = _Nearest(X)(T)
+            rkeep = vd < max_dist
+            if target_normals is not None:
+                rkeep &= np.einsum("ij,ij->i", NX[vi], target_normals) > cos_max
+            # rotations, then the linear solve
+            R = procrustes_rotations(P, X, E)
+            i, j = E[:, 0], E[:, 1]
+            b_arap = np.zeros((n, 3))
+            np.add.at(b_arap, i, np.einsum("nab,nb->na", R[i] + R[j], P[i] - P[j]))
+            w = keep.astype(np.float64)
+            A_blocks = (w_point * w)[:, None, None] * np.eye(3) + (w_plane * w)[:, None, None] * (
+                Nn[:, :, None] * Nn[:, None, :])  # (n, 3, 3)
+            b = w_arap * b_arap + np.einsum("nab,nb->na", A_blocks, C)
+            cnt = np.bincount(vi[rkeep], minlength=n).astype(np.float64)
+            A_blocks = A_blocks + (w_reverse * cnt)[:, None, None] * np.eye(3)
+            for k in range(3):
+                b[:, k] += w_reverse * np.bincount(vi[rkeep], weights=T[rkeep, k], minlength=n)
+            rows = (np.arange(n)[:, None, None] * 3 + np.arange(3)[None, :, None]).repeat(3, 2)
+            cols = (np.arange(n)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, 1)
+            D = sp.coo_matrix((A_blocks.ravel(), (rows.ravel(), cols.ravel())),
+                              shape=(3 * n, 3 * n))
+            A = (w_arap * L2 + D).tocsc()
+            X_new = spla.splu(A).solve(b.reshape(-1)).reshape(n, 3)
+            step = float(np.abs(X_new - X).max()) / h
+            X = X_new
+            residual = float(cd[keep].mean()) if keep.any() else np.inf
+            coverage = float(keep.mean())
+            history.append({"w_arap": w_arap, "iter": it, "residual": residual,
+                            "coverage": coverage, "step": step})
+            log.debug("arap_icp w=%.3g it=%d residual=%.5f coverage=%.3f step=%.2e", w_arap, it,
+                      residual, coverage, step)
+            if step < tol:
+                break
+    return ArapResult(X, residual, coverage, edge_distortion(P, X, F), history)
