@@ -359,6 +359,47 @@ def interpolate(run_dir, a, b, steps, out, grid, device):
     echo(f"wrote {len(meshes)} meshes and strip.png to {out}")
 
 
+# ----------------------------------------------------------------------------- stage II
+
+@cli.command()
+@click.argument("run_dir", metavar="RUN", type=click.Path(exists=True, file_okay=False,
+                                                          path_type=Path))
+@click.option("--template", "template_file", type=click.Path(exists=True, dir_okay=False,
+                                                              path_type=Path),
+              help="Template mesh [default: the input nearest the medoid of the latents].")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="Parallel shape fits [default: the number of cores].")
+@click.option("--steps", type=click.IntRange(0), default=None,
+              help="Intermediate shapes on each latent line (the paper: 10).")
+@click.option("--knn", type=click.IntRange(1), default=None,
+              help="Neighbours in the fallback graph (the paper: 25).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True)
+def register(run_dir, template_file, workers, steps, knn, device):
+    """Stage II: carry a template to every input of RUN along the implicit generator's
+    latent lines (after `gencorres implicit`), with the kNN-graph fallback for the shapes
+    whose direct path fails the quality test (residual, coverage, distortion).
+
+    Each shape's fit is written as soon as it is done; a killed run resumes where it
+    stopped. Writes RUN/stage2/: shapes/NAME.ply (template topology), maps/NAME.txt (each
+    input vertex -> template vertex), report.json."""
+    from gencorres_cli import stage2
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    run.inputs()
+    cfg = dict(stage2.STAGE2_DEFAULTS)
+    if steps is not None:
+        cfg["steps"] = steps
+    if knn is not None:
+        cfg["knn"] = knn
+    with run.lock():
+        report = stage2.register(run, cfg, template_file, workers, device)
+    echo(f"stage II done in {report['seconds']:.0f} s: {report['passed']} of {report['total']}"
+         f" shapes pass the quality test; fallback tried for {report['fallback_tried']}, "
+         f"used for {report['fallback_used']}; template {report['template']}")
+
+
 # ----------------------------------------------------------------------------- entry point
 
 def main(argv=None):

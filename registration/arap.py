@@ -1,15 +1,16 @@
 """Non-rigid ARAP ICP: deform a source mesh onto a target mesh or point cloud.
 
-    E(x) = w_point sum_i |x_i - c_i|^2 + w_plane sum_i ((x_i - c_i) . n_i)^2      source -> target
-         + w_reverse sum_t |x_v(t) - t|^2                                        target -> source
-         + w_arap sum_i sum_{j in N_i} |(x_i - x_j) - R_i (p_i - p_j)|^2          ARAP (Sorkine-Alexa)
+    E(x) = w_point sum_i |x_i - c_i|^2 + w_plane sum_i ((x_i - c_i) . n_i)^2   (source -> target)
+         + w_reverse sum_t |x_v(t) - t|^2                                     (target -> source)
+         + w_arap sum_i sum_{j in N_i} |(x_i - x_j) - R_i (p_i - p_j)|^2       (ARAP)
 
 c_i is the closest target point of deformed vertex x_i, v(t) the closest deformed vertex
 of target point t (Open3D KNN both ways); pairs farther than ``max_dist`` or whose normals
 disagree by more than ``max_angle`` are dropped. Minimized by alternation: per-vertex
 rotations R_i by Procrustes (batched SVD), then positions by one sparse SPD solve of
 (2 w_arap L (x) I_3 + D_data) x = b, with L the graph Laplacian. ``w_arap`` is relaxed
-along a schedule (stiff first, then more and more data-driven).
+along a schedule (stiff first, then more and more data-driven); each stage runs up to
+``iters`` iterations, fewer once no vertex moves more than ``tol`` mean edge lengths.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ class _Nearest:
         import open3d as o3d
 
         self.o3d = o3d
+        self.P = P
         self.nns = o3d.core.nns.NearestNeighborSearch(
             o3d.core.Tensor(np.ascontiguousarray(P, dtype=np.float64)))
         self.nns.knn_index()
@@ -71,6 +73,46 @@ def procrustes_rotations(P: np.ndarray, X: np.ndarray, E: np.ndarray) -> np.ndar
     return R
 
 
+def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
+    """Best rigid motion (R (3,3), t (3,)) with R a + t ~ b for rows of A, B (k, 3)."""
+    w = np.ones(len(A)) if w is None else w
+    ca, cb = (w[:, None] * A).sum(0) / w.sum(), (w[:, None] * B).sum(0) / w.sum()
+    H = ((A - ca) * w[:, None]).T @ (B - cb)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
+
+
+def rigid_align(X: np.ndarray, nearest, max_dist: float, normals: np.ndarray | None = None,
+                iters: int = 30, tol: float = 1e-7) -> np.ndarray:
+    """Rigid ICP of X (n, 3) onto the target behind ``nearest`` (a _Nearest): point-to-plane
+    (linearized rotation, a 6x6 least-squares step) when target ``normals`` are given, else
+    point-to-point (Kabsch). Returns the moved X."""
+    from scipy.spatial.transform import Rotation
+
+    for _ in range(iters):
+        ci, cd = nearest(X)
+        keep = cd < max_dist
+        if keep.sum() < 6:
+            break
+        C = nearest.P[ci[keep]]
+        if normals is None:
+            R, t = kabsch(X[keep], C)
+        else:
+            Xk, Nk = X[keep], normals[ci[keep]]
+            J = np.hstack([np.cross(Xk, Nk), Nk])  # (k, 6): d/d(omega, t) of (Rx+t-c).n
+            r = np.einsum("ij,ij->i", C - Xk, Nk)
+            sol, *_ = np.linalg.lstsq(J, r, rcond=None)
+            R, t = Rotation.from_rotvec(sol[:3]).as_matrix(), sol[3:]
+        X_new = X @ R.T + t
+        moved = float(np.abs(X_new - X).max())
+        X = X_new
+        if moved < tol:
+            break
+    return X
+
+
 def edge_distortion(P: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
     """Mean |log(|x_i - x_j| / |p_i - p_j|)| over the mesh edges (0 for an isometry)."""
     E = unique_edges(F)
@@ -84,10 +126,11 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
              w_plane: float = 1.0, w_reverse: float = 0.5, max_dist: float | None = None,
-             max_angle: float = 60.0, tol: float = 0.05) -> ArapResult:
+             max_angle: float = 60.0, tol: float = 0.05, rigid: bool = True) -> ArapResult:
     """Deform the source mesh (V (n,3), F (m,3)), starting from ``init`` (default V), onto
     target points (N, 3) with optional unit normals (N, 3). ``max_dist`` defaults to 10
-    mean edge lengths of the source. Returns the deformed vertices and fit statistics."""
+    mean edge lengths of the source. With ``rigid``, a rigid ICP first moves the start onto
+    the target. Returns the deformed vertices and fit statistics."""
     P = np.asarray(V, dtype=np.float64)
     X = P.copy() if init is None else np.asarray(init, dtype=np.float64).copy()
     T = np.asarray(target, dtype=np.float64)
@@ -99,6 +142,8 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
     cos_max = np.cos(np.radians(max_angle))
     L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csr")  # (3n, 3n)
     to_target = _Nearest(T)
+    if rigid:
+        X = rigid_align(X, to_target, max_dist, target_normals)
     history = []
     residual, coverage = np.inf, 0.0
     for w_arap in schedule:

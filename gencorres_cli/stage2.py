@@ -1,0 +1,289 @@
+"""Stage II over a run folder: carry a template to every input along the implicit
+generator's latent lines, with the kNN-graph fallback, one result file per shape.
+
+    RUN/stage2/template.ply      the template (input frame) and template.json (its source)
+    RUN/stage2/fits/NAME.npz     the fitted template of NAME (normalized frame) + statistics
+    RUN/stage2/shapes/NAME.ply   the fitted template of NAME, template topology, input frame
+    RUN/stage2/maps/NAME.txt     for each vertex of NAME, its template vertex (0-based)
+    RUN/stage2/report.json       per-shape quality, the paths used, timings
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+
+import numpy as np
+
+from gencorres_cli import progress
+from gencorres_cli.errors import GencorresError
+from gencorres_cli.fsutil import atomic_path, write_json
+from gencorres_cli.io import estimate_normals, read_shape, write_map, write_ply
+from gencorres_cli.run import Run
+from geometry.mesh import unique_edges, vertex_normals
+
+log = logging.getLogger("gencorres")
+
+STAGE2_DEFAULTS = {"steps": 10, "grid": 64, "path_faces": 12000, "knn": 25,
+                   "max_residual": 0.5, "min_coverage": 0.9, "max_distortion": 0.12,
+                   "template_faces": 12000}
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
+    """The surface f(x, z) = 0 as (points (p,3), normals (p,3)) in the normalized frame, or
+    None when the latent has no surface."""
+    import torch
+
+    from models.meshing import extract_surface
+    from models.regularizers import decoder_as_numpy
+
+    zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
+    mesh = extract_surface(decoder_as_numpy(model.decoder, zt), resolution=grid,
+                           target_faces=faces)
+    if mesh is None:
+        return None
+    V, F = mesh
+    return V, vertex_normals(V, F)
+
+
+def target_of(shape, norm):
+    """An input as registration target: (points, normals) in the normalized frame."""
+    P = norm.to_unit(shape.V)
+    if shape.F is not None:
+        return P, vertex_normals(P, shape.F)
+    N = shape.N if shape.N is not None else estimate_normals(shape.V)
+    return P, N
+
+
+def mean_edge(V, F) -> float:
+    E = unique_edges(F)
+    return float(np.mean(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)))
+
+
+# ----------------------------------------------------------------------------- workers
+
+_W: dict = {}
+
+
+def _init_worker(run_path: str, device: str, threads: int | None):
+    import torch
+
+    from gencorres_cli.stage1 import load_model
+
+    if threads:
+        torch.set_num_threads(threads)
+    run = Run(run_path)
+    model, names, mu, c, dev = load_model(run, device)
+    with np.load(run.stage(2) / "template.npz") as t:
+        tmpl = {k: t[k] for k in t.files}
+    _W.update(run=run, model=model, names=names, mu=mu, dev=dev, tmpl=tmpl,
+              norm=run.normalization(), shapes={})
+
+
+def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
+    """Fit the template to ``name`` along the latent line from ``parent`` (None: the
+    template). Returns the fitted vertices and statistics."""
+    from registration.guided import guided_fit
+
+    t0 = time.perf_counter()
+    W = _W
+    names, mu, tmpl = W["names"], W["mu"], W["tmpl"]
+    V, F = tmpl["V"], tmpl["F"]
+    if parent is None:
+        z0, start = tmpl["z"], V
+    else:
+        with np.load(W["run"].stage(2) / "fits" / f"{parent}.npz") as f:
+            start = f["X"]
+        z0 = mu[names.index(parent)]
+    z1 = mu[names.index(name)]
+    T = cfg["steps"]
+    path = [decode_points(W["model"], z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
+                          cfg["path_faces"], W["dev"]) for j in range(1, T + 1)]
+    entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
+    shape = read_shape(entry["source"], name)
+    res, missing = guided_fit(V, F, start, path, target_of(shape, W["norm"]))
+    return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
+            "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
+            "seconds": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------- the stage
+
+def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto") -> dict:
+    """The template mesh (normalized frame) and its latent: the given file, or the input
+    nearest the medoid of the latent codes (its mesh, or the generator's surface at a fine
+    grid when it is a point cloud). Written to stage2/template.npz and template.ply."""
+    import torch
+
+    from gencorres_cli.stage1 import load_model
+    from models.meshing import simplify
+
+    model, names, mu, c, dev = load_model(run, device)
+    norm = run.normalization()
+    if template_file is not None:
+        shape = read_shape(template_file)
+        if shape.F is None:
+            raise GencorresError(f"{template_file}: the template must be a mesh")
+        V, F = norm.to_unit(shape.V), shape.F
+        pick = np.random.default_rng(0).choice(len(V), min(len(V), c["enc_points"]),
+                                               replace=False)
+        with torch.no_grad():
+            _, z, _ = model.encode(torch.as_tensor(V[pick][None], dtype=torch.float32,
+                                                   device=dev), sample=False)
+        z = z[0].cpu().numpy()
+        source = str(template_file)
+    else:
+        D = np.linalg.norm(mu[:, None] - mu[None], axis=2).sum(axis=1)
+        k = int(D.argmin())
+        z = mu[k]
+        entry = run.inputs()["shapes"][k]
+        shape = read_shape(entry["source"], entry["name"])
+        if shape.F is not None:
+            V, F = norm.to_unit(shape.V), shape.F
+        else:
+            from models.meshing import extract_surface
+            from models.regularizers import decoder_as_numpy
+
+            mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
+                z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
+            if mesh is None:
+                raise GencorresError("the template latent decodes to no surface")
+            V, F = mesh
+        source = entry["name"]
+    if len(F) > cfg["template_faces"]:
+        V, F = simplify(V, F, cfg["template_faces"])
+    st = run.stage(2)
+    with atomic_path(st / "template.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, V=V, F=F, z=z)
+    write_ply(st / "template.ply", norm.to_input(V), F)
+    write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
+                                      "faces": int(len(F))})
+    return {"V": V, "F": F, "z": z, "source": source}
+
+
+def register(run: Run, cfg: dict, template_file=None, workers: int | None = None,
+             device: str = "auto") -> dict:
+    """Stage II. Each shape's fit is written as soon as it is done, so a killed run resumes
+    where it stopped."""
+    from gencorres_cli.stage1 import load_model
+    from registration.guided import Quality, knn_graph, path_to, shortest_path_parents
+
+    st = run.stage(2)
+    if not (st / "template.npz").is_file():
+        choose_template(run, cfg, template_file, device)
+    with np.load(st / "template.npz") as t:
+        V, F, z_t = t["V"], t["F"], t["z"]
+    tmpl_name = json.loads((st / "template.json").read_text())["source"]
+    _, names, mu, _, _ = load_model(run, device)
+    quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"])
+    edge = mean_edge(V, F)
+    fits = st / "fits"
+    t0 = time.perf_counter()
+
+    def done(name):
+        return (fits / f"{name}.npz").is_file()
+
+    def save(r: dict, route: str):  # a path with undecodable shapes fails too
+        r["passed"] = bool(quality.passes(_as_result(r), edge) and r["missing"] == 0)
+        with atomic_path(fits / f"{r['name']}.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, X=r["X"], stats=json.dumps({k: v for k, v in r.items()
+                                                         if k != "X"} | {"route": route}))
+
+    def run_jobs(jobs, desc):
+        workers_n = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+        bar = progress.bar(len(jobs), desc, unit="shape")
+        if workers_n == 1:
+            _init_worker(str(run.path), device, None)
+            for name, parent in jobs:
+                yield _fit_job(name, parent, cfg)
+                bar.update(1)
+        else:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(workers_n, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(str(run.path), device, 1)) as pool:
+                futs = [pool.submit(_fit_job, n, p, cfg) for n, p in jobs]
+                for fut in as_completed(futs):
+                    yield fut.result()
+                    bar.update(1)
+        bar.close()
+
+    # the template fits itself
+    if tmpl_name in names and not done(tmpl_name):
+        save({"name": tmpl_name, "parent": None, "X": V, "residual": 0.0, "coverage": 1.0,
+              "distortion": 0.0, "missing": 0, "seconds": 0.0}, "template")
+    # direct, interpolation-guided paths
+    jobs = [(n, None) for n in names if not done(n)]
+    for r in run_jobs(jobs, "stage II"):
+        save(r, "direct")
+    stats = {n: _stats(fits / f"{n}.npz") for n in names}
+    # the fallback: through the kNN graph of the latents, for the shapes that failed
+    failed = [n for n in names if not stats[n]["passed"] and stats[n]["route"] == "direct"]
+    if failed:
+        Z = np.vstack([z_t[None], mu])  # node 0: the template
+        W = knn_graph(Z, cfg["knn"]).tolil()
+        for n in failed:  # the direct edge is known to fail: go around it
+            W[0, 1 + names.index(n)] = 0
+            W[1 + names.index(n), 0] = 0
+        W = W.tocsr()
+        W.eliminate_zeros()
+        allowed = np.array([True] + [stats[n]["passed"] for n in names])
+        pred = shortest_path_parents(W, 0, allowed)
+        jobs = []
+        for n in failed:
+            path = path_to(pred, 1 + names.index(n))
+            if len(path) > 2:  # through other inputs
+                jobs.append((n, names[path[-2] - 1]))
+        for r in run_jobs(jobs, "fallback"):
+            old = stats[r["name"]]
+            r_ok = quality.passes(_as_result(r), edge) and r["missing"] == 0
+            if r_ok or r["residual"] < old["residual"] or old["missing"] > 0:
+                save(r, f"graph via {r['parent']}")
+        stats = {n: _stats(fits / f"{n}.npz") for n in names}
+    report = write_outputs(run, names, V, F, stats)
+    report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
+                  fallback_tried=len(failed), fallback_used=sum(
+                      s["route"].startswith("graph") for s in stats.values()))
+    write_json(st / "report.json", report)
+    return report
+
+
+def _as_result(r: dict):
+    from registration.arap import ArapResult
+
+    return ArapResult(r["X"], r["residual"], r["coverage"], r["distortion"])
+
+
+def _stats(path) -> dict:
+    with np.load(path) as f:
+        return json.loads(str(f["stats"]))
+
+
+def write_outputs(run: Run, names, V, F, stats) -> dict:
+    """Shapes in template topology (input frame) and each input's vertex map to the
+    template (nearest fitted-template vertex of every input vertex)."""
+    from registration.arap import _Nearest
+
+    norm = run.normalization()
+    st = run.stage(2)
+    per = {}
+    for entry in run.inputs()["shapes"]:
+        n = entry["name"]
+        with np.load(st / "fits" / f"{n}.npz") as f:
+            X = f["X"]
+        write_ply(st / "shapes" / f"{n}.ply", norm.to_input(X), F)
+        shape = read_shape(entry["source"], n)
+        idx, _ = _Nearest(X)(norm.to_unit(shape.V))
+        write_map(st / "maps" / f"{n}.txt", idx)
+        s = stats[n]
+        per[n] = {k: s[k] for k in ("residual", "coverage", "distortion", "missing", "seconds",
+                                    "route", "passed")}
+    return {"shapes": per, "passed": sum(s["passed"] for s in per.values()),
+            "total": len(per)}

@@ -1,0 +1,106 @@
+"""Stage II pieces: ARAP ICP on known deformations, the guided path, the fallback graph."""
+
+import numpy as np
+import pytest
+from conftest import sphere
+
+from geometry.mesh import vertex_normals
+from registration.arap import arap_icp, procrustes_rotations
+from registration.guided import guided_fit, knn_graph, path_to, shortest_path_parents
+
+
+def test_procrustes_recovers_a_rotation():
+    from scipy.spatial.transform import Rotation
+
+    V, F = sphere(resolution=10)
+    R = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    from geometry.mesh import directed_edges
+
+    Rs = procrustes_rotations(V, V @ R.T, directed_edges(F))
+    assert np.allclose(Rs, R[None], atol=1e-9)
+
+
+def test_rigid_motion_is_recovered():
+    from scipy.spatial.transform import Rotation
+
+    V, F = sphere(resolution=24)
+    V = V * np.array([1.0, 0.6, 1.4])  # no symmetry that a sliding fit could use
+    R = Rotation.from_rotvec([0.0, 0.0, 0.15]).as_matrix()
+    T = V @ R.T + [0.05, 0.0, 0.0]
+    res = arap_icp(V, F, T, vertex_normals(T, F))
+    assert np.linalg.norm(res.V - T, axis=1).mean() < 0.01
+    assert res.distortion < 0.01
+
+
+def _body_pair(kind_b, n_src=2500, n_tgt=4000, steps=0, seed=3):
+    """The same anny body in a relaxed pose (source mesh) and a second pose (target points),
+    the target re-meshed on its own; ground truth by barycentric transfer."""
+    pytest.importorskip("anny")
+    import fast_simplification as fs
+    import open3d as o3d
+
+    from gencorres_cli.synth import BodyModel, sample_pose
+
+    body = BodyModel(n_samples=10)
+    ph = {"gender": 0.3, "age": 0.7, "muscle": 0.5, "weight": 0.5, "height": 0.5,
+          "proportions": 0.5}
+    rng = np.random.default_rng(seed)
+    pose_a, pose_b = sample_pose(rng, "relaxed"), sample_pose(rng, kind_b)
+    A = body.body_vertices(ph, pose_a)
+    S, SF = fs.simplify(A.astype(np.float32), body.F.astype(np.int32), target_count=2 * n_src)
+    S, SF = S.astype(np.float64), SF.astype(np.int64)
+
+    def target(t):
+        pose = {k: [(1 - t) * a + t * b for a, b in zip(pose_a[k], pose_b[k], strict=True)]
+                for k in pose_a}
+        B = body.body_vertices(ph, pose)
+        P, PF = fs.simplify(B.astype(np.float32), body.F.astype(np.int32),
+                            target_count=2 * n_tgt)
+        P, PF = P.astype(np.float64), PF.astype(np.int64)
+        return B, (P, vertex_normals(P, PF))
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(A.astype(np.float32)),
+                        o3d.core.Tensor(body.F.astype(np.uint32)))
+    ans = scene.compute_closest_points(o3d.core.Tensor(S.astype(np.float32)))
+    tri, uv = ans["primitive_ids"].numpy(), ans["primitive_uvs"].numpy()
+    w = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    B, final = target(1.0)
+    GT = np.einsum("ij,ijk->ik", w, B[body.F[tri]])
+    path = [target(t)[1] for t in np.linspace(0, 1, steps + 2)[1:-1]]
+    return S, SF, final, path, GT, float(np.ptp(A[:, 2]))
+
+
+def test_arap_icp_recovers_a_known_body_deformation():
+    S, SF, (P, N), _, GT, height = _body_pair("relaxed")
+    res = arap_icp(S, SF, P, N)
+    err = np.linalg.norm(res.V - GT, axis=1).mean() / height
+    assert err < 0.01, f"mean vertex error {100 * err:.2f}% of height"
+
+
+def test_guided_path_beats_direct_registration_on_a_large_pose_change():
+    S, SF, final, path, GT, height = _body_pair("arms_up", steps=4)
+    direct = arap_icp(S, SF, *final)
+    guided, missing = guided_fit(S, SF, S, path, final)
+    assert missing == 0
+    e_direct = np.linalg.norm(direct.V - GT, axis=1).mean() / height
+    e_guided = np.linalg.norm(guided.V - GT, axis=1).mean() / height
+    assert e_guided < 0.6 * e_direct, (e_guided, e_direct)
+    assert e_guided < 0.02
+
+
+def test_missing_path_shapes_are_counted():
+    V, F = sphere(resolution=12)
+    res, missing = guided_fit(V, F, V, [None, (V * 1.01, vertex_normals(V, F)), None],
+                              (V * 1.02, vertex_normals(V, F)))
+    assert missing == 2 and res.residual < 0.01
+
+
+def test_fallback_graph_goes_around_failed_nodes():
+    Z = np.array([[0.0], [1.0], [2.0], [3.0], [2.5]])  # a line; node 4 sits between 2 and 3
+    W = knn_graph(Z, 2)
+    allowed = np.array([True, True, False, True, True])
+    pred = shortest_path_parents(W, 0, allowed)
+    assert path_to(pred, 1) == [0, 1]
+    assert 2 not in path_to(pred, 3)[:-1]  # never through the failed node
+    assert path_to(pred, 2)[-1] == 2  # the failed node itself is still reached
