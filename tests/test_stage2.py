@@ -1,0 +1,82 @@
+"""Stage II end to end on tiny data: outputs, valid maps, resume, the graph fallback."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import sphere
+from gencorres_cli.cli import cli
+from gencorres_cli.io import read_map, read_shape, write_off
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("stage2")
+    scans = d / "scans"
+    V, F = sphere(resolution=16)
+    for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
+        write_off(scans / f"e{k}.off", V * np.array(axes) * 30.0, F)
+    run = d / "run"
+    res = CliRunner().invoke(cli, ["-q", "implicit", str(scans), "--out", str(run),
+                                   "--profile", "tiny", "--epochs", "8"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def _copy_run(trained, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained / "run", run)
+    return run
+
+
+def test_register_writes_valid_maps_and_resumes(trained, tmp_path):
+    run = _copy_run(trained, tmp_path)
+    res = CliRunner().invoke(cli, ["-q", "register", str(run), "--workers", "1", "--steps",
+                                   "2"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    st = run / "stage2"
+    tmpl = read_shape(st / "template.ply")
+    report = json.loads((st / "report.json").read_text())
+    assert report["total"] == 4
+    for k in range(4):
+        shape = read_shape(trained / "scans" / f"e{k}.off")
+        m = read_map(st / "maps" / f"e{k}.txt", len(shape.V), len(tmpl.V))
+        assert len(m) == len(shape.V)
+        fitted = read_shape(st / "shapes" / f"e{k}.ply")
+        assert np.array_equal(fitted.F, tmpl.F)  # template topology
+    # a rerun finds every fit done and redoes nothing
+    before = {p.name: p.stat().st_mtime_ns for p in (st / "fits").iterdir()}
+    res = CliRunner().invoke(cli, ["-q", "register", str(run), "--workers", "1"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0
+    assert before == {p.name: p.stat().st_mtime_ns for p in (st / "fits").iterdir()}
+
+
+def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
+    from gencorres_cli import stage2
+    from gencorres_cli.run import Run
+
+    run = _copy_run(trained, tmp_path)
+    cfg = dict(stage2.STAGE2_DEFAULTS, steps=2)
+    stage2.choose_template(Run(run), cfg)
+    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    victim = next(f"e{k}" for k in range(4) if f"e{k}" != template)
+    real = stage2._fit_job
+
+    def fit_with_a_hole(name, parent, cfg):
+        if name == victim and parent is None:  # the direct path cannot be decoded
+            with monkeypatch.context() as m:
+                m.setattr(stage2, "decode_points", lambda *a, **k: None)
+                return real(name, parent, cfg)
+        return real(name, parent, cfg)
+
+    monkeypatch.setattr(stage2, "_fit_job", fit_with_a_hole)
+    report = stage2.register(Run(run), cfg, workers=1)
+    assert report["fallback_tried"] >= 1
+    assert report["shapes"][victim]["route"].startswith("graph via ")
+    assert report["shapes"][victim]["missing"] == 0
