@@ -2,6 +2,7 @@
 
     python benchmarks/run_baselines.py DATA --out OUT [--methods rigid,zoomout,nricp]
         [--shapes SPEC] [--pairs 190] [--geodesics heat] [--jobs 1] [--threads 1]
+        [--extra NAME=MAPDIR ...]
 
 For every method and every pair (Y, X) of ``make_pairs`` the map Y -> X is written to
 OUT/<method>/Y__X.txt (one 0-based vertex of X per vertex of Y). Pairs whose file exists
@@ -224,7 +225,15 @@ def parse_args(argv=None):
     ap.add_argument("--jobs", type=int, default=1, choices=(1, 2),
                     help="child processes at a time (default 1: per-pair times stay clean)")
     ap.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child")
+    ap.add_argument("--extra", action="append", default=[], metavar="NAME=MAPDIR",
+                    help="also score the map files Y__X.txt of MAPDIR as row NAME (e.g. a "
+                         "gencorres run), on the same pairs; repeatable")
     args = ap.parse_args(argv)
+    try:
+        args.extra = [tuple(e.split("=", 1)) for e in args.extra]
+        assert all(len(e) == 2 and e[0] and e[1] for e in args.extra)
+    except AssertionError:
+        ap.error("--extra takes NAME=MAPDIR")
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown or not args.methods:
@@ -264,6 +273,9 @@ def main(argv=None) -> int:
                        "timing_settings": rec.get("settings", []),
                        "failed": rec.get("failed", {}), "pairs_scored": have,
                        "seconds": {pair_key(p): rec["seconds"].get(pair_key(p)) for p in have}}
+        for name, mapdir in args.extra:  # maps made elsewhere: scored, not timed here
+            maps_by_method[name] = load_maps(Path(mapdir), pairs, meshes)
+            rows[name] = {"pairs_scored": pairs}
         maps_by_method[ORACLE] = {(Y, X): ground_truth_map(gt[Y], gt[X], meshes[Y][0])
                                   for (Y, X) in pairs}
         rows[ORACLE] = {"pairs_scored": pairs}

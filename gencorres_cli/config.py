@@ -21,10 +21,10 @@ _STAGE1_QUICK = {
     "enc_points": 1024,  # points given to the encoder per step
     "batch_points": 1536,  # query points per shape per step
     "batch": 8,  # shapes per step
-    "epochs": 600,
-    "lr": 5e-4,
+    "epochs": 700,
+    "lr": 1e-3,
     "grad_weight": 0.1,  # SALD gradient term
-    "kl_weight": 1e-3,  # SALD latent regularizer
+    "kl_weight": 1e-5,  # SALD latent regularizer (SALD: 1e-3; collapses the latents here)
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)

@@ -25,10 +25,10 @@ class PointNetEncoder(nn.Module):
         self.fc_mu = nn.Linear(2 * width, latent)
         self.fc_logvar = nn.Linear(2 * width, latent)
         self.act = nn.ReLU()
-        nn.init.zeros_(self.fc_mu.weight)
-        nn.init.zeros_(self.fc_mu.bias)
+        # mu keeps its default init, so shapes are told apart from the first step; a small
+        # initial sigma keeps the sampling noise from drowning that difference (collapse).
         nn.init.zeros_(self.fc_logvar.weight)
-        nn.init.constant_(self.fc_logvar.bias, -3.0)
+        nn.init.constant_(self.fc_logvar.bias, -6.0)
 
     def forward(self, P: torch.Tensor):
         h = self.fc_in(P)  # (B, P, 2w)
