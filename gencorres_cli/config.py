@@ -28,8 +28,10 @@ _STAGE1_QUICK = {
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)
-    "lambda_geo": 1e-3,
-    "lambda_cyc": 1e-4,
+    # the paper's 1e-3 / 1e-4 assume its scaling (with the Vol(B_d)/d factor we drop); with
+    # ours they outweigh the SALD loss 2:1 and blur every shape (measured: run notes)
+    "lambda_geo": 1e-5,
+    "lambda_cyc": 1e-6,
     "eps_cyc": 1e-3,
     "alpha": 10.0,  # L_bar = alpha L_arap + L_acap
     "mu": 1e-4,  # damping of the quadratic program
