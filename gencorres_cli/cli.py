@@ -282,7 +282,7 @@ def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no
     cfg = config_mod.resolve(profile, config_file, {"stage1": over})
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
-    run.initialize(shapes, cfg, force=force)
+    run.initialize(shapes, force=force)
     with run.lock():
         if force and run.stage(1).exists():
             for p in ("checkpoint.pt", "done.json", "report.json", "latents.npz", "loss.csv"):

@@ -14,9 +14,8 @@ import json
 import os
 from pathlib import Path
 
-from gencorres_cli.config import to_toml
 from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import write_json, write_text
+from gencorres_cli.fsutil import write_json
 from gencorres_cli.io import Normalization, Shape, fit_normalization, read_shape
 
 
@@ -68,9 +67,9 @@ class Run:
             shapes.append(read_shape(src, entry["name"]))
         return shapes
 
-    def initialize(self, shapes: list[Shape], cfg: dict, force: bool = False):
-        """Write inputs.json and config.toml for a new run, or check that an existing run
-        was made for the same inputs."""
+    def initialize(self, shapes: list[Shape], force: bool = False):
+        """Write inputs.json for a new run, or check that an existing run was made for the
+        same inputs."""
         entries = [{"name": s.name, "source": str(Path(s.path).resolve()),
                     "sha256": sha256(s.path), "kind": s.kind, "vertices": int(len(s.V)),
                     "faces": 0 if s.F is None else int(len(s.F))} for s in shapes]
@@ -87,7 +86,6 @@ class Run:
             raise GencorresError(f"{self.path} is not empty and is not a gencorres run; "
                                  "choose another --out (or --force)")
         norm = fit_normalization(shapes)
-        write_text(self.path / "config.toml", to_toml(cfg))
         write_json(self.inputs_file, {"shapes": entries, "normalization": norm.to_dict()})
 
     @contextlib.contextmanager
