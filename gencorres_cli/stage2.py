@@ -269,7 +269,7 @@ def _stats(path) -> dict:
 def write_outputs(run: Run, names, V, F, stats) -> dict:
     """Shapes in template topology (input frame) and each input's vertex map to the
     template (nearest fitted-template vertex of every input vertex)."""
-    from registration.arap import _Nearest
+    from registration.arap import Nearest
 
     norm = run.normalization()
     st = run.stage(2)
@@ -280,7 +280,7 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
             X = f["X"]
         write_ply(st / "shapes" / f"{n}.ply", norm.to_input(X), F)
         shape = read_shape(entry["source"], n)
-        idx, _ = _Nearest(X)(norm.to_unit(shape.V))
+        idx, _ = Nearest(X)(norm.to_unit(shape.V))
         write_map(st / "maps" / f"{n}.txt", idx)
         s = stats[n]
         per[n] = {k: s[k] for k in ("residual", "coverage", "distortion", "missing", "seconds",

@@ -38,7 +38,7 @@ class ArapResult:
     history: list = field(default_factory=list)
 
 
-class _Nearest:
+class Nearest:
     """Nearest neighbours in a fixed point set (Open3D's KNN)."""
 
     def __init__(self, P: np.ndarray):
@@ -86,7 +86,7 @@ def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
 
 def rigid_align(X: np.ndarray, nearest, max_dist: float, normals: np.ndarray | None = None,
                 iters: int = 30, tol: float = 1e-7) -> np.ndarray:
-    """Rigid ICP of X (n, 3) onto the target behind ``nearest`` (a _Nearest): point-to-plane
+    """Rigid ICP of X (n, 3) onto the target behind ``nearest`` (a Nearest): point-to-plane
     (linearized rotation, a 6x6 least-squares step) when target ``normals`` are given, else
     point-to-point (Kabsch). Returns the moved X."""
     from scipy.spatial.transform import Rotation
@@ -141,7 +141,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
     max_dist = 10.0 * h if max_dist is None else max_dist
     cos_max = np.cos(np.radians(max_angle))
     L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csr")  # (3n, 3n)
-    to_target = _Nearest(T)
+    to_target = Nearest(T)
     if rigid:
         X = rigid_align(X, to_target, max_dist, target_normals)
     history = []
@@ -157,7 +157,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             if target_normals is not None:
                 keep &= np.einsum("ij,ij->i", NX, target_normals[ci]) > cos_max
             # target -> source
-            vi, vd = _Nearest(X)(T)
+            vi, vd = Nearest(X)(T)
             rkeep = vd < max_dist
             if target_normals is not None:
                 rkeep &= np.einsum("ij,ij->i", NX[vi], target_normals) > cos_max

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import sphere
+
 from gencorres_cli.cli import cli
 from gencorres_cli.io import read_map, read_shape, write_off
 
