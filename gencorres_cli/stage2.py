@@ -24,7 +24,7 @@ from gencorres_cli.errors import GencorresError
 from gencorres_cli.fsutil import atomic_path, write_json
 from gencorres_cli.io import estimate_normals, read_shape, write_map, write_ply
 from gencorres_cli.run import Run
-from geometry.mesh import unique_edges, vertex_normals
+from geometry.mesh import mean_edge_length, vertex_normals
 
 log = logging.getLogger("gencorres")
 
@@ -59,11 +59,6 @@ def target_of(shape, norm):
         return P, vertex_normals(P, shape.F)
     N = shape.N if shape.N is not None else estimate_normals(shape.V)
     return P, N
-
-
-def mean_edge(V, F) -> float:
-    E = unique_edges(F)
-    return float(np.mean(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)))
 
 
 # ----------------------------------------------------------------------------- workers
@@ -183,7 +178,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     tmpl_name = json.loads((st / "template.json").read_text())["source"]
     _, names, mu, _, _ = load_model(run, device)
     quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"])
-    edge = mean_edge(V, F)
+    edge = mean_edge_length(V, F)
     fits = st / "fits"
     t0 = time.perf_counter()
 

@@ -29,6 +29,12 @@ def unique_edges(F: np.ndarray) -> np.ndarray:
     return np.unique(E, axis=0)
 
 
+def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
+    """Mean length of the mesh's (undirected) edges."""
+    E = unique_edges(F)
+    return float(np.mean(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)))
+
+
 def edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     """Symmetric sparse (n, n) matrix of edge lengths (the Dijkstra graph)."""
     E = unique_edges(F)

@@ -22,7 +22,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from geometry.mesh import directed_edges, graph_laplacian, unique_edges, vertex_normals
+from geometry.mesh import (
+    directed_edges,
+    graph_laplacian,
+    mean_edge_length,
+    unique_edges,
+    vertex_normals,
+)
 
 log = logging.getLogger("gencorres")
 
@@ -136,8 +142,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
     T = np.asarray(target, dtype=np.float64)
     n = len(P)
     E = directed_edges(F)
-    Eu = unique_edges(F)
-    h = float(np.mean(np.linalg.norm(P[Eu[:, 0]] - P[Eu[:, 1]], axis=1)))
+    h = mean_edge_length(P, F)
     max_dist = 10.0 * h if max_dist is None else max_dist
     cos_max = np.cos(np.radians(max_angle))
     L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csr")  # (3n, 3n)
