@@ -6,6 +6,7 @@ Exit codes: 0 success, 1 a failed run (one-line reason; the traceback with --deb
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -13,6 +14,7 @@ import traceback
 from pathlib import Path
 
 import click
+import numpy as np
 
 from gencorres_cli import __version__, progress
 from gencorres_cli.errors import GencorresError
@@ -153,56 +155,45 @@ def _prepare_synth_dir(out: Path, force: bool):
 
 # ----------------------------------------------------------------------------- eval
 
-@cli.group("eval")
+class _EvalGroup(click.Group):
+    """`gencorres eval RUN --gt DIR` and `gencorres eval faust DIR ...`: a first argument
+    that is not a subcommand is a run folder."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.commands and not args[0].startswith("-"):
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
+
+
+@cli.group("eval", cls=_EvalGroup)
 def eval_group():
-    """Score correspondences against ground truth (geodesic errors)."""
+    """Score correspondences against ground truth (geodesic errors).
+
+    \b
+      gencorres eval RUN --gt DIR                template-to-all and all-pairs errors of a run
+      gencorres eval faust DIR --model RUN       the standard protocol on a fitted run
+      gencorres eval faust DIR --maps MAPS       the standard protocol on map files Y__X.txt
+    DIR is in the FAUST_r layout (DIR/off/NAME.off, DIR/corres/NAME.vts)."""
 
 
-@eval_group.command("faust")
-@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--maps", "mapdir", required=True,
-              type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="Folder of map files Y__X.txt (line i: 0-based vertex of X for vertex i "
-                   "of Y) or Y__X.npy.")
-@click.option("--shapes", default=None,
-              help="Shapes to use: 'all', 'A,B,C', or a number range '80..99' on the names' "
-                   "trailing numbers [default: 80..99 for FAUST names, else all].")
-@click.option("--pairs", default="190", show_default=True,
-              help="190 (unordered i<j, map Y=i -> X=j), 380 (ordered), 400 (with i=j), or a "
-                   "file of 'Y X' lines.")
-@click.option("--geodesics", type=click.Choice(["heat", "exact", "dijkstra"]), default="heat",
-              show_default=True, help="Geodesic distances: heat method (near-exact, fast), "
-                                      "exact MMP (slow), edge-graph Dijkstra (the floor).")
-@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
-              help="Report folder [default: MAPS/eval].")
-def eval_faust(data, mapdir, shapes, pairs, geodesics, out):
-    """The standard protocol: geodesic error / sqrt(area) x100 over template samples.
+def _geodesics_option(f):
+    return click.option("--geodesics", type=click.Choice(["heat", "exact", "dijkstra"]),
+                        default="heat", show_default=True,
+                        help="Geodesic distances: heat method (near-exact, fast), exact MMP "
+                             "(slow), edge-graph Dijkstra (the floor).")(f)
 
-    DATA is in the FAUST_r layout (DATA/off/NAME.off, DATA/corres/NAME.vts). Writes
-    report.json, pairs.csv and curve.png (the cumulative error curve) to --out."""
-    from eval.protocol import make_pairs, score_pairs, select_shapes, summarize
+
+def _score(data: Path, mapdir: Path, pair_list: list, geodesics: str, out: Path, label: str,
+           extra: dict | None = None) -> dict:
+    """Score the maps of ``pair_list`` in ``mapdir`` against the ground truth of ``data``;
+    writes report.json, pairs.csv and curve.png to ``out`` and prints one line."""
+    from eval.protocol import score_pairs, summarize
     from eval.report import curve_png, pairs_csv
-    from gencorres_cli.dataset import gt_names, load_gt, load_maps, read_meta, unit_to_cm
+    from gencorres_cli.dataset import load_gt, load_maps, read_meta, unit_to_cm
     from gencorres_cli.fsutil import atomic_path, write_json, write_text
 
-    names = gt_names(data)
-    if not names:
-        raise GencorresError(f"{data}: no shape has both a mesh and a corres/NAME.vts file")
-    try:
-        chosen = select_shapes(shapes, names)
-        pair_list = make_pairs(chosen, pairs)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc))
-    needed = sorted({n for p in pair_list for n in p})
-    unknown = [n for n in needed if n not in names]
-    if unknown:
-        raise click.BadParameter(f"pairs name unknown shapes: {', '.join(unknown[:5])}",
-                                 param_hint="--pairs")
-    kind = {"190": "unordered", "380": "ordered", "400": "ordered, with self-pairs"}.get(
-        pairs, f"from {pairs}")
-    echo(f"pairs: {len(pair_list)} ({kind}) over {len(chosen)} shapes "
-         f"({chosen[0]} .. {chosen[-1]}); geodesics: {geodesics}")
     t0 = time.perf_counter()
+    needed = sorted({n for p in pair_list for n in p})
     meshes, gt = load_gt(data, needed)
     maps = load_maps(mapdir, pair_list, meshes)
     targets = sorted({X for _, X in pair_list})
@@ -211,24 +202,152 @@ def eval_faust(data, mapdir, shapes, pairs, geodesics, out):
         errors = score_pairs(meshes, gt, maps, geodesics, progress=lambda _: bar.update(1))
     finally:
         bar.close()
-    meta = read_meta(data)
-    summary = summarize(errors, pair_list, unit_to_cm(meta))
-    summary.update(geodesics=geodesics, shapes=chosen, pairs_spec=pairs,
-                   data=str(data), maps=str(mapdir), seconds=round(time.perf_counter() - t0, 2))
-    out = out or (mapdir / "eval")
+    summary = summarize(errors, pair_list, unit_to_cm(read_meta(data)))
+    summary.update(geodesics=geodesics, shapes=needed, data=str(data), maps=str(mapdir),
+                   seconds=round(time.perf_counter() - t0, 2), **(extra or {}))
     write_json(out / "report.json", summary)
     write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
-    import numpy as np
-
     all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
     with atomic_path(out / "curve.png") as tmp:
-        tmp.write_bytes(curve_png({mapdir.name: all_err}, f"{data.name}: {len(pair_list)} pairs"))
+        tmp.write_bytes(curve_png({label: all_err}, f"{data.name}: {len(pair_list)} pairs"))
     line = (f"mean {summary['mean_x100']:.2f}  median {summary['median_x100']:.2f}  "
             f"share > 10: {100 * summary['share_above_10']:.1f}%")
     if "mean_cm" in summary:
         line += f"  (mean {summary['mean_cm']:.2f} cm)"
     echo(line)
     echo(f"report: {out}/report.json, pairs.csv, curve.png")
+    return summary
+
+
+def _pairs_from_spec(chosen: list, pairs: str, names: list):
+    from eval.protocol import make_pairs
+
+    try:
+        pair_list = make_pairs(chosen, pairs)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc))
+    unknown = sorted({n for p in pair_list for n in p} - set(names))
+    if unknown:
+        raise click.BadParameter(f"pairs name unknown shapes: {', '.join(unknown[:5])}",
+                                 param_hint="--pairs")
+    return pair_list
+
+
+def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path):
+    """Map files of a fitted run for ``pair_list`` in out/maps; the run's shapes must be the
+    ground truth's meshes (same names, same vertex counts)."""
+    from gencorres_cli import pipeline
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    names = run.names()
+    missing = sorted({n for p in pair_list for n in p} - set(names))
+    if missing:
+        raise GencorresError(f"{run_dir} has no shape {', '.join(missing[:5])}: fit the "
+                             f"ground truth's meshes ({data}/off) to evaluate them")
+    bar = progress.bar(len(pair_list), "maps", unit="pair")
+    try:
+        pipeline.write_pair_maps(run, pair_list, out / "maps", progress=bar.update)
+    finally:
+        bar.close()
+    return out / "maps"
+
+
+@eval_group.command("faust")
+@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--maps", "mapdir", default=None,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Folder of map files Y__X.txt (line i: 0-based vertex of X for vertex i "
+                   "of Y) or Y__X.npy.")
+@click.option("--model", "run_dir", default=None,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A fitted run (`gencorres fit DATA/off --out RUN`) whose maps to score, "
+                   "instead of --maps.")
+@click.option("--shapes", default=None,
+              help="Shapes to use: 'all', 'A,B,C', or a number range '80..99' on the names' "
+                   "trailing numbers [default: 80..99 for FAUST names, else all].")
+@click.option("--pairs", default="190", show_default=True,
+              help="190 (unordered i<j, map Y=i -> X=j), 380 (ordered), 400 (with i=j), or a "
+                   "file of 'Y X' lines.")
+@_geodesics_option
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="Report folder [default: MAPS/eval, or RUN/eval/faust].")
+def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, out):
+    """The standard protocol: geodesic error / sqrt(area) x100 over template samples.
+
+    DATA is in the FAUST_r layout (DATA/off/NAME.off, DATA/corres/NAME.vts). Scores map files
+    (--maps) or a fitted run (--model). Writes report.json, pairs.csv and curve.png (the
+    cumulative error curve) to --out."""
+    from eval.protocol import select_shapes
+    from gencorres_cli.dataset import gt_names
+
+    if (mapdir is None) == (run_dir is None):
+        raise click.UsageError("give exactly one of --maps and --model")
+    names = gt_names(data)
+    if not names:
+        raise GencorresError(f"{data}: no shape has both a mesh and a corres/NAME.vts file")
+    try:
+        chosen = select_shapes(shapes, names)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc))
+    pair_list = _pairs_from_spec(chosen, pairs, names)
+    kind = {"190": "unordered", "380": "ordered", "400": "ordered, with self-pairs"}.get(
+        pairs, f"from {pairs}")
+    echo(f"pairs: {len(pair_list)} ({kind}) over {len(chosen)} shapes "
+         f"({chosen[0]} .. {chosen[-1]}); geodesics: {geodesics}")
+    if run_dir is not None:
+        out = out or (run_dir / "eval" / "faust")
+        mapdir = _run_maps(run_dir, pair_list, out, data)
+    out = out or (mapdir / "eval")
+    _score(data, mapdir, pair_list, geodesics, out, (run_dir or mapdir).name,
+           {"pairs_spec": pairs})
+
+
+@eval_group.command("run", hidden=True)
+@click.argument("run_dir", metavar="RUN", type=click.Path(exists=True, file_okay=False,
+                                                          path_type=Path))
+@click.option("--gt", "data", required=True,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Ground truth in the FAUST_r layout for the run's shapes (same names).")
+@_geodesics_option
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="Report folder [default: RUN/eval].")
+def eval_run(run_dir, data, geodesics, out):
+    """Template-to-all and all-pairs errors of a fitted RUN against the ground truth DIR.
+
+    Template-to-all: every shape mapped to the template input (the paper's DFAUST protocol);
+    all pairs: the unordered pairs i < j of the shapes with ground truth (map i -> j)."""
+    from eval.protocol import make_pairs
+    from gencorres_cli.dataset import gt_names
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    have = set(gt_names(data))
+    names = [n for n in run.names() if n in have]
+    if len(names) < 2:
+        raise GencorresError(f"{data}: ground truth for {len(names)} of the run's shapes; "
+                             "need at least 2 (names must match)")
+    out = out or (run_dir / "eval")
+    template = json.loads((run.stage(2) / "template.json").read_text())["source"]
+    results = {}
+    if template in names:
+        t2a = [(n, template) for n in names if n != template]
+        echo(f"template-to-all: {len(t2a)} pairs to {template}; geodesics: {geodesics}")
+        mapdir = _run_maps(run_dir, t2a, out / "template_to_all", data)
+        results["template_to_all"] = _score(data, mapdir, t2a, geodesics,
+                                            out / "template_to_all", run_dir.name)
+    else:
+        echo(f"template-to-all: skipped (the template {template} has no ground truth)")
+    pairs = make_pairs(sorted(names), "190")
+    echo(f"all pairs: {len(pairs)} (unordered) over {len(names)} shapes; geodesics: {geodesics}")
+    mapdir = _run_maps(run_dir, pairs, out / "all_pairs", data)
+    results["all_pairs"] = _score(data, mapdir, pairs, geodesics, out / "all_pairs",
+                                  run_dir.name)
+    from gencorres_cli.fsutil import write_json
+
+    write_json(out / "report.json", {k: {m: v[m] for m in ("mean_x100", "median_x100",
+                                                             "share_above_10")}
+                                     for k, v in results.items()})
 
 
 # ----------------------------------------------------------------------------- stage I
@@ -383,12 +502,13 @@ def register(run_dir, template_file, workers, steps, knn, device):
     Each shape's fit is written as soon as it is done; a killed run resumes where it
     stopped. Writes RUN/stage2/: shapes/NAME.ply (template topology), maps/NAME.txt (each
     input vertex -> template vertex), report.json."""
+    from gencorres_cli import config as config_mod
     from gencorres_cli import stage2
     from gencorres_cli.run import Run
 
     run = Run(run_dir)
     run.inputs()
-    cfg = dict(stage2.STAGE2_DEFAULTS)
+    cfg = dict(config_mod.for_run(run)["stage2"])
     if steps is not None:
         cfg["steps"] = steps
     if knn is not None:
@@ -398,6 +518,200 @@ def register(run_dir, template_file, workers, steps, knn, device):
     echo(f"stage II done in {report['seconds']:.0f} s: {report['passed']} of {report['total']}"
          f" shapes pass the quality test; fallback tried for {report['fallback_tried']}, "
          f"used for {report['fallback_used']}; template {report['template']}")
+
+
+# ----------------------------------------------------------------------------- stage III
+
+@cli.command()
+@click.argument("run_dir", metavar="RUN", type=click.Path(exists=True, file_okay=False,
+                                                          path_type=Path))
+@click.option("--resume", is_flag=True, help="Continue from the last checkpoint.")
+@click.option("--force", is_flag=True, help="Start stage III over.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True)
+def refine(run_dir, resume, force, device):
+    """Stage III: learn the mesh generator on the template (after `gencorres register`):
+    regressed onto the stage II fits, then refined by Chamfer to the inputs plus the ACAP
+    regularizer r_d on its latent Jacobian.
+
+    Writes RUN/stage3/: hierarchy.npz, checkpoint.pt, loss.csv, generator.pt,
+    shapes/NAME.ply, maps/NAME.txt and report.json (Chamfer to the inputs, stage II vs III)."""
+    from gencorres_cli import config as config_mod
+    from gencorres_cli import stage3
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    run.inputs()
+    cfg = config_mod.for_run(run)
+    with run.lock():
+        if force:
+            for p in ("checkpoint.pt", "done.json", "report.json", "generator.pt"):
+                (run.stage(3) / p).unlink(missing_ok=True)
+        elif stage3.stage_done(run) and not resume:
+            echo(f"stage III already done in {run_dir}; --force to redo")
+            return
+        report = stage3.refine(run, cfg, resume=resume, device=device)
+    echo(f"stage III done in {report['train_seconds']:.0f} s: Chamfer to the inputs "
+         f"{report['mean_chamfer_pct_height_stage2']:.3f}% of height after stage II, "
+         f"{report['mean_chamfer_pct_height']:.3f}% after stage III")
+
+
+# ----------------------------------------------------------------------------- fit
+
+@cli.command()
+@click.argument("scans", type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The run folder (created; an existing run is continued).")
+@click.option("--profile", type=click.Choice(["quick", "paper", "tiny"]), default=None,
+              help="Sizes: quick (this CPU) [default for a new run], paper (GPUs), tiny "
+                   "(tests). An existing run keeps the configuration it was made with.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False,
+                                                         path_type=Path),
+              help="TOML file overriding any value of the profile (see RUN/config.toml).")
+@click.option("--template", "template_file", type=click.Path(exists=True, dir_okay=False,
+                                                             path_type=Path),
+              help="Template mesh [default: the input nearest the medoid of the latents].")
+@click.option("--resume", is_flag=True, help="Continue a stage that was cut off from its last "
+                                             "checkpoint.")
+@click.option("--force", is_flag=True, help="Start the run over (deletes only what gencorres "
+                                            "wrote in --out).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True, help="Where the networks run.")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="Parallel stage II fits [default: the number of cores].")
+@click.option("--no-geo", is_flag=True, help="Ablation: stage I without r_geo.")
+@click.option("--no-cycle", is_flag=True, help="Ablation: stage I without r_cyc.")
+@click.option("--arap-only", is_flag=True, help="Ablation: L_bar = L_arap (no ACAP term).")
+@click.option("--implicit-only", is_flag=True,
+              help="Ablation: stop after stage II (the paper's GenCorres-Imp).")
+def fit(scans, out, profile, config_file, template_file, resume, force, device, workers,
+        no_geo, no_cycle, arap_only, implicit_only):
+    """Correspond every shape of SCANS: stages I (implicit generator), II (template fitting
+    along its latent lines) and III (mesh generator), skipping what is finished.
+
+    \b
+    Writes, besides the stage folders:
+      RUN/shapes/NAME.ply   the generated mesh of each input, in template topology
+      RUN/maps/NAME.txt     for each input vertex, its template vertex (0-based)
+      RUN/report.json       the stage the outputs come from and the time of each stage
+    Every file of SCANS is validated before any work; a killed fit continues with --resume."""
+    from gencorres_cli import config as config_mod
+    from gencorres_cli import pipeline, stage1, stage2, stage3
+    from gencorres_cli.fsutil import write_text
+    from gencorres_cli.io import require_folder
+    from gencorres_cli.run import Run
+
+    over = {}
+    if no_geo:
+        over["geo"] = False
+    if no_cycle:
+        over["cycle"] = False
+    if arap_only:
+        over["arap_only"] = True
+    shapes = require_folder(scans, load_normals=False)
+    run = Run(out)
+    stored = out / "config.toml"
+    if force and run.exists():
+        with run.lock():
+            pipeline.clear(run)
+    if stored.is_file() and profile is None and config_file is None:
+        cfg = config_mod.for_run(run)
+        cfg["stage1"].update(over)
+    else:
+        cfg = config_mod.resolve(profile or "quick", config_file, {"stage1": over})
+    if workers:
+        cfg["stage2"]["workers"] = workers
+    run.initialize(shapes, force=force)
+    with run.lock():
+        if stored.is_file():
+            diff = [d for d in config_mod.differences(config_mod.for_run(run), cfg)
+                    if "workers" not in d and "threads" not in d]
+            if diff:
+                raise GencorresError(f"{out} was made with another configuration ("
+                                     f"{'; '.join(diff[:3])}); use another --out, or --force "
+                                     "to start it over")
+        write_text(stored, config_mod.to_toml(cfg))
+        timings = {}
+        t = time.perf_counter()
+        if not stage1.stage_done(run):
+            stage1.train(run, cfg, resume=resume, device=device)
+            timings["stage1"] = round(time.perf_counter() - t, 1)
+        else:
+            echo("stage I: done before, skipped")
+        t = time.perf_counter()
+        if not stage2.stage_done(run):
+            stage2.register(run, cfg["stage2"], template_file, None, device)
+            timings["stage2"] = round(time.perf_counter() - t, 1)
+        else:
+            echo("stage II: done before, skipped")
+        final = 2
+        if not implicit_only:
+            t = time.perf_counter()
+            if not stage3.stage_done(run):
+                stage3.refine(run, cfg, resume=resume, device=device)
+                timings["stage3"] = round(time.perf_counter() - t, 1)
+            else:
+                echo("stage III: done before, skipped")
+            final = 3
+        old = json.loads((out / "report.json").read_text()).get("seconds", {}) if (
+            out / "report.json").is_file() else {}
+        report = pipeline.publish(run, final, {**old, **timings})
+    _fit_summary(out, report)
+
+
+def _fit_summary(out: Path, report: dict):
+    echo(f"gencorres fit: {report['shapes']} shapes in {out} (outputs from "
+         f"{report['outputs_from']}; template {report['template']})")
+    secs = report["seconds"]
+    if secs:
+        echo("  time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in secs.items()))
+    for key, label in (("stage1_chamfer_pct_height", "stage I reconstruction"),
+                       ("stage2_chamfer_pct_height", "stage II fit"),
+                       ("stage3_chamfer_pct_height", "stage III fit")):
+        if key in report:
+            echo(f"  {label}: Chamfer {report[key]:.3f}% of height")
+    echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
+    echo(f"  next: gencorres match A B a2b.txt --model {out}")
+
+
+# ----------------------------------------------------------------------------- match
+
+@cli.command()
+@click.argument("a")
+@click.argument("b")
+@click.argument("out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--model", "run_dir", required=True,
+              type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A finished run (`gencorres fit`).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True)
+def match(a, b, out, run_dir, device):
+    """The map from shape A to shape B: line i of OUT is the 0-based vertex of B matching
+    vertex i of A (an int array if OUT ends in .npy).
+
+    A and B are names of shapes in the run, or files of new shapes of the same category
+    (these are encoded, the template is carried to them and the mesh generator's latent is
+    fitted to them: about a minute each on a laptop CPU)."""
+    from gencorres_cli import pipeline
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    run.inputs()
+    if not (run.path / "shapes").is_dir():
+        raise GencorresError(f"{run_dir}: no RUN/shapes/ yet; finish `gencorres fit` first")
+    src = pipeline.shape_for_match(run, a, device)
+    dst = pipeline.shape_for_match(run, b, device)
+    idx = pipeline.map_between(src, dst)
+    if out.suffix.lower() == ".npy":
+        from gencorres_cli.fsutil import atomic_path
+
+        with atomic_path(out) as tmp:
+            np.save(tmp, idx.astype(np.int64))
+    else:
+        from gencorres_cli.io import write_map
+
+        write_map(out, idx)
+    echo(f"wrote {out}: {len(idx)} vertices of {a} -> vertices of {b}")
 
 
 # ----------------------------------------------------------------------------- entry point

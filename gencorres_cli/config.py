@@ -47,16 +47,56 @@ _STAGE1_QUICK = {
     "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
 }
 
+_STAGE2 = {
+    "steps": 10,  # intermediate shapes on each latent line (the paper: T = 10)
+    "grid": 64,  # marching-cubes grid of the intermediate shapes
+    "path_faces": 12000,  # faces of each intermediate shape after simplification
+    "template_faces": 12000,  # the template is simplified to this many faces
+    "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
+    "max_residual": 0.5,  # quality test: mean distance to the input, in mean edge lengths
+    "min_coverage": 0.9,  # quality test: share of template vertices with a kept pair
+    "max_distortion": 0.12,  # quality test: mean |log edge-length ratio| from the template
+    "workers": 0,  # parallel shape fits; 0 = the number of cores
+}
+
+_STAGE3_QUICK = {
+    "latent": 32,  # auto-decoder code dimension
+    "width": 32,  # Chebyshev channels (coarse to fine: 2w, w, w, w/2)
+    "levels": 4,  # coarser levels of the template (the paper: 4)
+    "regress_epochs": 400,  # regression onto the stage II results (the paper's init)
+    "refine_epochs": 300,  # Chamfer to the inputs + lambda_d r_d
+    "batch": 8,
+    "lr": 1e-3,
+    "latent_lr": 1e-2,
+    "lambda_d": 1.0,  # weight of r_d relative to the Chamfer term (see stage3.py)
+    "anchor": 0.0,  # weight of the regression to stage II kept during refinement
+    "n_dirs": 2,  # random latent directions per shape for r_d
+    "fd_step": 1e-2,  # finite-difference step of J v
+    "norm": "trace",  # 'trace' or 'nuclear', as in stage I
+    "acap_every": 25,  # epochs between recomputations of L_acap at the generated meshes
+    "checkpoint_every": 50,
+    "seed": 0,
+    "threads": 0,
+}
+
 PROFILES = {
-    "quick": {"stage1": _STAGE1_QUICK},
+    "quick": {"stage1": _STAGE1_QUICK, "stage2": _STAGE2, "stage3": _STAGE3_QUICK},
     "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
                          "enc_points": 8192, "batch_points": 8192, "batch": 16,
-                         "epochs": 2000, "reg_start": 0.25, "reg_every": 1, "reg_grid": 64}},
+                         "epochs": 2000, "reg_start": 0.25, "reg_every": 1, "reg_grid": 64},
+              "stage2": _STAGE2,
+              "stage3": {**_STAGE3_QUICK, "latent": 128, "width": 64,
+                         "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16}},
     "tiny": {"stage1": {**_STAGE1_QUICK, "latent": 8, "width": 32, "layers": 4,
                         "encoder_width": 32, "n_surface": 1024, "n_query": 2048,
                         "enc_points": 256, "batch_points": 256, "batch": 4, "epochs": 6,
                         "reg_start": 0.3, "reg_every": 1, "reg_grid": 16, "reg_faces": 300,
-                        "grid": 24, "checkpoint_every": 2}},
+                        "grid": 24, "checkpoint_every": 2},
+             "stage2": {**_STAGE2, "steps": 2, "grid": 32, "path_faces": 3000,
+                        "template_faces": 3000},
+             "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
+                        "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
+                        "acap_every": 10, "checkpoint_every": 10}},
 }
 
 
@@ -113,3 +153,29 @@ def to_toml(cfg: dict) -> str:
             lines += [f"{k} = {fmt(v)}" for k, v in values.items()]
             lines.append("")
     return "\n".join(lines)
+
+
+def for_run(run) -> dict:
+    """The configuration a run was made with (RUN/config.toml), completed with its profile's
+    defaults for any section the file lacks; the quick profile where there is no file."""
+    path = Path(run.path) / "config.toml"
+    if not path.is_file():
+        return resolve("quick")
+    try:
+        profile = tomllib.loads(path.read_text()).get("profile", "quick")
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise GencorresError(f"{path}: cannot read the configuration ({exc})")
+    return resolve(profile, path)
+
+
+def differences(a: dict, b: dict) -> list[str]:
+    """'[section] key: a vs b' for every value two configurations disagree on."""
+    out = []
+    for section in sorted(set(a) | set(b)):
+        sa, sb = a.get(section), b.get(section)
+        if isinstance(sa, dict) and isinstance(sb, dict):
+            out += [f"[{section}] {k}: {sa.get(k)!r} vs {sb.get(k)!r}"
+                    for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)]
+        elif sa != sb:
+            out.append(f"{section}: {sa!r} vs {sb!r}")
+    return out

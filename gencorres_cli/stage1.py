@@ -14,7 +14,7 @@ import torch
 
 from gencorres_cli import progress
 from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json, write_text
+from gencorres_cli.fsutil import atomic_path, write_json, write_npz, write_text
 from gencorres_cli.run import Run
 from models.implicit import ImplicitVAE, latent_regularizer, sald_loss
 from models.meshing import extract_surface
@@ -62,9 +62,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
             rng = np.random.default_rng([c["seed"], names.index(name)])
             data = sald_samples(V, s.F, N, c["n_surface"], c["n_query"], rng=rng)
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
-            with atomic_path(folder / f"{name}.npz") as tmp:
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, **data)
+            write_npz(folder / f"{name}.npz", **data)
             bar.update(1)
         bar.close()
     out = {}
@@ -232,9 +230,7 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> di
     names = run.names()
     st = run.stage(1)
     mus = encode_all(model, samples, names, c, dev)
-    with atomic_path(st / "latents.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, names=np.array(names), mu=mus)
+    write_npz(st / "latents.npz", names=np.array(names), mu=mus)
     norm = run.normalization()
     per_shape, empty = {}, []
     bar = progress.bar(len(names), "reconstruct", unit="shape")

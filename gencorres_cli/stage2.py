@@ -21,16 +21,13 @@ import numpy as np
 
 from gencorres_cli import progress
 from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json
+from gencorres_cli.fsutil import write_json, write_npz
 from gencorres_cli.io import estimate_normals, read_shape, write_map, write_ply
 from gencorres_cli.run import Run
 from geometry.mesh import mean_edge_length, vertex_normals
 
 log = logging.getLogger("gencorres")
 
-STAGE2_DEFAULTS = {"steps": 10, "grid": 64, "path_faces": 12000, "knn": 25,
-                   "max_residual": 0.5, "min_coverage": 0.9, "max_distortion": 0.12,
-                   "template_faces": 12000}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -61,6 +58,18 @@ def target_of(shape, norm):
     return P, N
 
 
+def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
+    """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
+    along the cfg["steps"] shapes decoded on the line z0 -> z1, onto ``target`` (points,
+    normals). Returns (ArapResult, number of undecodable path shapes)."""
+    from registration.guided import guided_fit
+
+    T = cfg["steps"]
+    path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
+                          cfg["path_faces"], dev) for j in range(1, T + 1)]
+    return guided_fit(V, F, start, path, target)
+
+
 # ----------------------------------------------------------------------------- workers
 
 _W: dict = {}
@@ -84,8 +93,6 @@ def _init_worker(run_path: str, device: str, threads: int | None):
 def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     """Fit the template to ``name`` along the latent line from ``parent`` (None: the
     template). Returns the fitted vertices and statistics."""
-    from registration.guided import guided_fit
-
     t0 = time.perf_counter()
     W = _W
     names, mu, tmpl = W["names"], W["mu"], W["tmpl"]
@@ -97,12 +104,10 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
             start = f["X"]
         z0 = mu[names.index(parent)]
     z1 = mu[names.index(name)]
-    T = cfg["steps"]
-    path = [decode_points(W["model"], z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
-                          cfg["path_faces"], W["dev"]) for j in range(1, T + 1)]
     entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
     shape = read_shape(entry["source"], name)
-    res, missing = guided_fit(V, F, start, path, target_of(shape, W["norm"]))
+    res, missing = carry(W["model"], W["dev"], V, F, start, z0, z1,
+                         target_of(shape, W["norm"]), cfg)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
             "seconds": time.perf_counter() - t0}
@@ -154,9 +159,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     if len(F) > cfg["template_faces"]:
         V, F = simplify(V, F, cfg["template_faces"])
     st = run.stage(2)
-    with atomic_path(st / "template.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, V=V, F=F, z=z)
+    write_npz(st / "template.npz", V=V, F=F, z=z)
     write_ply(st / "template.ply", norm.to_input(V), F)
     write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
                                       "faces": int(len(F))})
@@ -165,8 +168,8 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
 
 def register(run: Run, cfg: dict, template_file=None, workers: int | None = None,
              device: str = "auto") -> dict:
-    """Stage II. Each shape's fit is written as soon as it is done, so a killed run resumes
-    where it stopped."""
+    """Stage II with the [stage2] section ``cfg`` of the configuration. Each shape's fit is
+    written as soon as it is done, so a killed run resumes where it stopped."""
     from gencorres_cli.stage1 import load_model
     from registration.guided import Quality, knn_graph, path_to, shortest_path_parents
 
@@ -187,13 +190,11 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
     def save(r: dict, route: str):  # a path with undecodable shapes fails too
         r["passed"] = bool(quality.passes(_as_result(r), edge) and r["missing"] == 0)
-        with atomic_path(fits / f"{r['name']}.npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, X=r["X"], stats=json.dumps({k: v for k, v in r.items()
-                                                         if k != "X"} | {"route": route}))
+        stats = {k: v for k, v in r.items() if k != "X"} | {"route": route}
+        write_npz(fits / f"{r['name']}.npz", X=r["X"], stats=json.dumps(stats))
 
     def run_jobs(jobs, desc):
-        workers_n = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+        workers_n = max(1, min(workers or cfg.get("workers") or os.cpu_count() or 1, len(jobs)))
         bar = progress.bar(len(jobs), desc, unit="shape")
         if workers_n == 1:
             _init_worker(str(run.path), device, None)
@@ -248,6 +249,11 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                       s["route"].startswith("graph") for s in stats.values()))
     write_json(st / "report.json", report)
     return report
+
+
+def stage_done(run: Run) -> dict | None:
+    p = run.stage(2) / "report.json"
+    return json.loads(p.read_text()) if p.is_file() else None
 
 
 def _as_result(r: dict):

@@ -131,3 +131,28 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     for c in range(3):
         np.add.at(N, F[:, c], fn)
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-30)
+
+
+def closest_barycentric(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
+    """The closest point on the mesh (V, F) of each query (q, 3), as (face index (q,),
+    barycentric weights (q, 3)): point = sum_c W[:, c] V[F[face, c]] (Open3D's
+    RaycastingScene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(F, dtype=np.uint32)))
+    r = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float32)))
+    face = r["primitive_ids"].numpy().astype(np.int64)
+    uv = r["primitive_uvs"].numpy().astype(np.float64)  # point = (1-u-v) v0 + u v1 + v v2
+    W = np.column_stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]])
+    return face, np.clip(W, 0.0, 1.0) / np.clip(W, 0.0, 1.0).sum(axis=1, keepdims=True)
+
+
+def barycentric_matrix(V: np.ndarray, F: np.ndarray, Q: np.ndarray) -> sp.csr_matrix:
+    """Sparse (q, n) interpolation matrix: row k holds the barycentric weights of the closest
+    point of Q[k] on the mesh (V (n,3), F), so that M @ X carries any per-vertex field X of
+    the mesh to the queries."""
+    face, W = closest_barycentric(V, F, Q)
+    rows = np.repeat(np.arange(len(Q)), 3)
+    return sp.csr_matrix((W.ravel(), (rows, F[face].ravel())), shape=(len(Q), len(V)))

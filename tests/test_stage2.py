@@ -7,6 +7,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import sphere
 
+from gencorres_cli import config
 from gencorres_cli.cli import cli
 from gencorres_cli.io import read_map, read_shape, write_off
 
@@ -62,7 +63,7 @@ def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
     from gencorres_cli.run import Run
 
     run = _copy_run(trained, tmp_path)
-    cfg = dict(stage2.STAGE2_DEFAULTS, steps=2)
+    cfg = dict(config.resolve("quick")["stage2"], steps=2)
     stage2.choose_template(Run(run), cfg)
     template = json.loads((run / "stage2" / "template.json").read_text())["source"]
     victim = next(f"e{k}" for k in range(4) if f"e{k}" != template)

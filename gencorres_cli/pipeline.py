@@ -1,0 +1,197 @@
+"""The whole pipeline over a run folder: the final outputs, maps between any two shapes, new
+shapes fitted to a finished run, and a run scored against ground truth.
+
+    RUN/shapes/NAME.ply    the final generated mesh of each input (template topology)
+    RUN/maps/NAME.txt      for each input vertex, its template vertex (0-based)
+    RUN/report.json        which stage the outputs come from, the time of every stage
+
+A map A -> B goes through the template: each vertex of A is located (face, barycentric
+weights) on A's generated mesh, the same point is taken on B's generated mesh, and its
+nearest vertex of B is the answer. Only the generated meshes are needed, so a map costs
+one closest-point query per vertex of A and one nearest-neighbour query per vertex.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gencorres_cli.errors import GencorresError
+from gencorres_cli.fsutil import atomic_path, write_json
+from gencorres_cli.io import read_shape, write_map
+from gencorres_cli.run import Run
+from geometry.mesh import closest_barycentric
+
+log = logging.getLogger("gencorres")
+
+STAGE_DIRS = ("stage1", "stage2", "stage3", "shapes", "maps", "eval")
+STAGE_FILES = ("report.json", "config.toml")
+
+
+# ----------------------------------------------------------------------------- outputs
+
+def publish(run: Run, stage: int, timings: dict) -> dict:
+    """Copy stage ``stage``'s shapes and maps to RUN/shapes and RUN/maps (each file written
+    to a temporary name and renamed) and write RUN/report.json."""
+    src = run.stage(stage)
+    for sub in ("shapes", "maps"):
+        for f in sorted((src / sub).iterdir()):
+            if f.name.startswith("."):
+                continue
+            with atomic_path(run.path / sub / f.name) as tmp:
+                shutil.copyfile(f, tmp)
+    names = run.names()
+    report = {"outputs_from": f"stage{stage}", "shapes": len(names),
+              "template": json.loads((run.stage(2) / "template.json").read_text())["source"],
+              "seconds": timings}
+    s1 = run.stage(1) / "report.json"
+    if s1.is_file():
+        report["stage1_chamfer_pct_height"] = json.loads(s1.read_text())[
+            "mean_chamfer_pct_height"]
+    s3 = run.stage(3) / "report.json"
+    if stage == 3 and s3.is_file():
+        r3 = json.loads(s3.read_text())
+        report["stage2_chamfer_pct_height"] = r3["mean_chamfer_pct_height_stage2"]
+        report["stage3_chamfer_pct_height"] = r3["mean_chamfer_pct_height"]
+    write_json(run.path / "report.json", report)
+    return report
+
+
+def clear(run: Run):
+    """Remove what a gencorres run wrote (only its own files and folders)."""
+    for d in STAGE_DIRS:
+        shutil.rmtree(run.path / d, ignore_errors=True)
+    for f in STAGE_FILES:
+        (run.path / f).unlink(missing_ok=True)
+
+
+# ----------------------------------------------------------------------------- maps
+
+class Located:
+    """The vertices of a shape located on its generated mesh: faces (n,), weights (n, 3)."""
+
+    def __init__(self, V: np.ndarray, Y: np.ndarray, F: np.ndarray):
+        self.face, self.W = closest_barycentric(Y, F, V)
+        self.F = F
+
+    def on(self, Y_other: np.ndarray) -> np.ndarray:
+        """The same surface points on another generated mesh (template topology): (n, 3)."""
+        return np.einsum("nc,ncd->nd", self.W, Y_other[self.F[self.face]])
+
+
+def generated(run: Run, name: str):
+    """(input vertices, generated vertices, template faces) of a run's shape, input frame."""
+    p = run.path / "shapes" / f"{name}.ply"
+    if not p.is_file():
+        raise GencorresError(f"{run.path}: no generated shape for {name!r} (is the fit "
+                             "finished? `gencorres fit` writes RUN/shapes/)")
+    entry = next((e for e in run.inputs()["shapes"] if e["name"] == name), None)
+    if entry is None:
+        raise GencorresError(f"{name!r} is not a shape of {run.path}")
+    gen = read_shape(p)
+    return read_shape(entry["source"], name).V, gen.V, gen.F
+
+
+def map_between(src: tuple, dst: tuple, located: Located | None = None) -> np.ndarray:
+    """For each vertex of shape A, the index of its vertex on shape B (0-based).
+
+    src, dst: (input vertices, generated vertices, faces) as from ``generated``."""
+    from registration.arap import Nearest
+
+    VA, YA, F = src
+    VB, YB, _ = dst
+    loc = located or Located(VA, YA, F)
+    idx, _ = Nearest(VB)(loc.on(YB))
+    return idx
+
+
+def write_pair_maps(run: Run, pairs: list, out: Path, progress=None) -> None:
+    """Map files Y__X.txt for (Y, X) pairs of run shapes, each A located once."""
+    cache, where = {}, {}
+    for Y, X in pairs:
+        for n in (Y, X):
+            if n not in cache:
+                cache[n] = generated(run, n)
+        if Y not in where:
+            where[Y] = Located(cache[Y][0], cache[Y][1], cache[Y][2])
+        write_map(out / f"{Y}__{X}.txt", map_between(cache[Y], cache[X], where[Y]))
+        if progress:
+            progress(1)
+
+
+# ----------------------------------------------------------------------------- new shapes
+
+def fit_new(run: Run, shape, device: str = "auto", steps: int = 200) -> np.ndarray:
+    """A shape that is not an input of the run, in template topology (input frame):
+    encoded by the implicit generator, the template carried to it along the latent line
+    (stage II), then, where stage III exists, the mesh generator's latent optimized to
+    regress that fit and then by Chamfer to the shape. -> generated vertices (n, 3)."""
+    import torch
+
+    from gencorres_cli import config as config_mod
+    from gencorres_cli import stage2, stage3
+    from gencorres_cli.stage1 import load_model
+
+    norm = run.normalization()
+    model, names, mu, c1, dev = load_model(run, device)
+    cfg = config_mod.for_run(run)
+    with np.load(run.stage(2) / "template.npz") as t:
+        V, F, z_t = t["V"], t["F"], t["z"]
+    P, N = stage2.target_of(shape, norm)
+    pick = np.random.default_rng(0).choice(len(P), min(len(P), c1["enc_points"]),
+                                           replace=False)
+    with torch.no_grad():
+        _, z, _ = model.encode(torch.as_tensor(P[pick][None], dtype=torch.float32,
+                                               device=dev), sample=False)
+    z = z[0].cpu().numpy()
+    res, _ = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg["stage2"])
+    X = res.V
+    if stage3.stage_done(run) is None:
+        return norm.to_input(X)
+    from models.mesh_generator import chamfer
+    from registration.arap import Nearest
+
+    gen, gnames, Z, F3, c3 = stage3.load_generator(run, device)
+    with torch.no_grad():  # start from the input whose generated mesh is nearest the fit
+        Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
+        err = torch.stack([((gen(Z[i:i + 1])[0] - Xt) ** 2).sum(-1).mean()
+                           for i in range(len(Z))])
+    zc = Z[int(err.argmin())].clone()[None].requires_grad_(True)
+    opt = torch.optim.Adam([zc], lr=1e-2)
+    Pt = torch.as_tensor(P, dtype=torch.float32, device=dev)
+    near = Nearest(P)
+    for it in range(2 * steps):
+        Y = gen(zc)[0]
+        loss = ((Y - Xt) ** 2).sum(-1).mean() if it < steps else chamfer(Y, Pt, near)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return norm.to_input(gen(zc)[0].cpu().numpy().astype(np.float64))
+
+
+def shape_for_match(run: Run, spec: str, device: str):
+    """A name of a run shape, or a file: -> (input vertices, generated vertices, faces)."""
+    names = run.names()
+    if spec in names:
+        return generated(run, spec)
+    path = Path(spec)
+    if not path.is_file():
+        raise GencorresError(f"{spec}: neither a shape of {run.path} nor a file "
+                             f"(shapes: {', '.join(names[:6])}{' ...' if len(names) > 6 else ''})")
+    from gencorres_cli.io import check_shape
+
+    shape = read_shape(path)
+    problems = check_shape(shape)
+    if problems:
+        raise GencorresError(f"{path}: {'; '.join(problems)}")
+    t0 = time.perf_counter()
+    Y = fit_new(run, shape, device)
+    log.info("%s fitted in %.1f s", path, time.perf_counter() - t0)
+    F = read_shape(run.path / "shapes" / f"{names[0]}.ply").F
+    return shape.V, Y, F

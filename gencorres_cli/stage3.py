@@ -1,0 +1,244 @@
+"""Stage III over a run folder: the mesh generator on the template, regressed onto the stage II
+results, then refined by Chamfer to the inputs plus lambda_d r_d (paper section 6).
+
+    RUN/stage3/hierarchy.npz     the template's mesh hierarchy and its up/down operators
+    RUN/stage3/checkpoint.pt     generator, latents, optimizer, RNG states, log (for --resume)
+    RUN/stage3/loss.csv          one row per epoch: phase, loss, fit term, r_d, seconds
+    RUN/stage3/generator.pt      the finished generator and latents (what `match` loads)
+    RUN/stage3/shapes/NAME.ply   the generated mesh of NAME, template topology, input frame
+    RUN/stage3/maps/NAME.txt     for each vertex of NAME, its template vertex (0-based)
+    RUN/stage3/report.json       Chamfer to the inputs (% of height), stage II vs stage III
+
+The weight lambda_d is relative: at the first refinement epoch the r_d term is scaled to
+lambda_d times the Chamfer term (the two have unrelated units, and the paper's absolute
+weight depends on its data scaling), and that scale is then held fixed.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import time
+
+import numpy as np
+import torch
+
+from gencorres_cli import progress
+from gencorres_cli.errors import GencorresError
+from gencorres_cli.fsutil import atomic_path, write_json, write_npz, write_text
+from gencorres_cli.io import read_shape, write_map, write_ply
+from gencorres_cli.run import Run
+from gencorres_cli.stage1 import chamfer as chamfer_np
+from gencorres_cli.stage1 import pick_device
+
+log = logging.getLogger("gencorres")
+
+LOG_FIELDS = ["epoch", "phase", "loss", "fit", "r_d", "seconds"]
+
+
+def channels(c: dict) -> tuple:
+    w = c["width"]
+    return tuple([2 * w] + [w] * (c["levels"] - 2) + [max(w // 2, 2)])[:c["levels"]]
+
+
+def stage_done(run: Run) -> dict | None:
+    p = run.stage(3) / "report.json"
+    if (run.stage(3) / "done.json").is_file() and p.is_file():
+        return json.loads(p.read_text())
+    return None
+
+
+def _inputs(run: Run):
+    """Stage II results X (S, n, 3) and the input surface samples (normalized frame)."""
+    names = run.names()
+    st2 = run.stage(2)
+    if not (st2 / "report.json").is_file():
+        raise GencorresError(f"{run.path}: stage II is not finished (run `gencorres register`)")
+    X = []
+    for n in names:
+        with np.load(st2 / "fits" / f"{n}.npz") as f:
+            X.append(f["X"])
+    P = []
+    for n in names:
+        with np.load(run.stage(1) / "samples" / f"{n}.npz") as s:
+            P.append((s["surface"].astype(np.float64), float(s["height"])))
+    with np.load(st2 / "template.npz") as t:
+        V, F = t["V"], t["F"]
+    return names, np.stack(X), P, V, F
+
+
+def hierarchy(run: Run, V, F, levels: int) -> dict:
+    from models.mesh_generator import build_hierarchy, hierarchy_arrays, load_hierarchy
+
+    path = run.stage(3) / "hierarchy.npz"
+    if path.is_file():
+        h = load_hierarchy(path)
+        if len(h["up"]) == levels and len(h["V"][0]) == len(V):
+            return h
+    h = build_hierarchy(V, F, levels)
+    write_npz(path, **hierarchy_arrays(h))
+    return h
+
+
+def _write_log(path, rows):
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
+    from models.mesh_generator import to_torch_sparse
+    from models.regularizers import acap_hessian
+
+    return [to_torch_sparse(acap_hessian(y, F)).to(dev) for y in Y]
+
+
+def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
+    """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
+    from models.mesh_generator import MeshGenerator, chamfer, pca_init, r_d
+    from registration.arap import Nearest
+
+    c = cfg["stage3"]
+    dev = pick_device(device)
+    st = run.stage(3)
+    ckpt_path = st / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
+                             "start stage III over")
+    if c.get("threads"):
+        torch.set_num_threads(c["threads"])
+    torch.manual_seed(c["seed"])
+    names, X_init, P, V, F = _inputs(run)
+    S = len(names)
+    h = hierarchy(run, V, F, c["levels"])
+    Z0, mean, basis = pca_init(X_init, c["latent"])
+    gen = MeshGenerator(h, c["latent"], channels(c), mean, basis).to(dev)
+    Z = torch.nn.Parameter(torch.as_tensor(Z0, device=dev))
+    opt = torch.optim.Adam([{"params": gen.parameters(), "lr": c["lr"]},
+                            {"params": [Z], "lr": c["latent_lr"]}])
+    rng = np.random.default_rng(c["seed"])
+    tgen = torch.Generator().manual_seed(c["seed"])
+    epoch0, rows, rd_scale = 0, [], None
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        gen.load_state_dict(state["generator"])
+        with torch.no_grad():
+            Z.copy_(state["Z"])
+        opt.load_state_dict(state["optimizer"])
+        epoch0, rows, rd_scale = state["epoch"], state["log"], state["rd_scale"]
+        rng.bit_generator.state = state["numpy_rng"]
+        tgen.set_state(state["torch_gen"])
+        torch.set_rng_state(state["torch_rng"])
+        log.info("resuming stage III at epoch %d", epoch0)
+
+    Xt = torch.as_tensor(X_init, dtype=torch.float32, device=dev)  # (S, n, 3)
+    Pt = [torch.as_tensor(p, dtype=torch.float32, device=dev) for p, _ in P]  # (p, 3) each
+    near = [Nearest(p) for p, _ in P]
+    E1, E2 = c["regress_epochs"], c["refine_epochs"]
+    B = min(c["batch"], S)
+    L_acap = None
+    t0 = time.perf_counter()
+    bar = progress.bar(E1 + E2, "stage III", unit="epoch")
+    bar.update(epoch0)
+    for epoch in range(epoch0, E1 + E2):
+        phase = "regress" if epoch < E1 else "refine"
+        if phase == "refine" and (L_acap is None or (epoch - E1) % c["acap_every"] == 0):
+            with torch.no_grad():
+                Yall = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy()
+            L_acap = _acap_list(Yall.astype(np.float64), F, dev)
+        order = rng.permutation(S)
+        acc = {"loss": 0.0, "fit": 0.0, "r_d": 0.0}
+        steps = 0
+        for b0 in range(0, S, B):
+            idx = order[b0:b0 + B]
+            Y = gen(Z[idx])  # (b, n, 3)
+            if phase == "regress":
+                fit = ((Y - Xt[idx]) ** 2).sum(-1).mean()
+                reg = torch.zeros((), device=dev)
+                loss = fit
+            else:
+                fit = sum(chamfer(Y[k], Pt[i], near[i]) for k, i in enumerate(idx)) / len(idx)
+                reg = r_d(gen, Z[idx], Y, [L_acap[i] for i in idx], c["n_dirs"], c["fd_step"],
+                          c["norm"], tgen)
+                if rd_scale is None:  # lambda_d is relative to the Chamfer term
+                    rd_scale = float(fit.detach()) / max(float(reg.detach()), 1e-30)
+                loss = fit + c["lambda_d"] * rd_scale * reg
+                if c["anchor"]:
+                    loss = loss + c["anchor"] * ((Y - Xt[idx]) ** 2).sum(-1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            steps += 1
+            for k, v in (("loss", loss), ("fit", fit), ("r_d", reg)):
+                acc[k] += float(v.detach())
+        row = {"epoch": epoch + 1, "phase": phase, "seconds": round(time.perf_counter() - t0, 2)}
+        row.update({k: round(v / steps, 8) for k, v in acc.items()})
+        rows.append(row)
+        bar.set_postfix(phase=phase, fit=f"{row['fit']:.2e}")
+        bar.update(1)
+        last = epoch + 1 == E1 + E2
+        if (epoch + 1) % c["checkpoint_every"] == 0 or last:
+            with atomic_path(ckpt_path) as tmp:
+                torch.save({"generator": gen.state_dict(), "Z": Z.detach(),
+                            "optimizer": opt.state_dict(), "epoch": epoch + 1, "log": rows,
+                            "rd_scale": rd_scale, "numpy_rng": rng.bit_generator.state,
+                            "torch_gen": tgen.get_state(), "torch_rng": torch.get_rng_state(),
+                            "config": c}, tmp)
+            _write_log(st / "loss.csv", rows)
+    bar.close()
+    train_s = time.perf_counter() - t0
+    with atomic_path(st / "generator.pt") as tmp:
+        torch.save({"generator": gen.state_dict(), "Z": Z.detach().cpu(), "names": names,
+                    "config": c, "channels": channels(c)}, tmp)
+    with torch.no_grad():
+        Y = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy().astype(np.float64)
+    return finish(run, names, Y, X_init, P, F, train_s, c)
+
+
+def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
+    """Generated shapes and maps, and the Chamfer of stage II and III to the inputs."""
+    from registration.arap import Nearest
+
+    st = run.stage(3)
+    norm = run.normalization()
+    per = {}
+    entries = {e["name"]: e for e in run.inputs()["shapes"]}
+    for i, n in enumerate(names):
+        write_ply(st / "shapes" / f"{n}.ply", norm.to_input(Y[i]), F)
+        shape = read_shape(entries[n]["source"], n)
+        idx, _ = Nearest(Y[i])(norm.to_unit(shape.V))
+        write_map(st / "maps" / f"{n}.txt", idx)
+        p, height = P[i]
+        Pin = norm.to_input(p)
+        per[n] = {"chamfer_pct_height_stage2": 100 * chamfer_np(norm.to_input(X_init[i]), Pin)
+                  / height,
+                  "chamfer_pct_height": 100 * chamfer_np(norm.to_input(Y[i]), Pin) / height}
+    m2 = float(np.mean([v["chamfer_pct_height_stage2"] for v in per.values()]))
+    m3 = float(np.mean([v["chamfer_pct_height"] for v in per.values()]))
+    report = {"train_seconds": round(train_s, 1), "shapes": len(names),
+              "mean_chamfer_pct_height": m3, "mean_chamfer_pct_height_stage2": m2,
+              "per_shape": per, "config": c}
+    write_json(st / "report.json", report)
+    write_json(st / "done.json", {"epochs": c["regress_epochs"] + c["refine_epochs"]})
+    return report
+
+
+def load_generator(run: Run, device: str = "auto"):
+    """(generator, names, Z (S, d) tensor, template faces, hierarchy) of a finished stage III."""
+    from models.mesh_generator import MeshGenerator, load_hierarchy
+
+    st = run.stage(3)
+    if not (st / "done.json").is_file():
+        raise GencorresError(f"{run.path}: stage III is not finished (run `gencorres refine`)")
+    dev = pick_device(device)
+    state = torch.load(st / "generator.pt", map_location=dev, weights_only=False)
+    h = load_hierarchy(st / "hierarchy.npz")
+    gen = MeshGenerator(h, state["config"]["latent"], state["channels"]).to(dev)
+    gen.load_state_dict(state["generator"])
+    gen.eval()
+    return gen, state["names"], state["Z"].to(dev), h["F"][0], state["config"]
+

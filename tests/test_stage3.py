@@ -1,0 +1,117 @@
+"""The mesh generator's pieces: barycentric lookups, the hierarchy, Chebyshev filters, the PCA
+start, the Chamfer term and r_d's known answers."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import grid, sphere
+
+from geometry.mesh import barycentric_matrix, closest_barycentric, unique_edges
+from models.mesh_generator import (
+    ChebConv,
+    MeshGenerator,
+    build_hierarchy,
+    chamfer,
+    hierarchy_arrays,
+    load_hierarchy,
+    pca_init,
+    r_d,
+    scaled_laplacian,
+    to_torch_sparse,
+)
+from models.regularizers import acap_hessian
+from registration.arap import Nearest
+
+
+def test_closest_barycentric_reproduces_points_on_the_mesh():
+    V, F = sphere(resolution=12)
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, len(F), 200)
+    w = rng.dirichlet(np.ones(3), 200)
+    Q = np.einsum("nc,ncd->nd", w, V[F[f]])
+    face, W = closest_barycentric(V, F, Q)
+    assert np.allclose(np.einsum("nc,ncd->nd", W, V[F[face]]), Q, atol=1e-5)
+    M = barycentric_matrix(V, F, Q)
+    assert np.allclose(M.sum(axis=1), 1.0) and np.allclose(M @ V, Q, atol=1e-5)
+
+
+def test_hierarchy_levels_operators_and_round_trip(tmp_path):
+    V, F = sphere(resolution=40)
+    h = build_hierarchy(V, F, levels=3)
+    n = [len(v) for v in h["V"]]
+    assert n[0] == len(V) and all(a > b for a, b in zip(n, n[1:]))
+    for k, (U, D) in enumerate(zip(h["up"], h["down"], strict=True)):
+        assert U.shape == (n[k], n[k + 1]) and D.shape == (n[k + 1], n[k])
+        assert np.allclose(U.sum(axis=1), 1.0) and U.min() >= 0
+        # a coarse mesh's interpolation of its own vertices lands near the fine vertices
+        E = unique_edges(h["F"][k + 1])
+        edge = np.linalg.norm(h["V"][k + 1][E[:, 0]] - h["V"][k + 1][E[:, 1]], axis=1).mean()
+        assert np.abs(U @ h["V"][k + 1] - h["V"][k]).max() < edge
+        assert h["F"][k + 1].max() < n[k + 1]  # no dangling vertices
+    np.savez(tmp_path / "h.npz", **hierarchy_arrays(h))
+    back = load_hierarchy(tmp_path / "h.npz")
+    assert all(np.array_equal(a, b) for a, b in zip(back["V"], h["V"], strict=True))
+    assert all((a != b).nnz == 0 for a, b in zip(back["up"], h["up"], strict=True))
+
+
+def test_chebyshev_conv_is_the_matrix_polynomial():
+    V, F = grid(6)
+    Lt = scaled_laplacian(len(V), F).toarray()
+    assert np.linalg.eigvalsh(Lt).min() >= -1 - 1e-9  # spectrum in [-1, 1]
+    conv = ChebConv(2, 3, K=4)
+    x = torch.randn(2, len(V), 2)
+    y = conv(x, to_torch_sparse(scaled_laplacian(len(V), F)))
+    T = [np.eye(len(V)), Lt]
+    for _ in range(2, 4):
+        T.append(2 * Lt @ T[-1] - T[-2])
+    W = conv.weight.detach().numpy()
+    ref = sum(np.einsum("ij,bjc,cd->bid", T[k], x.numpy(), W[k]) for k in range(4))
+    ref = ref + conv.bias.detach().numpy()
+    assert np.allclose(y.detach().numpy(), ref, atol=1e-5)
+
+
+def test_pca_start_reproduces_the_targets():
+    V, F = sphere(resolution=16)
+    rng = np.random.default_rng(1)
+    X = np.stack([V * rng.uniform(0.8, 1.2, 3) + rng.normal(0, 0.01, V.shape)
+                  for _ in range(5)])
+    Z, mean, basis = pca_init(X, d=6)
+    assert Z.shape == (5, 6) and np.allclose(Z[:, 4:], 0)
+    assert np.allclose(mean + np.einsum("sd,dnc->snc", Z, basis), X, atol=1e-5)
+    h = build_hierarchy(V, F, levels=2)
+    gen = MeshGenerator(h, 6, (8, 4), mean, basis)
+    with torch.no_grad():
+        Y = gen(torch.as_tensor(Z)).numpy()
+    assert np.abs(Y - X).max() < 0.02  # the convolution head starts near zero
+
+
+def test_chamfer_is_zero_on_identical_sets_and_carries_gradients():
+    V, _ = sphere(resolution=10)
+    P = torch.as_tensor(V, dtype=torch.float32)
+    near = Nearest(V)
+    assert float(chamfer(P.clone(), P, near)) == pytest.approx(0.0, abs=1e-12)
+    Y = (P * 1.1).requires_grad_(True)
+    loss = chamfer(Y, P, near)
+    loss.backward()
+    assert float(loss.detach()) > 0 and Y.grad.abs().sum() > 0
+
+
+def _linear_generator(V0, directions):
+    """m(z) = V0 + sum_k z_k D_k: the Jacobian's columns are the fields D_k."""
+    V0t = torch.as_tensor(V0, dtype=torch.float32)
+    D = torch.as_tensor(np.stack(directions), dtype=torch.float32)  # (d, n, 3)
+    return lambda z: V0t + torch.einsum("bd,dnc->bnc", z, D)
+
+
+def test_r_d_vanishes_on_similarities_and_not_on_stretches():
+    V, F = sphere(resolution=12)
+    omega = np.array([0.3, -0.5, 0.8])
+    sim = [np.cross(omega, V), V, np.tile([1.0, 2.0, 0.0], (len(V), 1))]  # rotate, scale, move
+    L = [to_torch_sparse(acap_hessian(V, F))]
+    z = torch.zeros(1, 3)
+    Y = torch.as_tensor(V, dtype=torch.float32)[None]
+    g = torch.Generator().manual_seed(0)
+    e_sim = float(r_d(_linear_generator(V, sim), z, Y, L, n_dirs=4, generator_rng=g))
+    stretch = [V * np.array([1.0, 0.0, 0.0])] * 3
+    e_str = float(r_d(_linear_generator(V, stretch), z, Y, L, n_dirs=4, generator_rng=g))
+    assert e_sim < 1e-4 * e_str and e_str > 0
