@@ -584,8 +584,10 @@ def refine(run_dir, resume, force, device):
 @click.option("--arap-only", is_flag=True, help="Ablation: L_bar = L_arap (no ACAP term).")
 @click.option("--implicit-only", is_flag=True,
               help="Ablation: stop after stage II (the paper's GenCorres-Imp).")
+@click.option("--epochs", type=click.IntRange(1), default=None,
+              help="Override the stage I epochs of the profile (a shorter demo run).")
 def fit(scans, out, profile, config_file, template_file, resume, force, device, workers,
-        no_geo, no_cycle, arap_only, implicit_only):
+        no_geo, no_cycle, arap_only, implicit_only, epochs):
     """Correspond every shape of SCANS: stages I (implicit generator), II (template fitting
     along its latent lines) and III (mesh generator), skipping what is finished.
 
@@ -608,6 +610,8 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
         over["cycle"] = False
     if arap_only:
         over["arap_only"] = True
+    if epochs:
+        over["epochs"] = epochs
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
     stored = out / "config.toml"
@@ -712,6 +716,57 @@ def match(a, b, out, run_dir, device):
 
         write_map(out, idx)
     echo(f"wrote {out}: {len(idx)} vertices of {a} -> vertices of {b}")
+
+
+# ----------------------------------------------------------------------------- show
+
+@cli.command()
+@click.argument("run_dir", metavar="RUN", type=click.Path(exists=True, file_okay=False,
+                                                          path_type=Path))
+@click.argument("names", nargs=-1)
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The PNG file to write.")
+@click.option("--max", "max_shapes", type=click.IntRange(1), default=6, show_default=True,
+              help="Shapes shown when no NAMES are given (spread over the run).")
+def show(run_dir, names, out, max_shapes):
+    """Picture of a fitted run: the template and the input shapes NAMES side by side, the
+    template's smooth colours carried onto each input through its map (RUN/maps/NAME.txt).
+    A good correspondence shows the same colours on the same body parts in every pose; an
+    error shows as a seam or a foreign patch. Headless (matplotlib)."""
+    from gencorres_cli.fsutil import atomic_path
+    from gencorres_cli.io import read_map, read_shape
+    from gencorres_cli.render import mesh_strip_png, template_colors
+    from gencorres_cli.run import Run
+
+    run = Run(run_dir)
+    all_names = run.names()
+    if not (run.path / "maps").is_dir():
+        raise GencorresError(f"{run_dir}: no RUN/maps/ yet; finish `gencorres fit` first")
+    unknown = [n for n in names if n not in all_names]
+    if unknown:
+        raise click.BadParameter(f"not shapes of {run_dir}: {', '.join(unknown)}")
+    if not names:
+        pick = np.unique(np.linspace(0, len(all_names) - 1, min(max_shapes, len(all_names)))
+                         .round().astype(int))
+        names = [all_names[i] for i in pick]
+    tmpl = read_shape(run.stage(2) / "template.ply")
+    colors = template_colors(tmpl.V)
+    meshes, cols, titles = [(tmpl.V, tmpl.F)], [colors], ["template"]
+    entries = {e["name"]: e for e in run.inputs()["shapes"]}
+    for n in names:
+        shape = read_shape(entries[n]["source"], n)
+        m = read_map(run.path / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
+        if shape.F is None:  # a point cloud: show its generated mesh, coloured as the template
+            gen = read_shape(run.path / "shapes" / f"{n}.ply")
+            meshes.append((gen.V, gen.F))
+            cols.append(colors)
+        else:
+            meshes.append((shape.V, shape.F))
+            cols.append(colors[m])
+        titles.append(n)
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(mesh_strip_png(meshes, titles, colors=cols))
+    echo(f"wrote {out}: the template and {len(names)} shapes")
 
 
 # ----------------------------------------------------------------------------- entry point

@@ -56,6 +56,7 @@ _STAGE2 = {
     "max_residual": 0.5,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.9,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.12,  # quality test: mean |log edge-length ratio| from the template
+    "direct": True,  # also fit straight to the input; keep whichever fit scores better
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }
 
@@ -63,7 +64,7 @@ _STAGE3_QUICK = {
     "latent": 32,  # auto-decoder code dimension
     "width": 32,  # Chebyshev channels (coarse to fine: 2w, w, w, w/2)
     "levels": 4,  # coarser levels of the template (the paper: 4)
-    "regress_epochs": 400,  # regression onto the stage II results (the paper's init)
+    "regress_epochs": 100,  # regression onto the stage II results (the paper's init)
     "refine_epochs": 300,  # Chamfer to the inputs + lambda_d r_d
     "batch": 8,
     "lr": 1e-3,

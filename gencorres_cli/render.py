@@ -52,3 +52,12 @@ def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int = 2,
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+def template_colors(V: np.ndarray, bands: float = 1.5) -> np.ndarray:
+    """A smooth colour field on the template (n, 3) -> RGB (n, 3) in [0, 1]: each channel a
+    slow sine of one normalized coordinate, so that a wrong correspondence shows as a seam or
+    a patch of foreign colour."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    t = (V - lo) / np.maximum(hi - lo, 1e-12)  # (n, 3) in [0, 1]
+    return 0.15 + 0.7 * (0.5 + 0.5 * np.sin(2 * np.pi * bands * t + np.array([0.0, 2.1, 4.2])))

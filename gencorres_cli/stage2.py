@@ -67,7 +67,18 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
     T = cfg["steps"]
     path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
                           cfg["path_faces"], dev) for j in range(1, T + 1)]
-    return guided_fit(V, F, start, path, target)
+    res, missing = guided_fit(V, F, start, path, target)
+    if cfg.get("direct", True):  # also straight from the start; keep the better fit
+        from registration.arap import arap_icp
+        from registration.guided import FINAL_SCHEDULE, fit_score
+
+        direct = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
+        edge = mean_edge_length(V, F)
+        if fit_score(direct, edge) < fit_score(res, edge):
+            log.info("the direct fit beats the path-guided one (%.3f < %.3f)",
+                     fit_score(direct, edge), fit_score(res, edge))
+            return direct, 0
+    return res, missing
 
 
 # ----------------------------------------------------------------------------- workers
@@ -174,7 +185,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     from registration.guided import Quality, knn_graph, path_to, shortest_path_parents
 
     st = run.stage(2)
-    if not (st / "template.npz").is_file():
+    if not (st / "template.json").is_file():  # written last: the template is complete
         choose_template(run, cfg, template_file, device)
     with np.load(st / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]

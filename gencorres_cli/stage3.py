@@ -122,7 +122,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
                             {"params": [Z], "lr": c["latent_lr"]}])
     rng = np.random.default_rng(c["seed"])
     tgen = torch.Generator().manual_seed(c["seed"])
-    epoch0, rows, rd_scale = 0, [], None
+    epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
     if resume and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location=dev, weights_only=False)
         gen.load_state_dict(state["generator"])
@@ -130,6 +130,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             Z.copy_(state["Z"])
         opt.load_state_dict(state["optimizer"])
         epoch0, rows, rd_scale = state["epoch"], state["log"], state["rd_scale"]
+        acap_meshes = state["acap_meshes"]
         rng.bit_generator.state = state["numpy_rng"]
         tgen.set_state(state["torch_gen"])
         torch.set_rng_state(state["torch_rng"])
@@ -140,7 +141,9 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     near = [Nearest(p) for p, _ in P]
     E1, E2 = c["regress_epochs"], c["refine_epochs"]
     B = min(c["batch"], S)
-    L_acap = None
+    # L_acap of the generated meshes, held fixed between refreshes (kept in the checkpoint so
+    # that a resumed run is the same run)
+    L_acap = None if acap_meshes is None else _acap_list(acap_meshes, F, dev)
     t0 = time.perf_counter()
     bar = progress.bar(E1 + E2, "stage III", unit="epoch")
     bar.update(epoch0)
@@ -148,8 +151,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         phase = "regress" if epoch < E1 else "refine"
         if phase == "refine" and (L_acap is None or (epoch - E1) % c["acap_every"] == 0):
             with torch.no_grad():
-                Yall = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy()
-            L_acap = _acap_list(Yall.astype(np.float64), F, dev)
+                acap_meshes = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy()
+            L_acap = _acap_list(acap_meshes.astype(np.float64), F, dev)
         order = rng.permutation(S)
         acc = {"loss": 0.0, "fit": 0.0, "r_d": 0.0}
         steps = 0
@@ -185,7 +188,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             with atomic_path(ckpt_path) as tmp:
                 torch.save({"generator": gen.state_dict(), "Z": Z.detach(),
                             "optimizer": opt.state_dict(), "epoch": epoch + 1, "log": rows,
-                            "rd_scale": rd_scale, "numpy_rng": rng.bit_generator.state,
+                            "rd_scale": rd_scale, "acap_meshes": acap_meshes,
+                            "numpy_rng": rng.bit_generator.state,
                             "torch_gen": tgen.get_state(), "torch_rng": torch.get_rng_state(),
                             "config": c}, tmp)
             _write_log(st / "loss.csv", rows)

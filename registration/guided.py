@@ -38,6 +38,13 @@ class Quality:
                 and r.distortion <= self.max_distortion)
 
 
+def fit_score(r: ArapResult, edge: float) -> float:
+    """Lower is better: residual in mean edge lengths, plus the share of vertices without a
+    target, plus distortion. Used to choose between two fits of the same template to the
+    same target."""
+    return r.residual / edge + (1.0 - r.coverage) + r.distortion
+
+
 def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
                target: tuple, rest: np.ndarray | None = None, step_iters: int = 5):
     """Carry the template (rest vertices ``V`` (n,3), faces F), currently at ``start`` (n,3),

@@ -39,7 +39,7 @@ def test_hierarchy_levels_operators_and_round_trip(tmp_path):
     V, F = sphere(resolution=40)
     h = build_hierarchy(V, F, levels=3)
     n = [len(v) for v in h["V"]]
-    assert n[0] == len(V) and all(a > b for a, b in zip(n, n[1:]))
+    assert n[0] == len(V) and all(a > b for a, b in zip(n[:-1], n[1:], strict=True))
     for k, (U, D) in enumerate(zip(h["up"], h["down"], strict=True)):
         assert U.shape == (n[k], n[k + 1]) and D.shape == (n[k + 1], n[k])
         assert np.allclose(U.sum(axis=1), 1.0) and U.min() >= 0

@@ -1,0 +1,90 @@
+"""Fault injection: `gencorres fit` killed with SIGKILL at random moments of every stage,
+resumed each time, must end with every file whole and the same results as a run that was
+never interrupted (same seed, same configuration: exactly, on CPU)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import sphere
+
+from gencorres_cli.io import read_map, read_shape, write_off
+
+KILLS = 10
+
+
+def _fit(scans, run, timeout=None):
+    cmd = [sys.executable, "-m", "gencorres_cli", "-q", "fit", str(scans), "--out", str(run),
+           "--profile", "tiny", "--workers", "1", "--resume"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _check_whole(run):
+    """Every file the run holds parses; no temporary file is left that looks final."""
+    for p in run.rglob("*"):
+        if not p.is_file() or p.name == ".lock":
+            continue
+        assert ".part" not in p.name or p.name.startswith("."), p
+        if p.name.startswith("."):
+            continue  # a temporary of a killed write: never read, replaced on resume
+        if p.suffix == ".json":
+            json.loads(p.read_text())
+        elif p.suffix == ".npz":
+            with np.load(p) as z:
+                [z[k] for k in z.files]
+        elif p.suffix == ".ply":
+            read_shape(p)
+        elif p.suffix == ".pt":
+            import torch
+
+            torch.load(p, weights_only=False)
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fault_scans")
+    V, F = sphere(resolution=16)
+    for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
+        write_off(d / f"e{k}.off", V * np.array(axes) * 30.0, F)
+    return d
+
+
+def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
+    ref = tmp_path / "ref"
+    t0 = time.perf_counter()
+    p = _fit(scans, ref)
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out.decode()
+    total = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    kills, rounds = 0, 0
+    while kills < KILLS:  # rounds of: kill, resume, kill, ... until a fit completes
+        rounds += 1
+        run = tmp_path / f"killed{rounds}"
+        for _attempt in range(60):
+            p = _fit(scans, run)
+            try:
+                p.wait(timeout=float(rng.uniform(0.05, 0.4)) * total)
+            except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGKILL)
+                p.wait()
+                kills += 1
+                _check_whole(run)
+                continue
+            out = p.stdout.read().decode()
+            assert p.returncode == 0, out
+            break
+        _check_whole(run)
+        for n in (f"e{k}" for k in range(4)):
+            assert np.array_equal(read_map(ref / "maps" / f"{n}.txt"),
+                                  read_map(run / "maps" / f"{n}.txt")), n
+            assert np.array_equal(read_shape(ref / "shapes" / f"{n}.ply").V,
+                                  read_shape(run / "shapes" / f"{n}.ply").V), n
+        assert not (run / ".lock").exists()
+        assert rounds < 6

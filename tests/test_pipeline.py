@@ -1,0 +1,95 @@
+"""The whole pipeline on six synthetic humans with the tiny profile: fit (and its skipping),
+match between run shapes and between new files, eval against the ground truth, and the
+maps beating the rigid baseline on the same pairs."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from gencorres_cli.cli import cli
+from gencorres_cli.io import read_map, read_shape, write_off
+
+
+def invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def fitted(synth_set, tmp_path_factory):
+    run = tmp_path_factory.mktemp("fit") / "run"
+    res = invoke("-q", "fit", synth_set / "off", "--out", run, "--profile", "tiny",
+                 "--workers", "2")
+    assert res.exit_code == 0, res.output
+    return run
+
+
+def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
+    names = sorted(p.stem for p in (synth_set / "off").glob("*.off"))
+    report = json.loads((fitted / "report.json").read_text())
+    assert report["outputs_from"] == "stage3" and report["shapes"] == len(names)
+    tmpl = read_shape(fitted / "stage2" / "template.ply")
+    for n in names:
+        shape = read_shape(synth_set / "off" / f"{n}.off")
+        gen = read_shape(fitted / "shapes" / f"{n}.ply")
+        assert np.array_equal(gen.F, tmpl.F)  # template topology
+        m = read_map(fitted / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
+        assert len(m) == len(shape.V)
+    assert {"stage1", "stage2", "stage3"} <= set(report["seconds"])
+    before = (fitted / "stage3" / "generator.pt").stat().st_mtime_ns
+    res = invoke("fit", synth_set / "off", "--out", fitted)
+    assert res.exit_code == 0, res.output
+    assert res.output.count("done before, skipped") == 3
+    assert (fitted / "stage3" / "generator.pt").stat().st_mtime_ns == before
+
+
+def test_fit_refuses_another_configuration(fitted, synth_set):
+    res = CliRunner().invoke(cli, ["fit", str(synth_set / "off"), "--out", str(fitted),
+                                   "--profile", "quick"])
+    assert res.exit_code != 0 and "another configuration" in str(res.exception)
+
+
+def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
+    a, b = "anny_000", "anny_003"
+    VA = read_shape(synth_set / "off" / f"{a}.off").V
+    VB = read_shape(synth_set / "off" / f"{b}.off")
+    out = tmp_path / "a2b.txt"
+    res = invoke("-q", "match", a, b, out, "--model", fitted)
+    assert res.exit_code == 0, res.output
+    m = read_map(out, len(VA), len(VB.V))
+    assert len(m) == len(VA) and m.min() >= 0 and m.max() < len(VB.V)
+    # new files: a moved, slightly noisy copy of each, under names the run does not know
+    rng = np.random.default_rng(0)
+    for src, dst in ((a, "new_a"), (b, "new_b")):
+        s = read_shape(synth_set / "off" / f"{src}.off")
+        write_off(tmp_path / f"{dst}.off", s.V + rng.normal(0, 1e-4, s.V.shape) + 0.01, s.F)
+    out2 = tmp_path / "new.npy"
+    res = invoke("-q", "match", tmp_path / "new_a.off", tmp_path / "new_b.off", out2,
+                 "--model", fitted)
+    assert res.exit_code == 0, res.output
+    m2 = np.load(out2)
+    assert m2.shape == (len(VA),) and m2.min() >= 0 and m2.max() < len(VB.V)
+    res = CliRunner().invoke(cli, ["match", "nobody", b, str(out), "--model", str(fitted)])
+    assert res.exit_code != 0 and "neither a shape of" in str(res.exception)
+
+
+def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
+    from benchmarks.baselines import rigid_icp
+    from eval.protocol import make_pairs, score_pairs, summarize
+    from gencorres_cli.dataset import load_gt
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    res = invoke("-q", "eval", run, "--gt", synth_set)
+    assert res.exit_code == 0, res.output
+    ours = json.loads((run / "eval" / "all_pairs" / "report.json").read_text())
+    assert ours["pairs"] == 15
+    pairs = make_pairs(sorted(ours["shapes"]), "190")
+    meshes, gt = load_gt(synth_set, sorted({n for p in pairs for n in p}))
+    maps = {(Y, X): rigid_icp(*meshes[Y], *meshes[X]) for Y, X in pairs}
+    rigid = summarize(score_pairs(meshes, gt, maps, "heat"), pairs)
+    assert ours["mean_x100"] < rigid["mean_x100"], (ours["mean_x100"], rigid["mean_x100"])
+    t2a = json.loads((run / "eval" / "template_to_all" / "report.json").read_text())
+    assert t2a["pairs"] == 5
