@@ -36,7 +36,13 @@ def cli(verbose: int, quiet: bool, debug: bool):
     \b
     Typical session:
       gencorres inspect scans/                  check every file before any work
+      gencorres fit scans/ --out run/           stages I, II, III; run/shapes, run/maps
+      gencorres match a b a2b.txt --model run/  the map between two shapes (or new files)
+      gencorres show run/ --out show.png        the correspondences as colours
+    \b
+    With ground truth:
       gencorres synth data/ --n 20 --seed 0     make a ground-truth set of humans
+      gencorres eval run/ --gt data/            template-to-all and all-pairs errors
       gencorres eval faust data/ --maps maps/   score map files Y__X.txt
 
     Run `gencorres COMMAND --help` for the options of each command.
@@ -210,13 +216,32 @@ def _score(data: Path, mapdir: Path, pair_list: list, geodesics: str, out: Path,
     all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
     with atomic_path(out / "curve.png") as tmp:
         tmp.write_bytes(curve_png({label: all_err}, f"{data.name}: {len(pair_list)} pairs"))
+    _worst_pairs_png(out / "worst_pairs.png", errors, pair_list, meshes, gt)
     line = (f"mean {summary['mean_x100']:.2f}  median {summary['median_x100']:.2f}  "
             f"share > 10: {100 * summary['share_above_10']:.1f}%")
     if "mean_cm" in summary:
         line += f"  (mean {summary['mean_cm']:.2f} cm)"
     echo(line)
-    echo(f"report: {out}/report.json, pairs.csv, curve.png")
+    echo(f"report: {out}/report.json, pairs.csv, curve.png, worst_pairs.png")
     return summary
+
+
+def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt: dict,
+                     k: int = 4):
+    """Heat-maps of the per-sample error on the source shape of the k worst pairs (black:
+    right, yellow: 10 x100 or more wrong)."""
+    from gencorres_cli.fsutil import atomic_path
+    from gencorres_cli.render import error_colors, mesh_strip_png
+
+    worst = sorted(pair_list, key=lambda p: -float(errors[p]["err"].mean()))[:k]
+    shown, cols, titles = [], [], []
+    for Y, X in worst:
+        V, F = meshes[Y]
+        shown.append((V, F))
+        cols.append(error_colors(V, gt[Y], errors[(Y, X)]["err"] * 100, vmax=10.0))
+        titles.append(f"{Y} -> {X}: {100 * errors[(Y, X)]['err'].mean():.1f}")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(mesh_strip_png(shown, titles, colors=cols))
 
 
 def _pairs_from_spec(chosen: list, pairs: str, names: list):

@@ -61,3 +61,17 @@ def template_colors(V: np.ndarray, bands: float = 1.5) -> np.ndarray:
     lo, hi = V.min(axis=0), V.max(axis=0)
     t = (V - lo) / np.maximum(hi - lo, 1e-12)  # (n, 3) in [0, 1]
     return 0.15 + 0.7 * (0.5 + 0.5 * np.sin(2 * np.pi * bands * t + np.array([0.0, 2.1, 4.2])))
+
+
+def error_colors(V: np.ndarray, sample_vertices: np.ndarray, err: np.ndarray,
+                 vmax: float) -> np.ndarray:
+    """Per-vertex RGB (n, 3) of a heat-map: every vertex takes the error of the nearest
+    ground-truth sample (samples at vertices ``sample_vertices`` (K,), errors (K,)), on the
+    'inferno' scale from 0 to ``vmax``."""
+    import matplotlib
+
+    from registration.arap import Nearest
+
+    idx, _ = Nearest(V[sample_vertices])(V)
+    t = np.clip(err[idx] / max(vmax, 1e-12), 0.0, 1.0)
+    return matplotlib.colormaps["inferno"](0.1 + 0.85 * t)[:, :3]

@@ -125,6 +125,7 @@ def test_eval_faust_command_on_a_tiny_set(tmp_path):
     report = json.loads((maps / "eval" / "report.json").read_text())
     assert report["mean_x100"] == 0.0 and report["pairs"] == 1
     assert (maps / "eval" / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert (maps / "eval" / "worst_pairs.png").read_bytes()[:4] == b"\x89PNG"
     assert (maps / "eval" / "pairs.csv").read_text().startswith("source,target")
     (maps / "a__b.txt").unlink()
     res = CliRunner().invoke(cli, ["eval", "faust", str(data), "--maps", str(maps)])

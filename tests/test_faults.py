@@ -88,3 +88,5 @@ def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
                                   read_shape(run / "shapes" / f"{n}.ply").V), n
         assert not (run / ".lock").exists()
         assert rounds < 6
+    print(f"fault injection: {kills} kills over {rounds} rounds; every round resumed to the "
+          "uninterrupted run's maps and shapes")

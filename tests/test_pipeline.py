@@ -93,3 +93,27 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     assert ours["mean_x100"] < rigid["mean_x100"], (ours["mean_x100"], rigid["mean_x100"])
     t2a = json.loads((run / "eval" / "template_to_all" / "report.json").read_text())
     assert t2a["pairs"] == 5
+
+
+def test_show_draws_the_template_and_the_shapes(fitted, tmp_path):
+    out = tmp_path / "show.png"
+    res = invoke("-q", "show", fitted, "anny_000", "anny_002", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "the template and 2 shapes" in res.output
+
+
+def test_fit_refuses_bad_files_before_any_work(synth_set, tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    good = (synth_set / "off" / "anny_000.off").read_text()
+    (scans / "good.off").write_text(good)
+    (scans / "cut.off").write_text(good[: len(good) // 3])
+    (scans / "empty.off").write_text("")
+    np.save(scans / "nan.npy", np.full((200, 3), np.nan))
+    run = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["fit", str(scans), "--out", str(run)])
+    assert res.exit_code != 0
+    msg = str(res.exception)
+    assert all(n in msg for n in ("cut.off", "empty.off", "nan.npy")), msg
+    assert not (run / "stage1").exists()
