@@ -46,6 +46,19 @@ def _check_whole(run):
             torch.load(p, weights_only=False)
 
 
+def _stage_of(run):
+    """The stage a killed fit was in, from the markers each stage writes when it is done."""
+    if not (run / "inputs.json").is_file():
+        return "start"
+    if not (run / "stage1" / "done.json").is_file():
+        return "I"
+    if not (run / "stage2" / "report.json").is_file():
+        return "II"
+    if not (run / "stage3" / "done.json").is_file():
+        return "III"
+    return "outputs"
+
+
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     d = tmp_path_factory.mktemp("fault_scans")
@@ -64,17 +77,19 @@ def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
     total = time.perf_counter() - t0
     rng = np.random.default_rng(0)
     kills, rounds = 0, 0
+    hit = {"start": 0, "I": 0, "II": 0, "III": 0, "outputs": 0}
     while kills < KILLS:  # rounds of: kill, resume, kill, ... until a fit completes
         rounds += 1
         run = tmp_path / f"killed{rounds}"
         for _attempt in range(60):
             p = _fit(scans, run)
             try:
-                p.wait(timeout=float(rng.uniform(0.05, 0.4)) * total)
+                p.wait(timeout=float(rng.uniform(0.1, 0.6)) * total)
             except subprocess.TimeoutExpired:
                 p.send_signal(signal.SIGKILL)
                 p.wait()
                 kills += 1
+                hit[_stage_of(run)] += 1
                 _check_whole(run)
                 continue
             out = p.stdout.read().decode()
@@ -88,5 +103,6 @@ def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
                                   read_shape(run / "shapes" / f"{n}.ply").V), n
         assert not (run / ".lock").exists()
         assert rounds < 6
-    print(f"fault injection: {kills} kills over {rounds} rounds; every round resumed to the "
-          "uninterrupted run's maps and shapes")
+    print(f"fault injection: {kills} kills over {rounds} rounds (by stage: {hit}); every "
+          "round resumed to the uninterrupted run's maps and shapes")
+    assert hit["I"] and hit["II"] and hit["III"], hit
