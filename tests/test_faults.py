@@ -106,3 +106,39 @@ def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
     print(f"fault injection: {kills} kills over {rounds} rounds (by stage: {hit}); every "
           "round resumed to the uninterrupted run's maps and shapes")
     assert hit["I"] and hit["II"] and hit["III"], hit
+
+
+@pytest.mark.parametrize("err", [(28, "No space left on device"), (13, "Permission denied")])
+def test_a_failing_disk_stops_cleanly_and_the_run_resumes(scans, tmp_path, monkeypatch, err,
+                                                          capsys):
+    import errno
+
+    from click.testing import CliRunner
+
+    from gencorres_cli import fsutil
+    from gencorres_cli.cli import cli, main
+
+    run = tmp_path / "run"
+    real = fsutil.os.replace
+    calls = {"n": 0}
+
+    def failing_replace(src, dst):
+        calls["n"] += 1
+        if calls["n"] > 12:  # somewhere inside stage I's files
+            raise OSError(err[0], err[1])
+        return real(src, dst)
+
+    monkeypatch.setattr(fsutil.os, "replace", failing_replace)
+    args = ["fit", str(scans), "--out", str(run), "--profile", "tiny", "--workers", "1"]
+    with pytest.raises(SystemExit) as exc:
+        main(["-q", *args])
+    assert exc.value.code == 1
+    msg = capsys.readouterr().err
+    assert "cannot write" in msg and err[1] in msg and "Traceback" not in msg, msg
+    monkeypatch.setattr(fsutil.os, "replace", real)
+    assert err[0] in (errno.ENOSPC, errno.EACCES)
+    _check_whole(run)
+    assert not [p for p in run.rglob(".*.part*")]  # the failed temporary was removed
+    res = CliRunner().invoke(cli, ["-q", *args, "--resume"])
+    assert res.exit_code == 0, res.output
+    assert len(list((run / "maps").glob("*.txt"))) == 4
