@@ -91,10 +91,10 @@ def _write_log(path, rows):
 
 
 def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
-    from models.mesh_generator import to_torch_sparse
+    """L_acap (3n, 3n) of each generated mesh Y (S, n, 3), scipy CSR."""
     from models.regularizers import acap_hessian
 
-    return [to_torch_sparse(acap_hessian(y, F)).to(dev) for y in Y]
+    return [acap_hessian(y, F) for y in Y]
 
 
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:

@@ -212,11 +212,34 @@ def chamfer(Y: torch.Tensor, P: torch.Tensor, nearest_P, normals_Y=None) -> torc
     return ((Y - P[iy]) ** 2).sum(-1).mean() + ((P - Y[ip]) ** 2).sum(-1).mean()
 
 
+class _Quadratic(torch.autograd.Function):
+    """Per column k of X (m, c): X_k^T L X_k for a fixed symmetric scipy matrix L (m, m);
+    the gradient is 2 L X. scipy's CSR product is several times faster than torch's sparse
+    COO product here, and L needs no gradient."""
+
+    @staticmethod
+    def forward(ctx, X, L):
+        Xn = X.detach().cpu().double().numpy()
+        LX = L @ Xn  # (m, c)
+        ctx.save_for_backward(torch.as_tensor(LX, dtype=X.dtype, device=X.device))
+        return torch.as_tensor((Xn * LX).sum(axis=0), dtype=X.dtype, device=X.device)
+
+    @staticmethod
+    def backward(ctx, g):
+        (LX,) = ctx.saved_tensors
+        return 2.0 * LX * g[None, :], None
+
+
+def quadratic_form(X: torch.Tensor, L) -> torch.Tensor:
+    """(m, c) tensor, scipy (m, m) symmetric -> (c,) values X_k^T L X_k, differentiable in X."""
+    return _Quadratic.apply(X, L)
+
+
 def r_d(generator: MeshGenerator, z: torch.Tensor, Y: torch.Tensor, L_acap: list,
         n_dirs: int = 2, h: float = 1e-2, norm: str = "trace",
         generator_rng: torch.Generator | None = None) -> torch.Tensor:
     """r_d (``Eq:Explicit:Regu``) at latents z (B, d) whose meshes are Y (B, n, 3), with the
-    ACAP Hessians L_acap (B torch sparse (3n, 3n), of the meshes m(z), held fixed).
+    ACAP Hessians L_acap (B scipy sparse (3n, 3n), of the meshes m(z), held fixed).
 
     ``trace``: mean over v of v^T J^T L J v (E over the unit sphere of directions: Tr / d).
     ``nuclear``: the same with each direction's energy square-rooted (sum sqrt eig when the
@@ -228,7 +251,6 @@ def r_d(generator: MeshGenerator, z: torch.Tensor, Y: torch.Tensor, L_acap: list
     Jv = ((Yp - Y[None]) / h).reshape(n_dirs, B, -1)  # (n_dirs, B, 3n)
     total = z.new_zeros(())
     for b in range(B):
-        LJv = torch.sparse.mm(L_acap[b], Jv[:, b].T)  # (3n, n_dirs)
-        e = (Jv[:, b].T * LJv).sum(0)  # (n_dirs,)
+        e = quadratic_form(Jv[:, b].T, L_acap[b])  # (n_dirs,)
         total = total + (e.clamp_min(0).sqrt().mean() if norm == "nuclear" else e.mean())
     return total / B

@@ -107,7 +107,7 @@ def test_r_d_vanishes_on_similarities_and_not_on_stretches():
     V, F = sphere(resolution=12)
     omega = np.array([0.3, -0.5, 0.8])
     sim = [np.cross(omega, V), V, np.tile([1.0, 2.0, 0.0], (len(V), 1))]  # rotate, scale, move
-    L = [to_torch_sparse(acap_hessian(V, F))]
+    L = [acap_hessian(V, F)]
     z = torch.zeros(1, 3)
     Y = torch.as_tensor(V, dtype=torch.float32)[None]
     g = torch.Generator().manual_seed(0)
@@ -115,3 +115,17 @@ def test_r_d_vanishes_on_similarities_and_not_on_stretches():
     stretch = [V * np.array([1.0, 0.0, 0.0])] * 3
     e_str = float(r_d(_linear_generator(V, stretch), z, Y, L, n_dirs=4, generator_rng=g))
     assert e_sim < 1e-4 * e_str and e_str > 0
+
+
+def test_quadratic_form_gradient_matches_finite_differences():
+    import scipy.sparse as sp
+
+    from models.mesh_generator import quadratic_form
+
+    A = sp.random(30, 30, 0.2, random_state=0)
+    L = (A + A.T).tocsr()
+    X = torch.randn(30, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda X: quadratic_form(X, L), (X,))
+    assert np.allclose(quadratic_form(X, L).detach().numpy(),
+                       np.einsum("ik,ij,jk->k", X.detach().numpy(), L.toarray(),
+                                 X.detach().numpy()))
