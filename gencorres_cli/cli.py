@@ -390,6 +390,20 @@ def _profile_options(f):
     return f
 
 
+def _stage1_overrides(no_geo: bool, no_cycle: bool, arap_only: bool, epochs) -> dict:
+    """The [stage1] values the ablation flags and --epochs set."""
+    over = {}
+    if no_geo:
+        over["geo"] = False
+    if no_cycle:
+        over["cycle"] = False
+    if arap_only:
+        over["arap_only"] = True
+    if epochs:
+        over["epochs"] = epochs
+    return over
+
+
 @cli.command()
 @click.argument("scans", type=click.Path(exists=True, path_type=Path))
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
@@ -414,15 +428,7 @@ def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no
     from gencorres_cli.io import require_folder
     from gencorres_cli.run import Run
 
-    over = {}
-    if no_geo:
-        over["geo"] = False
-    if no_cycle:
-        over["cycle"] = False
-    if arap_only:
-        over["arap_only"] = True
-    if epochs:
-        over["epochs"] = epochs
+    over = _stage1_overrides(no_geo, no_cycle, arap_only, epochs)
     cfg = config_mod.resolve(profile, config_file, {"stage1": over})
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
@@ -628,15 +634,7 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
     from gencorres_cli.io import require_folder
     from gencorres_cli.run import Run
 
-    over = {}
-    if no_geo:
-        over["geo"] = False
-    if no_cycle:
-        over["cycle"] = False
-    if arap_only:
-        over["arap_only"] = True
-    if epochs:
-        over["epochs"] = epochs
+    over = _stage1_overrides(no_geo, no_cycle, arap_only, epochs)
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
     stored = out / "config.toml"

@@ -135,7 +135,7 @@ def fit_new(run: Run, shape, device: str = "auto", steps: int = 200) -> np.ndarr
 
     from gencorres_cli import config as config_mod
     from gencorres_cli import stage2, stage3
-    from gencorres_cli.stage1 import load_model
+    from gencorres_cli.stage1 import encode_points, load_model
 
     norm = run.normalization()
     model, names, mu, c1, dev = load_model(run, device)
@@ -143,12 +143,7 @@ def fit_new(run: Run, shape, device: str = "auto", steps: int = 200) -> np.ndarr
     with np.load(run.stage(2) / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     P, N = stage2.target_of(shape, norm)
-    pick = np.random.default_rng(0).choice(len(P), min(len(P), c1["enc_points"]),
-                                           replace=False)
-    with torch.no_grad():
-        _, z, _ = model.encode(torch.as_tensor(P[pick][None], dtype=torch.float32,
-                                               device=dev), sample=False)
-    z = z[0].cpu().numpy()
+    z = encode_points(model, P, c1["enc_points"], dev)
     res, _ = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg["stage2"])
     X = res.V
     if stage3.stage_done(run) is None:

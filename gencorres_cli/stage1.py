@@ -214,6 +214,16 @@ def encode_all(model: ImplicitVAE, samples: dict, names: list[str], c: dict,
     return np.stack(mus)
 
 
+def encode_points(model: ImplicitVAE, P: np.ndarray, n_points: int, dev, seed: int = 0):
+    """mu (d,) of a point set P (p, 3) in the normalized frame, from a fixed random subset
+    of n_points of its points."""
+    pick = np.random.default_rng(seed).choice(len(P), min(len(P), n_points), replace=False)
+    with torch.no_grad():
+        _, mu, _ = model.encode(torch.as_tensor(P[pick][None], dtype=torch.float32,
+                                                device=dev), sample=False)
+    return mu[0].cpu().numpy()
+
+
 def chamfer(A: np.ndarray, B: np.ndarray) -> float:
     """Symmetric mean nearest-neighbour distance between point sets (Open3D KNN)."""
     import open3d as o3d

@@ -132,7 +132,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     grid when it is a point cloud). Written to stage2/template.npz and template.ply."""
     import torch
 
-    from gencorres_cli.stage1 import load_model
+    from gencorres_cli.stage1 import encode_points, load_model
     from models.meshing import simplify
 
     model, names, mu, c, dev = load_model(run, device)
@@ -142,12 +142,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         if shape.F is None:
             raise GencorresError(f"{template_file}: the template must be a mesh")
         V, F = norm.to_unit(shape.V), shape.F
-        pick = np.random.default_rng(0).choice(len(V), min(len(V), c["enc_points"]),
-                                               replace=False)
-        with torch.no_grad():
-            _, z, _ = model.encode(torch.as_tensor(V[pick][None], dtype=torch.float32,
-                                                   device=dev), sample=False)
-        z = z[0].cpu().numpy()
+        z = encode_points(model, V, c["enc_points"], dev)
         source = str(template_file)
     else:
         D = np.linalg.norm(mu[:, None] - mu[None], axis=2).sum(axis=1)
