@@ -15,8 +15,6 @@ from conftest import sphere
 
 from gencorres_cli.io import read_map, read_shape, write_off
 
-KILLS = 10
-
 
 def _fit(scans, run, timeout=None):
     cmd = [sys.executable, "-m", "gencorres_cli", "-q", "fit", str(scans), "--out", str(run),
@@ -68,44 +66,65 @@ def scans(tmp_path_factory):
     return d
 
 
+STAGES = ["start", "I", "II", "III", "outputs"]
+TARGETS = ["I"] * 4 + ["II"] * 3 + ["III"] * 5  # where the kills land: 12 tries
+
+
+def _newest_write(folder) -> float:
+    times = [p.stat().st_mtime for p in folder.rglob("*") if p.is_file()] if folder.is_dir() \
+        else []
+    return max(times, default=0.0)
+
+
+def _kill_in(run, p, target, rng) -> bool:
+    """SIGKILL the fit ``p`` at a random moment while it is in stage ``target``, once it
+    has written something of that stage (so every kill follows progress). False if the fit
+    ended first."""
+    t0 = time.time()
+    folder = run / {"I": "stage1", "II": "stage2", "III": "stage3"}[target]
+    while p.poll() is None:
+        if _stage_of(run) == target and _newest_write(folder) > t0:
+            time.sleep(float(rng.uniform(0.0, 0.6)))
+            if _stage_of(run) != target:
+                continue
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def test_killed_fits_resume_to_the_uninterrupted_result(scans, tmp_path):
     ref = tmp_path / "ref"
-    t0 = time.perf_counter()
     p = _fit(scans, ref)
     out, _ = p.communicate(timeout=600)
     assert p.returncode == 0, out.decode()
-    total = time.perf_counter() - t0
+    run = tmp_path / "killed"
     rng = np.random.default_rng(0)
-    kills, rounds = 0, 0
-    hit = {"start": 0, "I": 0, "II": 0, "III": 0, "outputs": 0}
-    while kills < KILLS:  # rounds of: kill, resume, kill, ... until a fit completes
-        rounds += 1
-        run = tmp_path / f"killed{rounds}"
-        for _attempt in range(60):
-            p = _fit(scans, run)
-            try:
-                p.wait(timeout=float(rng.uniform(0.1, 0.6)) * total)
-            except subprocess.TimeoutExpired:
-                p.send_signal(signal.SIGKILL)
-                p.wait()
-                kills += 1
-                hit[_stage_of(run)] += 1
-                _check_whole(run)
-                continue
-            out = p.stdout.read().decode()
-            assert p.returncode == 0, out
-            break
-        _check_whole(run)
-        for n in (f"e{k}" for k in range(4)):
-            assert np.array_equal(read_map(ref / "maps" / f"{n}.txt"),
-                                  read_map(run / "maps" / f"{n}.txt")), n
-            assert np.array_equal(read_shape(ref / "shapes" / f"{n}.ply").V,
-                                  read_shape(run / "shapes" / f"{n}.ply").V), n
-        assert not (run / ".lock").exists()
-        assert rounds < 6
-    print(f"fault injection: {kills} kills over {rounds} rounds (by stage: {hit}); every "
-          "round resumed to the uninterrupted run's maps and shapes")
-    assert hit["I"] and hit["II"] and hit["III"], hit
+    hit = dict.fromkeys(STAGES, 0)
+    for target in TARGETS:
+        if STAGES.index(_stage_of(run)) > STAGES.index(target):
+            continue  # the run is past that stage already
+        p = _fit(scans, run)
+        if _kill_in(run, p, target, rng):
+            hit[target] += 1
+            _check_whole(run)
+        else:
+            assert p.returncode == 0, p.stdout.read().decode()
+    p = _fit(scans, run)
+    out, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, out.decode()
+    _check_whole(run)
+    for n in (f"e{k}" for k in range(4)):
+        assert np.array_equal(read_map(ref / "maps" / f"{n}.txt"),
+                              read_map(run / "maps" / f"{n}.txt")), n
+        assert np.array_equal(read_shape(ref / "shapes" / f"{n}.ply").V,
+                              read_shape(run / "shapes" / f"{n}.ply").V), n
+    assert not (run / ".lock").exists()
+    kills = sum(hit.values())
+    print(f"fault injection: {kills} kills (by stage: {hit}); resumed to the uninterrupted "
+          "run's maps and shapes")
+    assert hit["I"] and hit["II"] and hit["III"] and kills >= 10, hit
 
 
 @pytest.mark.parametrize("err", [(28, "No space left on device"), (13, "Permission denied")])
