@@ -86,8 +86,25 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
 _W: dict = {}
 
 
-def _init_worker(run_path: str, device: str, threads: int | None):
+def _die_with_parent(parent: int):
+    """On Linux, have the kernel SIGKILL this worker when the fit that started it dies, so a
+    killed fit leaves no orphans computing on (PR_SET_PDEATHSIG); elsewhere a no-op."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _init_worker(run_path: str, device: str, threads: int | None, parent: int | None = None):
     import torch
+
+    if parent is not None:
+        _die_with_parent(parent)
 
     from gencorres_cli.stage1 import load_model
 
@@ -210,7 +227,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         else:
             ctx = get_context("spawn")
             with ProcessPoolExecutor(workers_n, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(str(run.path), device, 1)) as pool:
+                                     initargs=(str(run.path), device, 1, os.getpid())) as pool:
                 futs = [pool.submit(_fit_job, n, p, cfg) for n, p in jobs]
                 for fut in as_completed(futs):
                     yield fut.result()

@@ -161,3 +161,42 @@ def test_a_failing_disk_stops_cleanly_and_the_run_resumes(scans, tmp_path, monke
     res = CliRunner().invoke(cli, ["-q", *args, "--resume"])
     assert res.exit_code == 0, res.output
     assert len(list((run / "maps").glob("*.txt"))) == 4
+
+
+def _processes_with(marker: str) -> list[int]:
+    """Pids of live processes whose environment holds ``marker`` (Linux /proc)."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if marker.encode() in (d / "environ").read_bytes():
+                    stat = (d / "stat").read_text()
+                    if stat.split(")")[-1].split()[0] != "Z":  # not a zombie
+                        out.append(int(d.name))
+            except OSError:
+                continue
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux")
+def test_a_killed_fit_leaves_no_stage_II_workers_behind(scans, tmp_path):
+    import uuid
+
+    run = tmp_path / "run"
+    marker = f"GENCORRES_TEST_{uuid.uuid4().hex}"
+    cmd = [sys.executable, "-m", "gencorres_cli", "-q", "fit", str(scans), "--out", str(run),
+           "--profile", "tiny", "--workers", "2"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", **{marker: "1"})
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while p.poll() is None and len(_processes_with(marker)) < 3 and time.time() - t0 < 300:
+        time.sleep(0.05)  # wait for the fit and its two stage II workers
+    assert p.poll() is None, "the fit ended before stage II's workers were seen"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    t0 = time.time()
+    while _processes_with(marker) and time.time() - t0 < 10:
+        time.sleep(0.1)
+    assert _processes_with(marker) == []
