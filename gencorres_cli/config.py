@@ -76,6 +76,7 @@ _STAGE3_QUICK = {
     "norm": "trace",  # 'trace' or 'nuclear', as in stage I
     "acap_every": 25,  # epochs between recomputations of L_acap at the generated meshes
     "checkpoint_every": 50,
+    "match_steps": 200,  # `match` of a new file: Adam steps of regression, then of Chamfer
     "seed": 0,
     "threads": 0,
 }
@@ -97,7 +98,7 @@ PROFILES = {
                         "template_faces": 3000},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
-                        "acap_every": 10, "checkpoint_every": 10}},
+                        "acap_every": 10, "checkpoint_every": 10, "match_steps": 40}},
 }
 
 

@@ -126,7 +126,7 @@ def write_pair_maps(run: Run, pairs: list, out: Path, progress=None) -> None:
 
 # ----------------------------------------------------------------------------- new shapes
 
-def fit_new(run: Run, shape, device: str = "auto", steps: int = 200) -> np.ndarray:
+def fit_new(run: Run, shape, device: str = "auto") -> np.ndarray:
     """A shape that is not an input of the run, in template topology (input frame):
     encoded by the implicit generator, the template carried to it along the latent line
     (stage II), then, where stage III exists, the mesh generator's latent optimized to
@@ -152,6 +152,7 @@ def fit_new(run: Run, shape, device: str = "auto", steps: int = 200) -> np.ndarr
     from registration.arap import Nearest
 
     gen, gnames, Z, F3, c3 = stage3.load_generator(run, device)
+    steps = c3.get("match_steps", 200)
     with torch.no_grad():  # start from the input whose generated mesh is nearest the fit
         Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
         err = torch.stack([((gen(Z[i:i + 1])[0] - Xt) ** 2).sum(-1).mean()
