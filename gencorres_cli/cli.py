@@ -718,7 +718,7 @@ def match(a, b, out, run_dir, device):
 
     A and B are names of shapes in the run, or files of new shapes of the same category
     (these are encoded, the template is carried to them and the mesh generator's latent is
-    fitted to them: about a minute each on a laptop CPU)."""
+    fitted to them: about two minutes each on a 2-core CPU, quick profile)."""
     from gencorres_cli import pipeline
     from gencorres_cli.run import Run
 
