@@ -651,35 +651,30 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
     run.initialize(shapes, force=force)
     with run.lock():
         if stored.is_file():
-            diff = [d for d in config_mod.differences(config_mod.for_run(run), cfg)
-                    if "workers" not in d and "threads" not in d]
+            # how many cores a run uses may change between calls; nothing else may
+            diff = config_mod.differences(config_mod.for_run(run), cfg,
+                                          ignore=("workers", "threads"))
             if diff:
                 raise GencorresError(f"{out} was made with another configuration ("
                                      f"{'; '.join(diff[:3])}); use another --out, or --force "
                                      "to start it over")
         write_text(stored, config_mod.to_toml(cfg))
-        timings = {}
-        t = time.perf_counter()
-        if not stage1.stage_done(run):
-            stage1.train(run, cfg, resume=resume, device=device)
-            timings["stage1"] = round(time.perf_counter() - t, 1)
-        else:
-            echo("stage I: done before, skipped")
-        t = time.perf_counter()
-        if not stage2.stage_done(run):
-            stage2.register(run, cfg["stage2"], template_file, None, device)
-            timings["stage2"] = round(time.perf_counter() - t, 1)
-        else:
-            echo("stage II: done before, skipped")
-        final = 2
+        stages = [("stage1", "I", stage1, lambda: stage1.train(run, cfg, resume=resume,
+                                                                  device=device)),
+                  ("stage2", "II", stage2, lambda: stage2.register(
+                      run, cfg["stage2"], template_file, None, device))]
         if not implicit_only:
+            stages.append(("stage3", "III", stage3, lambda: stage3.refine(
+                run, cfg, resume=resume, device=device)))
+        timings = {}
+        for key, label, module, work in stages:
+            if module.stage_done(run):
+                echo(f"stage {label}: done before, skipped")
+                continue
             t = time.perf_counter()
-            if not stage3.stage_done(run):
-                stage3.refine(run, cfg, resume=resume, device=device)
-                timings["stage3"] = round(time.perf_counter() - t, 1)
-            else:
-                echo("stage III: done before, skipped")
-            final = 3
+            work()
+            timings[key] = round(time.perf_counter() - t, 1)
+        final = len(stages)
         old = json.loads((out / "report.json").read_text()).get("seconds", {}) if (
             out / "report.json").is_file() else {}
         report = pipeline.publish(run, final, {**old, **timings})

@@ -98,7 +98,7 @@ PROFILES = {
                         "template_faces": 3000},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
-                        "acap_every": 10, "checkpoint_every": 10, "match_steps": 40}},
+                        "acap_every": 10, "checkpoint_every": 5, "match_steps": 40}},
 }
 
 
@@ -170,14 +170,16 @@ def for_run(run) -> dict:
     return resolve(profile, path)
 
 
-def differences(a: dict, b: dict) -> list[str]:
-    """'[section] key: a vs b' for every value two configurations disagree on."""
+def differences(a: dict, b: dict, ignore=()) -> list[str]:
+    """'[section] key: a vs b' for every value two configurations disagree on, except the
+    keys in ``ignore`` (in any section)."""
     out = []
     for section in sorted(set(a) | set(b)):
         sa, sb = a.get(section), b.get(section)
         if isinstance(sa, dict) and isinstance(sb, dict):
             out += [f"[{section}] {k}: {sa.get(k)!r} vs {sb.get(k)!r}"
-                    for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)]
+                    for k in sorted(set(sa) | set(sb))
+                    if k not in ignore and sa.get(k) != sb.get(k)]
         elif sa != sb:
             out.append(f"{section}: {sa!r} vs {sb!r}")
     return out

@@ -97,40 +97,49 @@ def generated(run: Run, name: str):
     return read_shape(entry["source"], name).V, gen.V, gen.F
 
 
-def map_between(src: tuple, dst: tuple, located: Located | None = None) -> np.ndarray:
+def map_between(src: tuple, dst: tuple, located: Located | None = None,
+                nearest_B=None) -> np.ndarray:
     """For each vertex of shape A, the index of its vertex on shape B (0-based).
 
-    src, dst: (input vertices, generated vertices, faces) as from ``generated``."""
+    src, dst: (input vertices, generated vertices, faces) as from ``generated``; ``located``
+    (A's vertices on its generated mesh) and ``nearest_B`` (a Nearest over B's vertices) may
+    be passed in when they are reused across pairs."""
     from registration.arap import Nearest
 
     VA, YA, F = src
     VB, YB, _ = dst
     loc = located or Located(VA, YA, F)
-    idx, _ = Nearest(VB)(loc.on(YB))
+    idx, _ = (nearest_B or Nearest(VB))(loc.on(YB))
     return idx
 
 
 def write_pair_maps(run: Run, pairs: list, out: Path, progress=None) -> None:
-    """Map files Y__X.txt for (Y, X) pairs of run shapes, each A located once."""
-    cache, where = {}, {}
+    """Map files Y__X.txt for (Y, X) pairs of run shapes: each source located once, each
+    target's KNN index built once."""
+    from registration.arap import Nearest
+
+    cache, where, near = {}, {}, {}
     for Y, X in pairs:
         for n in (Y, X):
             if n not in cache:
                 cache[n] = generated(run, n)
         if Y not in where:
-            where[Y] = Located(cache[Y][0], cache[Y][1], cache[Y][2])
-        write_map(out / f"{Y}__{X}.txt", map_between(cache[Y], cache[X], where[Y]))
+            where[Y] = Located(*cache[Y])
+        if X not in near:
+            near[X] = Nearest(cache[X][0])
+        write_map(out / f"{Y}__{X}.txt", map_between(cache[Y], cache[X], where[Y], near[X]))
         if progress:
             progress(1)
 
 
 # ----------------------------------------------------------------------------- new shapes
 
-def fit_new(run: Run, shape, device: str = "auto") -> np.ndarray:
+def fit_new(run: Run, shape, device: str = "auto"):
     """A shape that is not an input of the run, in template topology (input frame):
     encoded by the implicit generator, the template carried to it along the latent line
     (stage II), then, where stage III exists, the mesh generator's latent optimized to
-    regress that fit and then by Chamfer to the shape. -> generated vertices (n, 3)."""
+    regress that fit and then by Chamfer to the shape.
+    -> (generated vertices (n, 3), template faces (m, 3))"""
     import torch
 
     from gencorres_cli import config as config_mod
@@ -147,17 +156,16 @@ def fit_new(run: Run, shape, device: str = "auto") -> np.ndarray:
     res, _ = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg["stage2"])
     X = res.V
     if stage3.stage_done(run) is None:
-        return norm.to_input(X)
-    from models.mesh_generator import chamfer
+        return norm.to_input(X), F
+    from models.mesh_generator import chamfer, generate_all
     from registration.arap import Nearest
 
     gen, gnames, Z, F3, c3 = stage3.load_generator(run, device)
     steps = c3.get("match_steps", 200)
-    with torch.no_grad():  # start from the input whose generated mesh is nearest the fit
-        Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
-        err = torch.stack([((gen(Z[i:i + 1])[0] - Xt) ** 2).sum(-1).mean()
-                           for i in range(len(Z))])
+    # start from the input whose generated mesh is nearest the fit
+    err = ((generate_all(gen, Z) - X[None]) ** 2).sum(-1).mean(-1)  # (S,)
     zc = Z[int(err.argmin())].clone()[None].requires_grad_(True)
+    Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
     opt = torch.optim.Adam([zc], lr=1e-2)
     Pt = torch.as_tensor(P, dtype=torch.float32, device=dev)
     near = Nearest(P)
@@ -167,8 +175,7 @@ def fit_new(run: Run, shape, device: str = "auto") -> np.ndarray:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    with torch.no_grad():
-        return norm.to_input(gen(zc)[0].cpu().numpy().astype(np.float64))
+    return norm.to_input(generate_all(gen, zc.detach())[0]), F
 
 
 def shape_for_match(run: Run, spec: str, device: str):
@@ -187,7 +194,6 @@ def shape_for_match(run: Run, spec: str, device: str):
     if problems:
         raise GencorresError(f"{path}: {'; '.join(problems)}")
     t0 = time.perf_counter()
-    Y = fit_new(run, shape, device)
+    Y, F = fit_new(run, shape, device)
     log.info("%s fitted in %.1f s", path, time.perf_counter() - t0)
-    F = read_shape(run.path / "shapes" / f"{names[0]}.ply").F
     return shape.V, Y, F

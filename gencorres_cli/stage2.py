@@ -29,7 +29,6 @@ from geometry.mesh import mean_edge_length, vertex_normals
 log = logging.getLogger("gencorres")
 
 
-
 # ----------------------------------------------------------------------------- helpers
 
 def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
@@ -74,9 +73,9 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
 
         direct = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
         edge = mean_edge_length(V, F)
-        if fit_score(direct, edge) < fit_score(res, edge):
-            log.info("the direct fit beats the path-guided one (%.3f < %.3f)",
-                     fit_score(direct, edge), fit_score(res, edge))
+        s_direct, s_path = fit_score(direct, edge), fit_score(res, edge)
+        if s_direct < s_path:
+            log.info("the direct fit beats the path-guided one (%.3f < %.3f)", s_direct, s_path)
             return direct, 0
     return res, missing
 

@@ -99,7 +99,7 @@ def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
 
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
-    from models.mesh_generator import MeshGenerator, chamfer, pca_init, r_d
+    from models.mesh_generator import MeshGenerator, chamfer, generate_all, pca_init, r_d
     from registration.arap import Nearest
 
     c = cfg["stage3"]
@@ -150,8 +150,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     for epoch in range(epoch0, E1 + E2):
         phase = "regress" if epoch < E1 else "refine"
         if phase == "refine" and (L_acap is None or (epoch - E1) % c["acap_every"] == 0):
-            with torch.no_grad():
-                acap_meshes = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy()
+            acap_meshes = generate_all(gen, Z.detach(), B).astype(np.float32)
             L_acap = _acap_list(acap_meshes.astype(np.float64), F, dev)
         order = rng.permutation(S)
         acc = {"loss": 0.0, "fit": 0.0, "r_d": 0.0}
@@ -198,8 +197,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     with atomic_path(st / "generator.pt") as tmp:
         torch.save({"generator": gen.state_dict(), "Z": Z.detach().cpu(), "names": names,
                     "config": c, "channels": channels(c)}, tmp)
-    with torch.no_grad():
-        Y = torch.cat([gen(Z[b:b + B]) for b in range(0, S, B)]).cpu().numpy().astype(np.float64)
+    Y = generate_all(gen, Z.detach(), B)
     return finish(run, names, Y, X_init, P, F, train_s, c)
 
 

@@ -176,6 +176,13 @@ class MeshGenerator(nn.Module):
         return self.V0 + linear + self.head(x, self.lap[0])  # (B, n0, 3)
 
 
+@torch.no_grad()
+def generate_all(generator: MeshGenerator, Z: torch.Tensor, batch: int = 8) -> np.ndarray:
+    """The meshes of every code Z (S, d), in batches, without gradients: (S, n0, 3) float64."""
+    Y = torch.cat([generator(Z[b:b + batch]) for b in range(0, len(Z), batch)])
+    return Y.cpu().numpy().astype(np.float64)
+
+
 # ----------------------------------------------------------------------------- latents
 
 def pca_init(X: np.ndarray, d: int):
