@@ -84,7 +84,7 @@ def _kill_in(run, p, target, rng) -> bool:
     folder = run / {"I": "stage1", "II": "stage2", "III": "stage3"}[target]
     while p.poll() is None:
         if _stage_of(run) == target and _newest_write(folder) > t0:
-            time.sleep(float(rng.uniform(0.0, 0.6)))
+            time.sleep(float(rng.uniform(0.0, 0.2)))
             if _stage_of(run) != target:
                 continue
             p.send_signal(signal.SIGKILL)
