@@ -258,10 +258,31 @@ def _pairs_from_spec(chosen: list, pairs: str, names: list):
     return pair_list
 
 
-def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path):
-    """Map files of a fitted run for ``pair_list`` in out/maps; the run's shapes must be the
-    ground truth's meshes (same names, same vertex counts)."""
+def _refine_option(f):
+    return click.option(
+        "--refine", type=click.Choice(["zoomout", "none"]), default=None,
+        help="Refine each map by ZoomOut started from the generator's map, keeping it where "
+             "a geodesic check passes ('none': the generator's map as it is) [default: the "
+             "run's [maps] refine, zoomout].")(f)
+
+
+def _refiner(run, refine: str | None):
+    from gencorres_cli import config as config_mod
+    from gencorres_cli.pipeline import Refiner
+
+    cfg = dict(config_mod.for_run(run)["maps"])
+    if refine is not None:
+        cfg["refine"] = refine
+    return Refiner(cfg)
+
+
+def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path,
+              refine: str | None = None):
+    """Map files of a fitted run for ``pair_list`` in out/maps (and out/refine.csv: what the
+    refinement did per pair); the run's shapes must be the ground truth's meshes (same
+    names, same vertex counts)."""
     from gencorres_cli import pipeline
+    from gencorres_cli.fsutil import write_text
     from gencorres_cli.run import Run
 
     run = Run(run_dir)
@@ -270,11 +291,21 @@ def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path):
     if missing:
         raise GencorresError(f"{run_dir} has no shape {', '.join(missing[:5])}: fit the "
                              f"ground truth's meshes ({data}/off) to evaluate them")
+    refiner = _refiner(run, refine)
     bar = progress.bar(len(pair_list), "maps", unit="pair")
     try:
-        pipeline.write_pair_maps(run, pair_list, out / "maps", progress=bar.update)
+        done = pipeline.write_pair_maps(run, pair_list, out / "maps", refiner,
+                                        progress=bar.update)
     finally:
         bar.close()
+    if refiner.on:
+        rows = [",".join(pipeline.REFINE_FIELDS)]
+        for d in done:
+            rows.append(",".join(str(round(v, 5) if isinstance(v, float) else v)
+                                 for v in (d.get(k, "") for k in pipeline.REFINE_FIELDS)))
+        write_text(out / "refine.csv", "\n".join(rows) + "\n")
+        echo(f"ZoomOut refinement kept for {sum(d['kept'] for d in done)} of {len(done)} "
+             f"pairs (per pair: {out}/refine.csv)")
     return out / "maps"
 
 
@@ -295,9 +326,10 @@ def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path):
               help="190 (unordered i<j, map Y=i -> X=j), 380 (ordered), 400 (with i=j), or a "
                    "file of 'Y X' lines.")
 @_geodesics_option
+@_refine_option
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="Report folder [default: MAPS/eval, or RUN/eval/faust].")
-def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, out):
+def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, refine, out):
     """The standard protocol: geodesic error / sqrt(area) x100 over template samples.
 
     DATA is in the FAUST_r layout (DATA/off/NAME.off, DATA/corres/NAME.vts). Scores map files
@@ -322,7 +354,7 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, out):
          f"({chosen[0]} .. {chosen[-1]}); geodesics: {geodesics}")
     if run_dir is not None:
         out = out or (run_dir / "eval" / "faust")
-        mapdir = _run_maps(run_dir, pair_list, out, data)
+        mapdir = _run_maps(run_dir, pair_list, out, data, refine)
     out = out or (mapdir / "eval")
     _score(data, mapdir, pair_list, geodesics, out, (run_dir or mapdir).name,
            {"pairs_spec": pairs})
@@ -335,9 +367,10 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, out):
               type=click.Path(exists=True, file_okay=False, path_type=Path),
               help="Ground truth in the FAUST_r layout for the run's shapes (same names).")
 @_geodesics_option
+@_refine_option
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="Report folder [default: RUN/eval].")
-def eval_run(run_dir, data, geodesics, out):
+def eval_run(run_dir, data, geodesics, refine, out):
     """Template-to-all and all-pairs errors of a fitted RUN against the ground truth DIR.
 
     Template-to-all: every shape mapped to the template input (the paper's DFAUST protocol);
@@ -358,14 +391,14 @@ def eval_run(run_dir, data, geodesics, out):
     if template in names:
         t2a = [(n, template) for n in names if n != template]
         echo(f"template-to-all: {len(t2a)} pairs to {template}; geodesics: {geodesics}")
-        mapdir = _run_maps(run_dir, t2a, out / "template_to_all", data)
+        mapdir = _run_maps(run_dir, t2a, out / "template_to_all", data, refine)
         results["template_to_all"] = _score(data, mapdir, t2a, geodesics,
                                             out / "template_to_all", run_dir.name)
     else:
         echo(f"template-to-all: skipped (the template {template} has no ground truth)")
     pairs = make_pairs(sorted(names), "190")
     echo(f"all pairs: {len(pairs)} (unordered) over {len(names)} shapes; geodesics: {geodesics}")
-    mapdir = _run_maps(run_dir, pairs, out / "all_pairs", data)
+    mapdir = _run_maps(run_dir, pairs, out / "all_pairs", data, refine)
     results["all_pairs"] = _score(data, mapdir, pairs, geodesics, out / "all_pairs",
                                   run_dir.name)
     from gencorres_cli.fsutil import write_json
@@ -651,9 +684,10 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
     run.initialize(shapes, force=force)
     with run.lock():
         if stored.is_file():
-            # how many cores a run uses may change between calls; nothing else may
+            # how many cores a run uses may change between calls, and how maps between
+            # its shapes are refined (used after the fit); nothing else may
             diff = config_mod.differences(config_mod.for_run(run), cfg,
-                                          ignore=("workers", "threads"))
+                                          ignore=("workers", "threads", "maps"))
             if diff:
                 raise GencorresError(f"{out} was made with another configuration ("
                                      f"{'; '.join(diff[:3])}); use another --out, or --force "
@@ -707,13 +741,18 @@ def _fit_summary(out: Path, report: dict):
               help="A finished run (`gencorres fit`).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
               show_default=True)
-def match(a, b, out, run_dir, device):
+@_refine_option
+def match(a, b, out, run_dir, device, refine):
     """The map from shape A to shape B: line i of OUT is the 0-based vertex of B matching
     vertex i of A (an int array if OUT ends in .npy).
 
     A and B are names of shapes in the run, or files of new shapes of the same category
     (these are encoded, the template is carried to them and the mesh generator's latent is
-    fitted to them: about two minutes each on a 2-core CPU, quick profile)."""
+    fitted to them: about two minutes each on a 2-core CPU, quick profile).
+
+    The map goes through the generated meshes of A and B, then ZoomOut refines it (a few
+    seconds; --refine none skips it) and the refined map is kept only where a geodesic
+    check says it is less distorted and not flipped; the line printed says which."""
     from gencorres_cli import pipeline
     from gencorres_cli.run import Run
 
@@ -723,7 +762,11 @@ def match(a, b, out, run_dir, device):
         raise GencorresError(f"{run_dir}: no RUN/shapes/ yet; finish `gencorres fit` first")
     src = pipeline.shape_for_match(run, a, device)
     dst = pipeline.shape_for_match(run, b, device)
-    idx = pipeline.map_between(src, dst)
+    idx, info = _refiner(run, refine)(a, src, b, dst, pipeline.map_between(src, dst))
+    if "distortion_after" in info:
+        echo(f"ZoomOut refinement {'kept' if info['kept'] else 'rejected'}: geodesic "
+             f"distortion {info['distortion_before']:.4f} -> {info['distortion_after']:.4f}, "
+             f"moved {info['moved']:.3f}")
     if out.suffix.lower() == ".npy":
         from gencorres_cli.fsutil import atomic_path
 

@@ -81,14 +81,31 @@ _STAGE3_QUICK = {
     "threads": 0,
 }
 
+# maps between shapes (`match`, `eval`): the generator's map refined by ZoomOut
+_MAPS = {
+    "refine": "zoomout",  # 'zoomout' or 'none'
+    # ZoomOut's first basis sizes, one refined candidate each: 5 can move whole limbs, 15
+    # is the fallback where 5 lands on the mirror-image map (registration/spectral.py)
+    "k_init": "5,15",
+    "k_fine": 20,  # steps of 1 up to here, then of `step`
+    "k_final": 100,  # the last basis size
+    "step": 5,
+    "check": True,  # choose between the candidates and the generator's map by geodesics
+    # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
+    # costs n_A x n_B x k_final (about 1 s at 5k x 5k, 20 min at 170k x 170k)
+    "max_vertices": 20000,
+}
+
 PROFILES = {
-    "quick": {"stage1": _STAGE1_QUICK, "stage2": _STAGE2, "stage3": _STAGE3_QUICK},
+    "quick": {"stage1": _STAGE1_QUICK, "stage2": _STAGE2, "stage3": _STAGE3_QUICK,
+              "maps": _MAPS},
     "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
                          "enc_points": 8192, "batch_points": 8192, "batch": 16,
                          "epochs": 2000, "reg_start": 0.25, "reg_every": 1, "reg_grid": 64},
               "stage2": _STAGE2,
               "stage3": {**_STAGE3_QUICK, "latent": 128, "width": 64,
-                         "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16}},
+                         "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16},
+              "maps": _MAPS},
     "tiny": {"stage1": {**_STAGE1_QUICK, "latent": 8, "width": 32, "layers": 4,
                         "encoder_width": 32, "n_surface": 1024, "n_query": 2048,
                         "enc_points": 256, "batch_points": 256, "batch": 4, "epochs": 6,
@@ -98,7 +115,8 @@ PROFILES = {
                         "template_faces": 3000},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
-                        "acap_every": 10, "checkpoint_every": 5, "match_steps": 40}},
+                        "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
+             "maps": {**_MAPS, "k_final": 40}},
 }
 
 
@@ -172,9 +190,9 @@ def for_run(run) -> dict:
 
 def differences(a: dict, b: dict, ignore=()) -> list[str]:
     """'[section] key: a vs b' for every value two configurations disagree on, except the
-    keys in ``ignore`` (in any section)."""
+    keys (in any section) and the sections named in ``ignore``."""
     out = []
-    for section in sorted(set(a) | set(b)):
+    for section in sorted((set(a) | set(b)) - set(ignore)):
         sa, sb = a.get(section), b.get(section)
         if isinstance(sa, dict) and isinstance(sb, dict):
             out += [f"[{section}] {k}: {sa.get(k)!r} vs {sb.get(k)!r}"

@@ -7,8 +7,9 @@ shapes fitted to a finished run, and a run scored against ground truth.
 
 A map A -> B goes through the template: each vertex of A is located (face, barycentric
 weights) on A's generated mesh, the same point is taken on B's generated mesh, and its
-nearest vertex of B is the answer. Only the generated meshes are needed, so a map costs
-one closest-point query per vertex of A and one nearest-neighbour query per vertex.
+nearest vertex of B is the answer. Then (``[maps] refine = "zoomout"``, the default) that
+map starts ZoomOut between A and B (registration/spectral.py), once per first basis size
+of ``k_init``, and a geodesic test picks among these candidates and the generator's map.
 """
 
 from __future__ import annotations
@@ -85,7 +86,8 @@ class Located:
 
 
 def generated(run: Run, name: str):
-    """(input vertices, generated vertices, template faces) of a run's shape, input frame."""
+    """(input vertices, generated vertices, template faces, input faces or None) of a run's
+    shape, in the input frame."""
     p = run.path / "shapes" / f"{name}.ply"
     if not p.is_file():
         raise GencorresError(f"{run.path}: no generated shape for {name!r} (is the fit "
@@ -94,42 +96,107 @@ def generated(run: Run, name: str):
     if entry is None:
         raise GencorresError(f"{name!r} is not a shape of {run.path}")
     gen = read_shape(p)
-    return read_shape(entry["source"], name).V, gen.V, gen.F
+    source = read_shape(entry["source"], name)
+    return source.V, gen.V, gen.F, source.F
+
+
+class Refiner:
+    """ZoomOut refinement of the generator's maps, as the run's ``[maps]`` section says,
+    with each shape's Laplacian basis computed once (keyed by name or file)."""
+
+    def __init__(self, cfg_maps: dict):
+        from registration import spectral
+
+        mode = cfg_maps.get("refine", "zoomout")
+        if mode not in ("zoomout", "none"):
+            raise GencorresError(f"[maps] refine = {mode!r}: choose 'zoomout' or 'none'")
+        try:
+            starts = [int(k) for k in str(cfg_maps["k_init"]).split(",")]
+        except ValueError:
+            raise GencorresError(f"[maps] k_init = {cfg_maps['k_init']!r}: give basis sizes "
+                                 "separated by commas, like \"5,15\"")
+        if not starts or min(starts) < 2 or max(starts) > cfg_maps["k_final"]:
+            raise GencorresError(f"[maps] k_init = {cfg_maps['k_init']!r}: each must be "
+                                 f"between 2 and k_final = {cfg_maps['k_final']}")
+        self.on = mode == "zoomout"
+        self.schedules = [spectral.schedule(k, cfg_maps["k_fine"], cfg_maps["k_final"],
+                                            cfg_maps["step"]) for k in starts]
+        self.k_max = int(cfg_maps["k_final"])
+        self.check = bool(cfg_maps["check"])
+        self.max_vertices = int(cfg_maps["max_vertices"])
+        self.bases: dict = {}
+
+    def basis(self, key, V, F):
+        from registration import spectral
+
+        if key not in self.bases:
+            self.bases[key] = spectral.basis(V, F, k=self.k_max)
+        return self.bases[key]
+
+    def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray):
+        """-> (the map to keep (n_A,), a dict saying what was done)."""
+        from registration import spectral
+
+        if not self.on:
+            return T0, {"kept": False, "why": "refine = none"}
+        VA, FA, VB, FB = src[0], src[3], dst[0], dst[3]
+        if max(len(VA), len(VB)) > self.max_vertices:
+            return T0, {"kept": False, "why": f"more than {self.max_vertices} vertices"}
+        A, B = self.basis(key_A, VA, FA), self.basis(key_B, VB, FB)
+        candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
+        if not self.check or FA is None or FB is None:
+            return candidates[0], {"kept": True, "why": "no check" if not self.check
+                                   else "point cloud: first candidate, unchecked"}
+        i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
+        return (candidates[i] if i >= 0 else T0), info
 
 
 def map_between(src: tuple, dst: tuple, located: Located | None = None,
                 nearest_B=None) -> np.ndarray:
-    """For each vertex of shape A, the index of its vertex on shape B (0-based).
+    """For each vertex of shape A, the index of its vertex on shape B (0-based), through
+    the generated meshes (not refined).
 
-    src, dst: (input vertices, generated vertices, faces) as from ``generated``; ``located``
-    (A's vertices on its generated mesh) and ``nearest_B`` (a Nearest over B's vertices) may
-    be passed in when they are reused across pairs."""
+    src, dst: (input vertices, generated vertices, faces, input faces) as from
+    ``generated``; ``located`` (A's vertices on its generated mesh) and ``nearest_B`` (a
+    Nearest over B's vertices) may be passed in when they are reused across pairs."""
     from registration.arap import Nearest
 
-    VA, YA, F = src
-    VB, YB, _ = dst
+    VA, YA, F = src[:3]
+    VB, YB = dst[:2]
     loc = located or Located(VA, YA, F)
     idx, _ = (nearest_B or Nearest(VB))(loc.on(YB))
     return idx
 
 
-def write_pair_maps(run: Run, pairs: list, out: Path, progress=None) -> None:
+REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
+                 "distortion_after", "moved", "why")
+
+
+def write_pair_maps(run: Run, pairs: list, out: Path, refiner: Refiner | None = None,
+                    progress=None) -> list[dict]:
     """Map files Y__X.txt for (Y, X) pairs of run shapes: each source located once, each
-    target's KNN index built once."""
+    target's KNN index (and Laplacian basis) built once. Returns, per pair, what the
+    refiner did."""
     from registration.arap import Nearest
 
-    cache, where, near = {}, {}, {}
+    cache, where, near, done = {}, {}, {}, []
     for Y, X in pairs:
         for n in (Y, X):
             if n not in cache:
                 cache[n] = generated(run, n)
         if Y not in where:
-            where[Y] = Located(*cache[Y])
+            where[Y] = Located(*cache[Y][:3])
         if X not in near:
             near[X] = Nearest(cache[X][0])
-        write_map(out / f"{Y}__{X}.txt", map_between(cache[Y], cache[X], where[Y], near[X]))
+        T = map_between(cache[Y], cache[X], where[Y], near[X])
+        info = {"kept": False}
+        if refiner is not None:
+            T, info = refiner(Y, cache[Y], X, cache[X], T)
+        write_map(out / f"{Y}__{X}.txt", T)
+        done.append({"source": Y, "target": X, **info})
         if progress:
             progress(1)
+    return done
 
 
 # ----------------------------------------------------------------------------- new shapes
@@ -179,7 +246,8 @@ def fit_new(run: Run, shape, device: str = "auto"):
 
 
 def shape_for_match(run: Run, spec: str, device: str):
-    """A name of a run shape, or a file: -> (input vertices, generated vertices, faces)."""
+    """A name of a run shape, or a file: -> (input vertices, generated vertices, template
+    faces, input faces or None)."""
     names = run.names()
     if spec in names:
         return generated(run, spec)
@@ -196,4 +264,4 @@ def shape_for_match(run: Run, spec: str, device: str):
     t0 = time.perf_counter()
     Y, F = fit_new(run, shape, device)
     log.info("%s fitted in %.1f s", path, time.perf_counter() - t0)
-    return shape.V, Y, F
+    return shape.V, Y, F, shape.F

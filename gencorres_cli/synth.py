@@ -35,7 +35,13 @@ from gencorres_cli import __version__
 from gencorres_cli.errors import GencorresError
 from gencorres_cli.fsutil import write_json
 from gencorres_cli.io import write_off, write_ply, write_vts
-from geometry.mesh import k_ring, largest_component, nearest_in_rows, vertex_normals
+from geometry.mesh import (
+    farthest_points,
+    k_ring,
+    largest_component,
+    nearest_in_rows,
+    vertex_normals,
+)
 
 N_TEMPLATE_SAMPLES = 5000
 POSE_KINDS = ("relaxed", "arms_up", "squat", "step", "reach", "twist")
@@ -93,18 +99,6 @@ class BodyModel:
                 T[:3, :3] = Rotation.from_rotvec(np.radians(rv)).as_matrix()
                 pose[bone] = torch.tensor(T[None], dtype=torch.float64)
         return self._forward(phenotype, pose)[self.body]
-
-
-def farthest_points(V: np.ndarray, k: int) -> np.ndarray:
-    """k vertices spread over V by farthest-point sampling from vertex 0 (deterministic)."""
-    k = min(k, len(V))
-    chosen = np.empty(k, dtype=np.int64)
-    chosen[0] = 0
-    d = np.linalg.norm(V - V[0], axis=1)  # (n,) distance to the chosen set
-    for i in range(1, k):
-        chosen[i] = int(d.argmax())
-        np.minimum(d, np.linalg.norm(V - V[chosen[i]], axis=1), out=d)
-    return np.sort(chosen)
 
 
 def mirror_table(V: np.ndarray, tol: float = 1e-3) -> np.ndarray:

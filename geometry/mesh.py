@@ -156,3 +156,15 @@ def barycentric_matrix(V: np.ndarray, F: np.ndarray, Q: np.ndarray) -> sp.csr_ma
     face, W = closest_barycentric(V, F, Q)
     rows = np.repeat(np.arange(len(Q)), 3)
     return sp.csr_matrix((W.ravel(), (rows, F[face].ravel())), shape=(len(Q), len(V)))
+
+
+def farthest_points(V: np.ndarray, k: int) -> np.ndarray:
+    """k vertices spread over V by farthest-point sampling from vertex 0 (deterministic)."""
+    k = min(k, len(V))
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = 0
+    d = np.linalg.norm(V - V[0], axis=1)  # (n,) distance to the chosen set
+    for i in range(1, k):
+        chosen[i] = int(d.argmax())
+        np.minimum(d, np.linalg.norm(V - V[chosen[i]], axis=1), out=d)
+    return np.sort(chosen)

@@ -1,0 +1,175 @@
+"""Spectral map refinement: Laplace-Beltrami bases and ZoomOut, numpy in and numpy out.
+
+The paper's pairwise results apply a non-rigid post-processing step to the generator's
+maps (Table "Quantitative:Pairwise:Results": "both NM and our method apply non-rigid
+registration as a post-processing step"). Ours is intrinsic: ZoomOut (Melzi et al. 2019)
+started from the map that the mesh generator induces. The generator supplies what
+ZoomOut alone lacks, a map without symmetry flips or swapped limbs; ZoomOut supplies what
+template fitting lacks, a map that does not slide tangentially over near-isometric
+surfaces.
+
+Conventions (one pair A -> B):
+    Phi_A (n_A, k)   eigenvectors of A's Laplacian, M_A-orthonormal (A scaled to area 1)
+    Pi    (n_A, n_B) a pointwise or barycentric map A -> B; it pulls functions on B back
+                     to A: f_A = Pi f_B
+    C     (k, k)     the functional map B -> A in the two bases, C = Phi_A^T M_A Pi Phi_B,
+                     so that Pi Phi_B ~ Phi_A C
+The pointwise map of a C gives each vertex a of A the vertex b of B for which Phi_B[b] C^T
+is nearest to Phi_A[a] (the adjoint recovery of pyFM and the ZoomOut paper; comparing
+Phi_A[a] C with Phi_B[b] instead was measured worse: on 28 pairs of synthetic humans its
+median error stayed at 3.6 against 1.7).
+
+Measured (28 pairs of 8 synthetic humans, errors x100, `benchmarks/` in the README): the
+generator's maps 7.99 mean / 13.4 % above 10; refined from k = 5 in steps of 1 up to 20,
+then of 5 up to 100: 1.68 / 0.1 %. Starting at k = 20 instead kept most of the wrong limbs
+(4.94 / 6.7 %); the coarsest maps can move a whole limb, later steps only sharpen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from geometry.mesh import surface_area
+
+
+@dataclass
+class Basis:
+    """The first k Laplace-Beltrami eigenpairs of a shape scaled to unit area."""
+
+    evals: np.ndarray  # (k,) ascending, evals[0] ~ 0
+    Phi: np.ndarray  # (n, k) M-orthonormal eigenvectors
+    M: np.ndarray  # (n,) lumped vertex areas of the unit-area shape (sum 1)
+
+    def project(self, G: np.ndarray) -> np.ndarray:
+        """Spectral coefficients of functions G (n, d): Phi^T M G -> (k, d)."""
+        return self.Phi.T @ (self.M[:, None] * G)
+
+
+def laplacian(V: np.ndarray, F: np.ndarray | None):
+    """Stiffness L (n, n) (positive semi-definite) and lumped mass M (n,) of the shape scaled
+    to unit area. Meshes use the intrinsic-Delaunay ("robust") Laplacian of Sharp and Crane
+    (2020), which stays valid on the non-manifold and sliver triangles of raw scans; point
+    clouds use its point-cloud version (tufted local triangulations)."""
+    import robust_laplacian
+
+    V = np.asarray(V, dtype=np.float64)
+    if F is not None and len(F):
+        s = 1.0 / np.sqrt(surface_area(V, F))
+        L, M = robust_laplacian.mesh_laplacian(V * s, np.asarray(F, dtype=np.int64))
+    else:
+        L, M = robust_laplacian.point_cloud_laplacian(V)
+        s = 1.0 / np.sqrt(M.diagonal().sum())  # the tufted cover's area
+        L, M = robust_laplacian.point_cloud_laplacian(V * s)
+    return sp.csr_matrix(L), np.asarray(M.diagonal(), dtype=np.float64)
+
+
+def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
+    """The first ``k`` eigenpairs of the generalized problem L phi = lambda M phi
+    (shift-invert Lanczos near 0). (n, 3), (m, 3) or None -> Basis with Phi (n, k)."""
+    L, m = laplacian(V, F)
+    n = L.shape[0]
+    k = min(k, n - 2)
+    M = sp.diags(m)
+    rng = np.random.default_rng(0)  # a fixed start vector: the same basis every run
+    evals, Phi = sla.eigsh(L, k=k, M=M, sigma=-1e-3, which="LM", v0=rng.standard_normal(n))
+    order = np.argsort(evals)
+    evals, Phi = evals[order], Phi[:, order]
+    # a sign convention, so that bases of the same shape agree across runs
+    Phi *= np.where(Phi.sum(0) < 0, -1.0, 1.0)[None]
+    return Basis(np.maximum(evals, 0.0), Phi, m)
+
+
+def nearest_rows(Q: np.ndarray, R: np.ndarray, chunk: int = 2048) -> np.ndarray:
+    """For each row of Q (n_q, d), the index of the nearest row of R (n_r, d) (Euclidean):
+    a k-d tree in low dimension, blocked float32 matrix products above (where a tree no
+    longer prunes)."""
+    if Q.shape[1] <= 12:
+        from scipy.spatial import cKDTree
+
+        return cKDTree(R).query(Q, workers=-1)[1].astype(np.int64)
+    Q = np.ascontiguousarray(Q, dtype=np.float32)
+    R = np.ascontiguousarray(R, dtype=np.float32)
+    r2 = (R * R).sum(1)  # (n_r,)
+    out = np.empty(len(Q), dtype=np.int64)
+    for s in range(0, len(Q), chunk):
+        q = Q[s:s + chunk]  # (c, d)
+        out[s:s + chunk] = np.argmin(r2[None] - 2.0 * q @ R.T, axis=1)  # |q|^2 is constant
+    return out
+
+
+def pullback(Pi, Phi_B: np.ndarray) -> np.ndarray:
+    """Pi Phi_B: B's basis at the points that A's vertices map to, (n_A, k). ``Pi`` is a
+    vertex map (n_A,) of indices into B or a sparse (n_A, n_B) barycentric matrix."""
+    if sp.issparse(Pi):
+        return np.asarray(Pi @ Phi_B)
+    return Phi_B[np.asarray(Pi)]
+
+
+def functional_map(A: Basis, B: Basis, Pi, k: int) -> np.ndarray:
+    """C = Phi_A^T M_A Pi Phi_B in the first k eigenvectors of both: (k, k)."""
+    return A.project(pullback(Pi, B.Phi[:, :k]))[:k]
+
+
+def pointwise(A: Basis, B: Basis, C: np.ndarray) -> np.ndarray:
+    """The vertex map A -> B of a functional map C (k, k): (n_A,) indices into B, each
+    vertex a to the b with Phi_B[b] C^T nearest Phi_A[a]."""
+    k = C.shape[0]
+    return nearest_rows(A.Phi[:, :k], B.Phi[:, :k] @ C.T)
+
+
+def schedule(k_init: int = 5, k_fine: int = 20, k_final: int = 100, step: int = 5) -> list:
+    """Basis sizes of the ZoomOut iterations: steps of 1 from ``k_init`` to ``k_fine``, then
+    of ``step`` up to ``k_final`` (which is always the last)."""
+    ks = list(range(k_init, min(k_fine, k_final))) + list(range(min(k_fine, k_final),
+                                                                 k_final, step))
+    return ks + [k_final]
+
+
+def zoomout(A: Basis, B: Basis, Pi, ks: list | None = None) -> np.ndarray:
+    """ZoomOut (Melzi et al. 2019): for each k of ``ks`` (default ``schedule()``), C of size
+    k from the map, then the map from C. ``Pi``: the initial map A -> B (indices (n_A,) or
+    a sparse barycentric (n_A, n_B)). Returns the vertex map (n_A,) int64."""
+    k_max = min(A.Phi.shape[1], B.Phi.shape[1])
+    T = Pi
+    for k in sorted({min(k, k_max) for k in (ks or schedule())}):
+        T = pointwise(A, B, functional_map(A, B, T, k))
+    return T
+
+
+def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: np.ndarray,
+           candidates: list, n_sources: int = 24) -> tuple[int, dict]:
+    """Which map A -> B to keep: the generator's T0 or one of the refined ``candidates``
+    (each (n_A,)), from geodesics only (no ground truth). From ``n_sources`` farthest-point
+    vertices s of A,
+
+        distortion(T) = mean over s, x of | d_A(s, x) / sqrt(area_A)
+                                           - d_B(T s, T x) / sqrt(area_B) |
+        moved(T)      = median over s of d_B(T0 s, T s) / sqrt(area_B)
+
+    The best candidate minimizes distortion + moved: as isometric as possible and as close
+    as possible to the generator's map. The second term is what tells the right map from
+    its mirror image (the left-right flip of a body is as isometric as the right map,
+    but moves every lateral point of T0). It replaces T0 only if it is no more distorted.
+
+    Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
+    from eval.geodesic import geodesic_rows
+    from geometry.mesh import farthest_points
+
+    s = farthest_points(VA, n_sources)  # (s,)
+    a_A, a_B = np.sqrt(surface_area(VA, FA)), np.sqrt(surface_area(VB, FB))
+    D_A = geodesic_rows(VA, FA, s) / a_A  # (s, n_A)
+    maps = [T0, *candidates]
+    D_B = geodesic_rows(VB, FB, np.concatenate([T[s] for T in maps])) / a_B  # (c s, n_B)
+    D_B = D_B.reshape(len(maps), len(s), -1)  # (c, s, n_B)
+    dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])  # (c,)
+    moved = np.array([np.median(D_B[0][np.arange(len(s)), T[s]]) for T in maps])  # (c,)
+    best = 1 + int(np.argmin((dist + moved)[1:])) if candidates else 0
+    kept = best > 0 and dist[best] <= dist[0]
+    info = {"kept": bool(kept), "distortion_before": float(dist[0]),
+            "distortion_after": float(dist[best]), "moved": float(moved[best]),
+            "candidate": best - 1}
+    return (best - 1 if kept else -1), info

@@ -1,0 +1,118 @@
+"""Spectral refinement (registration/spectral.py): bases, ZoomOut, the geodesic check."""
+
+import numpy as np
+import pytest
+from conftest import sphere
+
+from registration import spectral
+
+
+def blob(resolution=24):
+    """A bumpy ellipsoid with no symmetry (so that its map to itself is unique)."""
+    V, F = sphere(1.0, resolution)
+    x, y, z = V.T
+    r = 1.0 + 0.25 * x + 0.15 * y * z + 0.1 * np.sin(3 * y)  # (n,)
+    return V * r[:, None] * np.array([2.0, 1.0, 0.7]), F
+
+
+def moved_copy(V, F, seed=0):
+    """The same surface rotated, shifted and with its vertices renumbered (an exact
+    isometry): -> (V_B, F_B, perm) with V_B[perm[i]] = the image of V[i]."""
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    perm = rng.permutation(len(V))
+    V_B = np.empty_like(V)
+    V_B[perm] = V @ Q.T + np.array([3.0, -1.0, 0.5])
+    return V_B, perm[F], perm
+
+
+def test_basis_is_mass_orthonormal_and_starts_at_zero():
+    V, F = blob()
+    B = spectral.basis(V, F, k=30)
+    assert B.Phi.shape == (len(V), 30)
+    assert np.allclose(B.Phi.T @ (B.M[:, None] * B.Phi), np.eye(30), atol=1e-6)
+    assert abs(B.evals[0]) < 1e-6 and np.all(np.diff(B.evals) >= -1e-9)
+    assert np.isclose(B.M.sum(), 1.0)  # unit area
+    # invariant to scale and rigid motion: the same spectrum
+    B2 = spectral.basis(3.0 * moved_copy(V, F)[0], moved_copy(V, F)[1], k=30)
+    assert np.allclose(B.evals[1:], B2.evals[1:], rtol=1e-5)
+
+
+def test_identity_map_gives_identity_functional_map():
+    V, F = blob()
+    B = spectral.basis(V, F, k=20)
+    C = spectral.functional_map(B, B, np.arange(len(V)), 20)
+    assert np.allclose(C, np.eye(20), atol=1e-8)
+    assert np.array_equal(spectral.pointwise(B, B, C), np.arange(len(V)))
+
+
+def test_zoomout_recovers_an_isometry_from_a_corrupted_map():
+    """A known answer: a rigidly moved, renumbered copy; the initial map is the true one
+    with 30 % of its vertices sent to random places. ZoomOut from k = 5 repairs it."""
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    A, B = spectral.basis(V, F, k=40), spectral.basis(V_B, F_B, k=40)
+    rng = np.random.default_rng(1)
+    T0 = perm.copy()
+    bad = rng.random(len(V)) < 0.3
+    T0[bad] = rng.integers(0, len(V), bad.sum())
+    T1 = spectral.zoomout(A, B, T0, spectral.schedule(5, 20, 40, 5))
+    assert (T1 == perm).mean() > 0.95 > (T0 == perm).mean()
+    err0 = np.linalg.norm(V_B[T0] - V_B[perm], axis=1).mean()
+    err1 = np.linalg.norm(V_B[T1] - V_B[perm], axis=1).mean()
+    assert err1 < 0.1 * err0
+
+
+def test_schedule():
+    assert spectral.schedule(5, 8, 20, 5) == [5, 6, 7, 8, 13, 18, 20]
+    assert spectral.schedule(5, 20, 10, 5)[-1] == 10
+
+
+def test_nearest_rows_matches_brute_force_in_low_and_high_dimension():
+    rng = np.random.default_rng(0)
+    for d in (3, 40):
+        Q, R = rng.standard_normal((300, d)), rng.standard_normal((500, d))
+        truth = np.argmin(((Q[:, None] - R[None]) ** 2).sum(-1), axis=1)
+        assert (spectral.nearest_rows(Q, R) == truth).mean() > 0.99  # float32 ties aside
+
+
+def test_choose_keeps_a_repair_and_not_the_mirror_map():
+    """No ground truth: between a repaired map and the mirror map of a mirror-symmetric
+    shape (just as isometric), the choice is the repair, because the mirror map moves the
+    sources away from the generator's map; a candidate more distorted than the
+    generator's map is not kept."""
+    V, F = sphere(1.0, 24)
+    V = V * np.array([2.0, 1.0, 0.7])  # ellipsoid: mirror-symmetric in x
+    rng = np.random.default_rng(2)
+    truth = np.arange(len(V))
+    T0 = truth.copy()
+    bad = rng.random(len(V)) < 0.2
+    T0[bad] = rng.integers(0, len(V), bad.sum())
+    mirror = np.argmin(np.linalg.norm(V[:, None] * [-1, 1, 1] - V[None], axis=2), axis=1)
+    i, info = spectral.choose(V, F, V, F, T0, [mirror, truth])
+    assert i == 1 and info["kept"] and info["distortion_after"] < info["distortion_before"]
+    i, info = spectral.choose(V, F, V, F, T0, [truth, mirror])
+    assert i == 0
+    worse = rng.integers(0, len(V), len(V))  # a random map
+    i, info = spectral.choose(V, F, V, F, T0, [worse])
+    assert i == -1 and not info["kept"]
+
+
+def test_point_clouds_get_a_basis():
+    V, F = blob()
+    B = spectral.basis(V, None, k=10)
+    assert B.Phi.shape == (len(V), 10) and np.isclose(B.M.sum(), 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("refine", "bogus", "refine = 'bogus'"),
+    ("k_init", "5,x", "separated by commas"),
+    ("k_init", "5,500", "between 2 and k_final"),
+])
+def test_refiner_refuses_bad_settings(key, value, message):
+    from gencorres_cli.config import PROFILES
+    from gencorres_cli.errors import GencorresError
+    from gencorres_cli.pipeline import Refiner
+
+    with pytest.raises(GencorresError, match=message):
+        Refiner({**PROFILES["quick"]["maps"], key: value})
