@@ -169,7 +169,7 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
 
 
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
-                 "distortion_after", "moved", "why")
+                 "distortion_after", "moved", "orientation_before", "orientation_after", "why")
 
 
 def write_pair_maps(run: Run, pairs: list, out: Path, refiner: Refiner | None = None,

@@ -140,6 +140,22 @@ def zoomout(A: Basis, B: Basis, Pi, ks: list | None = None) -> np.ndarray:
     return T
 
 
+def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -> float:
+    """How much a vertex map A -> B keeps the orientation of A's triangles: the mean sign of
+    <(B[T b] - B[T a]) x (B[T c] - B[T a]), normals of B at T a, T b, T c> over the faces
+    (a, b, c) of A whose image is not collapsed. About +0.6 for good maps between
+    consistently oriented meshes (noise flips some small images), near 0 or below where a
+    map mirrors part of the shape (a left-right flip reverses orientation)."""
+    from geometry.mesh import vertex_normals
+
+    n_B = vertex_normals(VB, FB)  # (n_B, 3)
+    TF = T[FA]  # (m_A, 3)
+    cr = np.cross(VB[TF[:, 1]] - VB[TF[:, 0]], VB[TF[:, 2]] - VB[TF[:, 0]])  # (m_A, 3)
+    s = np.sign((cr * n_B[TF].sum(1)).sum(1))  # (m_A,)
+    s = s[np.linalg.norm(cr, axis=1) > 0]
+    return float(s.mean()) if len(s) else 0.0
+
+
 def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: np.ndarray,
            candidates: list, n_sources: int = 24) -> tuple[int, dict]:
     """Which map A -> B to keep: the generator's T0 or one of the refined ``candidates``
@@ -150,10 +166,17 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
                                            - d_B(T s, T x) / sqrt(area_B) |
         moved(T)      = median over s of d_B(T0 s, T s) / sqrt(area_B)
 
-    The best candidate minimizes distortion + moved: as isometric as possible and as close
-    as possible to the generator's map. The second term is what tells the right map from
-    its mirror image (the left-right flip of a body is as isometric as the right map,
-    but moves every lateral point of T0). It replaces T0 only if it is no more distorted.
+    A candidate that mirrors the shape where T0 does not is out first: the left-right flip
+    of a body is as isometric as the right map, so the geodesics cannot tell them apart,
+    but it reverses orientation (``orientation`` below half of T0's; where T0's own is
+    under 0.2, the meshes are not consistently oriented and this test is skipped). The
+    best remaining candidate minimizes distortion + moved: as isometric as possible and as
+    close as possible to the generator's map. It replaces T0 only if it is no more
+    distorted.
+
+    Measured on 24 synthetic humans (276 pairs, errors x100): ZoomOut from k = 5 lands on
+    a half-mirrored map (~7 error, orientation ~0.1 against ~0.6) for about a tenth of the
+    pairs whose generator map was right (~3); choosing by geodesics alone gave 2.03 mean.
 
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
     from eval.geodesic import geodesic_rows
@@ -167,9 +190,15 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     D_B = D_B.reshape(len(maps), len(s), -1)  # (c, s, n_B)
     dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])  # (c,)
     moved = np.array([np.median(D_B[0][np.arange(len(s)), T[s]]) for T in maps])  # (c,)
-    best = 1 + int(np.argmin((dist + moved)[1:])) if candidates else 0
+    orient = np.array([orientation(FA, VB, FB, T) for T in maps])  # (c,)
+    score = dist + moved
+    if orient[0] >= 0.2:
+        score[orient < 0.5 * orient[0]] = np.inf  # mirrored where T0 is not
+    score[0] = np.inf  # T0 is the fallback, not a candidate
+    best = int(np.argmin(score)) if np.isfinite(score).any() else 0
     kept = best > 0 and dist[best] <= dist[0]
     info = {"kept": bool(kept), "distortion_before": float(dist[0]),
             "distortion_after": float(dist[best]), "moved": float(moved[best]),
+            "orientation_before": float(orient[0]), "orientation_after": float(orient[best]),
             "candidate": best - 1}
     return (best - 1 if kept else -1), info

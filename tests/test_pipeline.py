@@ -93,6 +93,17 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     assert ours["mean_x100"] < rigid["mean_x100"], (ours["mean_x100"], rigid["mean_x100"])
     t2a = json.loads((run / "eval" / "template_to_all" / "report.json").read_text())
     assert t2a["pairs"] == 5
+    # the ZoomOut refinement said what it did, per pair; without it the maps are the
+    # generator's, and the refined ones are at least as good on these shapes
+    rows = (run / "eval" / "all_pairs" / "refine.csv").read_text().splitlines()
+    assert rows[0].startswith("source,target,kept") and len(rows) == 16
+    res = invoke("-q", "eval", run, "--gt", synth_set, "--refine", "none",
+                 "--out", run / "eval_raw")
+    assert res.exit_code == 0, res.output
+    raw = json.loads((run / "eval_raw" / "all_pairs" / "report.json").read_text())
+    assert not (run / "eval_raw" / "all_pairs" / "refine.csv").exists()
+    print("all pairs, refined vs generator's maps:", ours["mean_x100"], raw["mean_x100"])
+    assert ours["mean_x100"] <= raw["mean_x100"] * 1.02, (ours["mean_x100"], raw["mean_x100"])
 
 
 def test_show_draws_the_template_and_the_shapes(fitted, tmp_path):

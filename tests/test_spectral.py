@@ -116,3 +116,15 @@ def test_refiner_refuses_bad_settings(key, value, message):
 
     with pytest.raises(GencorresError, match=message):
         Refiner({**PROFILES["quick"]["maps"], key: value})
+
+
+def test_orientation_sees_a_mirror_map():
+    """The identity keeps every triangle's orientation; the mirror map of a symmetric
+    ellipsoid (an isometry) reverses it; the score is relative, so it holds for any
+    consistent orientation of the meshes."""
+    V, F = sphere(1.0, 24)
+    V = V * np.array([2.0, 1.0, 0.7])
+    mirror = np.argmin(np.linalg.norm(V[:, None] * [-1, 1, 1] - V[None], axis=2), axis=1)
+    assert spectral.orientation(F, V, F, np.arange(len(V))) > 0.99
+    assert spectral.orientation(F, V, F, mirror) < -0.9
+    assert spectral.orientation(F[:, ::-1], V, F, np.arange(len(V))) < -0.99
