@@ -142,7 +142,11 @@ class Refiner:
         VA, FA, VB, FB = src[0], src[3], dst[0], dst[3]
         if max(len(VA), len(VB)) > self.max_vertices:
             return T0, {"kept": False, "why": f"more than {self.max_vertices} vertices"}
-        A, B = self.basis(key_A, VA, FA), self.basis(key_B, VB, FB)
+        try:
+            A, B = self.basis(key_A, VA, FA), self.basis(key_B, VB, FB)
+        except spectral.SpectralError as exc:
+            log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
+            return T0, {"kept": False, "why": str(exc)}
         candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
         if not self.check or FA is None or FB is None:
             return candidates[0], {"kept": True, "why": "no check" if not self.check

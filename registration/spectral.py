@@ -36,6 +36,10 @@ import scipy.sparse.linalg as sla
 from geometry.mesh import surface_area
 
 
+class SpectralError(RuntimeError):
+    """The eigensolver failed on a shape."""
+
+
 @dataclass
 class Basis:
     """The first k Laplace-Beltrami eigenpairs of a shape scaled to unit area."""
@@ -51,20 +55,19 @@ class Basis:
 
 def laplacian(V: np.ndarray, F: np.ndarray | None):
     """Stiffness L (n, n) (positive semi-definite) and lumped mass M (n,) of the shape scaled
-    to unit area. Meshes use the intrinsic-Delaunay ("robust") Laplacian of Sharp and Crane
+    to unit area (the stiffness does not change with scale; the mass is divided by the
+    area). Meshes use the intrinsic-Delaunay ("robust") Laplacian of Sharp and Crane
     (2020), which stays valid on the non-manifold and sliver triangles of raw scans; point
     clouds use its point-cloud version (tufted local triangulations)."""
     import robust_laplacian
 
     V = np.asarray(V, dtype=np.float64)
     if F is not None and len(F):
-        s = 1.0 / np.sqrt(surface_area(V, F))
-        L, M = robust_laplacian.mesh_laplacian(V * s, np.asarray(F, dtype=np.int64))
+        L, M = robust_laplacian.mesh_laplacian(V, np.asarray(F, dtype=np.int64))
     else:
         L, M = robust_laplacian.point_cloud_laplacian(V)
-        s = 1.0 / np.sqrt(M.diagonal().sum())  # the tufted cover's area
-        L, M = robust_laplacian.point_cloud_laplacian(V * s)
-    return sp.csr_matrix(L), np.asarray(M.diagonal(), dtype=np.float64)
+    m = np.asarray(M.diagonal(), dtype=np.float64)  # (n,)
+    return sp.csr_matrix(L), m / m.sum()
 
 
 def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
@@ -75,7 +78,11 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     k = min(k, n - 2)
     M = sp.diags(m)
     rng = np.random.default_rng(0)  # a fixed start vector: the same basis every run
-    evals, Phi = sla.eigsh(L, k=k, M=M, sigma=-1e-3, which="LM", v0=rng.standard_normal(n))
+    try:
+        evals, Phi = sla.eigsh(L, k=k, M=M, sigma=-1e-3, which="LM",
+                               v0=rng.standard_normal(n))
+    except (sla.ArpackError, sla.ArpackNoConvergence, RuntimeError) as exc:
+        raise SpectralError(f"Laplacian eigenvectors: {exc}") from exc
     order = np.argsort(evals)
     evals, Phi = evals[order], Phi[:, order]
     # a sign convention, so that bases of the same shape agree across runs

@@ -128,3 +128,29 @@ def test_orientation_sees_a_mirror_map():
     assert spectral.orientation(F, V, F, np.arange(len(V))) > 0.99
     assert spectral.orientation(F, V, F, mirror) < -0.9
     assert spectral.orientation(F[:, ::-1], V, F, np.arange(len(V))) < -0.99
+
+
+def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
+    """Too many vertices, or an eigensolver failure: the generator's map comes back as it
+    was, with the reason; a good map on an isometric copy is kept or improved."""
+    from gencorres_cli.config import PROFILES
+    from gencorres_cli.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    T0 = perm.copy()
+    T0[::7] = T0[::-7][: len(T0[::7])]  # some wrong vertices
+    src, dst = (V, None, None, F), (V_B, None, None, F_B)
+    cfg = {**PROFILES["tiny"]["maps"], "max_vertices": len(V) - 1}
+    T, info = Refiner(cfg)("a", src, "b", dst, T0)
+    assert T is T0 and "more than" in info["why"]
+
+    def broken(*args, **kwargs):
+        raise spectral.SpectralError("Laplacian eigenvectors: no convergence")
+
+    monkeypatch.setattr(spectral, "basis", broken)
+    T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0)
+    assert T is T0 and "no convergence" in info["why"]
+    monkeypatch.undo()
+    T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0)
+    assert info["kept"] and (T == perm).mean() > max(0.95, (T0 == perm).mean())
