@@ -340,6 +340,8 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, refine, out):
 
     if (mapdir is None) == (run_dir is None):
         raise click.UsageError("give exactly one of --maps and --model")
+    if mapdir is not None and refine is not None:
+        raise click.UsageError("--refine applies to --model; map files are scored as they are")
     names = gt_names(data)
     if not names:
         raise GencorresError(f"{data}: no shape has both a mesh and a corres/NAME.vts file")

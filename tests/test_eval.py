@@ -131,3 +131,6 @@ def test_eval_faust_command_on_a_tiny_set(tmp_path):
     res = CliRunner().invoke(cli, ["eval", "faust", str(data), "--maps", str(maps)])
     assert res.exit_code == 1
     assert "a__b.txt" in str(res.exception)
+    res = CliRunner().invoke(cli, ["eval", "faust", str(data), "--maps", str(maps),
+                                   "--refine", "zoomout"])
+    assert res.exit_code == 2 and "--refine applies to --model" in res.output
