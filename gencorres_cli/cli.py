@@ -299,11 +299,7 @@ def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path,
     finally:
         bar.close()
     if refiner.on:
-        rows = [",".join(pipeline.REFINE_FIELDS)]
-        for d in done:
-            rows.append(",".join(str(round(v, 5) if isinstance(v, float) else v)
-                                 for v in (d.get(k, "") for k in pipeline.REFINE_FIELDS)))
-        write_text(out / "refine.csv", "\n".join(rows) + "\n")
+        write_text(out / "refine.csv", pipeline.refine_csv(done))
         echo(f"ZoomOut refinement kept for {sum(d['kept'] for d in done)} of {len(done)} "
              f"pairs (per pair: {out}/refine.csv)")
     return out / "maps"

@@ -147,10 +147,11 @@ class Refiner:
         except spectral.SpectralError as exc:
             log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
             return T0, {"kept": False, "why": str(exc)}
+        if not self.check or FA is None or FB is None:  # nothing to choose with
+            return spectral.zoomout(A, B, T0, self.schedules[0]), {
+                "kept": True, "why": "no check" if not self.check
+                else "point cloud: first candidate, unchecked"}
         candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
-        if not self.check or FA is None or FB is None:
-            return candidates[0], {"kept": True, "why": "no check" if not self.check
-                                   else "point cloud: first candidate, unchecked"}
         i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
         return (candidates[i] if i >= 0 else T0), info
 
@@ -174,6 +175,15 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
 
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after", "why")
+
+
+def refine_csv(done: list[dict]) -> str:
+    """What the refiner did per pair (``write_pair_maps``'s list) as CSV, REFINE_FIELDS."""
+    rows = [",".join(REFINE_FIELDS)]
+    for d in done:
+        rows.append(",".join(str(round(v, 5) if isinstance(v, float) else v)
+                             for v in (d.get(k, "") for k in REFINE_FIELDS)))
+    return "\n".join(rows) + "\n"
 
 
 def write_pair_maps(run: Run, pairs: list, out: Path, refiner: Refiner | None = None,
