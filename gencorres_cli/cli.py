@@ -262,8 +262,9 @@ def _refine_option(f):
     return click.option(
         "--refine", type=click.Choice(["zoomout", "none"]), default=None,
         help="Refine each map by ZoomOut started from the generator's map, keeping it where "
-             "a geodesic check passes ('none': the generator's map as it is) [default: the "
-             "run's [maps] refine, zoomout].")(f)
+             "an orientation and distortion check passes; over many pairs (eval), then "
+             "replace each by the consensus of the paths through the other shapes ('none': "
+             "the generator's map as it is) [default: the run's [maps] refine, zoomout].")(f)
 
 
 def _refiner(run, refine: str | None):
@@ -276,33 +277,37 @@ def _refiner(run, refine: str | None):
     return Refiner(cfg)
 
 
-def _run_maps(run_dir: Path, pair_list: list, out: Path, data: Path,
-              refine: str | None = None):
-    """Map files of a fitted run for ``pair_list`` in out/maps (and out/refine.csv: what the
-    refinement did per pair); the run's shapes must be the ground truth's meshes (same
-    names, same vertex counts)."""
+def _run_maps(run_dir: Path, groups: dict, data: Path, refine: str | None = None) -> dict:
+    """Map files of a fitted run: for each folder OUT of ``groups`` (OUT -> pair list),
+    OUT/maps and OUT/refine.csv (what the refinement did per pair). The maps of all groups
+    are computed together, so that each pair is computed once and the repair by cycle
+    consistency sees every pair. The run's shapes must be the ground truth's meshes (same
+    names, same vertex counts). Returns OUT -> OUT/maps."""
     from gencorres_cli import pipeline
     from gencorres_cli.fsutil import write_text
     from gencorres_cli.run import Run
 
     run = Run(run_dir)
     names = run.names()
-    missing = sorted({n for p in pair_list for n in p} - set(names))
+    every = [p for pairs in groups.values() for p in pairs]
+    missing = sorted({n for p in every for n in p} - set(names))
     if missing:
         raise GencorresError(f"{run_dir} has no shape {', '.join(missing[:5])}: fit the "
                              f"ground truth's meshes ({data}/off) to evaluate them")
     refiner = _refiner(run, refine)
-    bar = progress.bar(len(pair_list), "maps", unit="pair")
-    try:
-        done = pipeline.write_pair_maps(run, pair_list, out / "maps", refiner,
-                                        progress=bar.update)
-    finally:
-        bar.close()
-    if refiner.on:
-        write_text(out / "refine.csv", pipeline.refine_csv(done))
-        echo(f"ZoomOut refinement kept for {sum(d['kept'] for d in done)} of {len(done)} "
-             f"pairs (per pair: {out}/refine.csv)")
-    return out / "maps"
+    maps, infos = pipeline.pair_maps(run, every, refiner)
+    for out, pairs in groups.items():
+        pipeline.write_maps(maps, pairs, out / "maps")
+        if refiner.on:
+            done = [infos[p] for p in pairs]
+            write_text(out / "refine.csv", pipeline.refine_csv(done))
+            synced = [d for d in done if d.get("via")]
+            echo(f"{out.name}: ZoomOut refinement kept for {sum(d['kept'] for d in done)} "
+                 f"of {len(done)} pairs"
+                 + (f"; consensus of {max(d['via'] for d in synced) + 1} paths per pair, "
+                    f"{np.mean([d['changed'] for d in synced]):.0%} of the vertices moved"
+                    if synced else "") + f" (per pair: {out}/refine.csv)")
+    return {out: out / "maps" for out in groups}
 
 
 @eval_group.command("faust")
@@ -352,7 +357,7 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, refine, out):
          f"({chosen[0]} .. {chosen[-1]}); geodesics: {geodesics}")
     if run_dir is not None:
         out = out or (run_dir / "eval" / "faust")
-        mapdir = _run_maps(run_dir, pair_list, out, data, refine)
+        mapdir = _run_maps(run_dir, {out: pair_list}, data, refine)[out]
     out = out or (mapdir / "eval")
     _score(data, mapdir, pair_list, geodesics, out, (run_dir or mapdir).name,
            {"pairs_spec": pairs})
@@ -385,20 +390,20 @@ def eval_run(run_dir, data, geodesics, refine, out):
                              "need at least 2 (names must match)")
     out = out or (run_dir / "eval")
     template = json.loads((run.stage(2) / "template.json").read_text())["source"]
-    results = {}
+    pairs = make_pairs(sorted(names), "190")
+    groups = {out / "all_pairs": pairs}
     if template in names:
         t2a = [(n, template) for n in names if n != template]
+        groups = {out / "template_to_all": t2a, **groups}
         echo(f"template-to-all: {len(t2a)} pairs to {template}; geodesics: {geodesics}")
-        mapdir = _run_maps(run_dir, t2a, out / "template_to_all", data, refine)
-        results["template_to_all"] = _score(data, mapdir, t2a, geodesics,
-                                            out / "template_to_all", run_dir.name)
     else:
         echo(f"template-to-all: skipped (the template {template} has no ground truth)")
-    pairs = make_pairs(sorted(names), "190")
     echo(f"all pairs: {len(pairs)} (unordered) over {len(names)} shapes; geodesics: {geodesics}")
-    mapdir = _run_maps(run_dir, pairs, out / "all_pairs", data, refine)
-    results["all_pairs"] = _score(data, mapdir, pairs, geodesics, out / "all_pairs",
-                                  run_dir.name)
+    mapdirs = _run_maps(run_dir, groups, data, refine)
+    results = {}
+    for group, pair_list in groups.items():
+        results[group.name] = _score(data, mapdirs[group], pair_list, geodesics, group,
+                                     run_dir.name)
     from gencorres_cli.fsutil import write_json
 
     write_json(out / "report.json", {k: {m: v[m] for m in ("mean_x100", "median_x100",

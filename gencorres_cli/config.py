@@ -91,6 +91,9 @@ _MAPS = {
     "k_final": 100,  # the last basis size
     "step": 5,
     "check": True,  # choose between the candidates and the generator's map by geodesics
+    # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
+    # the geometric median) of itself and the maps composed through the other shapes
+    "sync": True,
     # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
     # costs n_A x n_B x k_final (about 1 s at 5k x 5k, 20 min at 170k x 170k)
     "max_vertices": 20000,

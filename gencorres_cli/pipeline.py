@@ -10,6 +10,8 @@ weights) on A's generated mesh, the same point is taken on B's generated mesh, a
 nearest vertex of B is the answer. Then (``[maps] refine = "zoomout"``, the default) that
 map starts ZoomOut between A and B (registration/spectral.py), once per first basis size
 of ``k_init``, and a geodesic test picks among these candidates and the generator's map.
+Over a collection of pairs (``eval``), ``[maps] sync`` then replaces each map by the
+consensus of the paths through the other shapes (registration/synchronize.py).
 """
 
 from __future__ import annotations
@@ -123,6 +125,7 @@ class Refiner:
                                             cfg_maps["step"]) for k in starts]
         self.k_max = int(cfg_maps["k_final"])
         self.check = bool(cfg_maps["check"])
+        self.sync = self.on and bool(cfg_maps.get("sync", True))
         self.max_vertices = int(cfg_maps["max_vertices"])
         self.bases: dict = {}
 
@@ -174,11 +177,12 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
 
 
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
-                 "distortion_after", "moved", "orientation_before", "orientation_after", "why")
+                 "distortion_after", "moved", "orientation_before", "orientation_after",
+                 "via", "changed", "consistency_before", "consistency_after", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
-    """What the refiner did per pair (``write_pair_maps``'s list) as CSV, REFINE_FIELDS."""
+    """What the refiner did per pair (``pair_maps``'s infos) as CSV, REFINE_FIELDS."""
     rows = [",".join(REFINE_FIELDS)]
     for d in done:
         rows.append(",".join(str(round(v, 5) if isinstance(v, float) else v)
@@ -186,31 +190,51 @@ def refine_csv(done: list[dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
-def write_pair_maps(run: Run, pairs: list, out: Path, refiner: Refiner | None = None,
-                    progress=None) -> list[dict]:
-    """Map files Y__X.txt for (Y, X) pairs of run shapes: each source located once, each
-    target's KNN index (and Laplacian basis) built once. Returns, per pair, what the
-    refiner did."""
+def pair_maps(run: Run, pairs: list, refiner: Refiner | None = None) -> tuple[dict, dict]:
+    """Maps between run shapes for (Y, X) pairs: each source located once, each target's
+    KNN index (and Laplacian basis) built once; refined pair by pair, then (``[maps] sync``)
+    each replaced by the consensus of the paths through the other shapes
+    (registration/synchronize.py).
+
+    Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done})."""
+    from gencorres_cli import progress
     from registration.arap import Nearest
 
-    cache, where, near, done = {}, {}, {}, []
+    pairs = list(dict.fromkeys(pairs))
+    cache, where, near, maps, infos = {}, {}, {}, {}, {}
+    with progress.bar(len(pairs), "maps", unit="pair") as bar:
+        for Y, X in pairs:
+            for n in (Y, X):
+                if n not in cache:
+                    cache[n] = generated(run, n)
+            if Y not in where:
+                where[Y] = Located(*cache[Y][:3])
+            if X not in near:
+                near[X] = Nearest(cache[X][0])
+            T = map_between(cache[Y], cache[X], where[Y], near[X])
+            info = {"kept": False}
+            if refiner is not None:
+                T, info = refiner(Y, cache[Y], X, cache[X], T)
+            maps[(Y, X)] = T
+            infos[(Y, X)] = {"source": Y, "target": X, **info}
+            bar.update(1)
+    if refiner is None or not refiner.sync:
+        return maps, infos
+    from registration.synchronize import synchronize
+
+    cost = {p: i["distortion"] for p, i in infos.items() if "distortion" in i}
+    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost)
+    for p, r in fixed.items():
+        maps[p] = r["T"]
+        infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
+                                           "consistency_after")})
+    return maps, infos
+
+
+def write_maps(maps: dict, pairs: list, out: Path):
+    """Map files out/Y__X.txt for ``pairs`` (each in ``maps``)."""
     for Y, X in pairs:
-        for n in (Y, X):
-            if n not in cache:
-                cache[n] = generated(run, n)
-        if Y not in where:
-            where[Y] = Located(*cache[Y][:3])
-        if X not in near:
-            near[X] = Nearest(cache[X][0])
-        T = map_between(cache[Y], cache[X], where[Y], near[X])
-        info = {"kept": False}
-        if refiner is not None:
-            T, info = refiner(Y, cache[Y], X, cache[X], T)
-        write_map(out / f"{Y}__{X}.txt", T)
-        done.append({"source": Y, "target": X, **info})
-        if progress:
-            progress(1)
-    return done
+        write_map(out / f"{Y}__{X}.txt", maps[(Y, X)])
 
 
 # ----------------------------------------------------------------------------- new shapes

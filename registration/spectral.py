@@ -173,17 +173,20 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
                                            - d_B(T s, T x) / sqrt(area_B) |
         moved(T)      = median over s of d_B(T0 s, T s) / sqrt(area_B)
 
-    A candidate that mirrors the shape where T0 does not is out first: the left-right flip
-    of a body is as isometric as the right map, so the geodesics cannot tell them apart,
-    but it reverses orientation (``orientation`` below half of T0's; where T0's own is
-    under 0.2, the meshes are not consistently oriented and this test is skipped). The
-    best remaining candidate minimizes distortion + moved: as isometric as possible and as
-    close as possible to the generator's map. It replaces T0 only if it is no more
-    distorted.
+    A candidate is out if it mirrors the shape where T0 does not: the left-right flip of a
+    body is as isometric as the right map, so the geodesics cannot tell them apart, but it
+    reverses orientation (``orientation`` below half of T0's; where T0's own is under 0.2,
+    the meshes are not consistently oriented and this test is skipped). It is out too if it
+    is more than twice as distorted as T0 (a broken map). The best remaining candidate
+    minimizes distortion + moved (as isometric as possible and as close as possible to the
+    generator's map) and replaces T0; T0 stays only where every candidate is out.
 
-    Measured on 24 synthetic humans (276 pairs, errors x100): ZoomOut from k = 5 lands on
-    a half-mirrored map (~7 error, orientation ~0.1 against ~0.6) for about a tenth of the
-    pairs whose generator map was right (~3); choosing by geodesics alone gave 2.03 mean.
+    Distortion is not asked to improve on T0's: between bodies of different builds the
+    true map is not an isometry, and a generator's map that slides smoothly over the
+    surface can be less distorted than a far more accurate ZoomOut map. Measured on 24
+    synthetic humans (276 pairs, errors x100): requiring it kept the generator's map for
+    33 pairs and scored 2.01 mean; without it, 1.85. ZoomOut from k = 5 lands on a
+    half-mirrored map (orientation ~0.1 against ~0.6) for about a tenth of the pairs.
 
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
     from eval.geodesic import geodesic_rows
@@ -201,10 +204,12 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     score = dist + moved
     if orient[0] >= 0.2:
         score[orient < 0.5 * orient[0]] = np.inf  # mirrored where T0 is not
+    score[dist > 2.0 * dist[0]] = np.inf  # broken
     score[0] = np.inf  # T0 is the fallback, not a candidate
     best = int(np.argmin(score)) if np.isfinite(score).any() else 0
-    kept = best > 0 and dist[best] <= dist[0]
-    info = {"kept": bool(kept), "distortion_before": float(dist[0]),
+    kept = best > 0
+    info = {"kept": bool(kept), "distortion": float(dist[best] if kept else dist[0]),
+            "distortion_before": float(dist[0]),
             "distortion_after": float(dist[best]), "moved": float(moved[best]),
             "orientation_before": float(orient[0]), "orientation_after": float(orient[best]),
             "candidate": best - 1}

@@ -97,6 +97,10 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     # generator's, and the refined ones are at least as good on these shapes
     rows = (run / "eval" / "all_pairs" / "refine.csv").read_text().splitlines()
     assert rows[0].startswith("source,target,kept") and len(rows) == 16
+    # each map is the consensus of itself and the paths through the 4 other shapes
+    col = rows[0].split(",").index("via")
+    via = [r.split(",")[col] for r in rows[1:]]
+    assert set(via) == {"4"}, via
     res = invoke("-q", "eval", run, "--gt", synth_set, "--refine", "none",
                  "--out", run / "eval_raw")
     assert res.exit_code == 0, res.output

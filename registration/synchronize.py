@@ -1,0 +1,142 @@
+"""Cycle-consistent maps over a collection: each map replaced by the consensus of the paths
+through the other shapes (numpy in, numpy out).
+
+GenCorres asks the correspondences of a collection to be cycle-consistent
+(`Eq:Corres:Consistency` in the paper's source): going from A to B directly should land
+where going A -> C -> B lands. Maps refined pair by pair (registration/spectral.py) are not.
+Where the generator mis-fit one body part of A or B, the direct map A -> B can keep that
+error while the paths through the other shapes, whose legs are right, agree with each
+other and not with it; and where every map is right, each still carries its own small
+noise. So every map is replaced by the consensus of all of them:
+
+    S_AB       = {T_AB} + {T_CB o T_AC : C an intermediate shape}     (maps A -> B)
+    w_T        = 1 / cost(T)^2, cost = the sum of the legs' distortions   (optional)
+    x_a        = argmin_x sum over T in S_AB of w_T |x - V_B[T a]|    (geometric median)
+    T'_AB[a]   = the vertex of B nearest x_a
+
+The geometric median (Weiszfeld's iterations) ignores a minority of paths that have a
+wrong leg, and averages the noise of the others; the weights let a reliable direct map
+stand where a shape has more unreliable maps than reliable ones. This is map
+synchronization by cycle consistency in a simple robust form (compare Nguyen et al. 2011,
+"An optimization approach to improving collections of shape maps", and Huang et al.
+2019, Consistent ZoomOut). Positions are compared in space on B, so it works for point
+clouds too.
+
+Measured (errors x100, README "Map refinement"): on 24 synthetic humans (276 pairs) the
+pair-wise refined maps score 1.85 mean, with 23 pairs above 3 (they touch the 2-3 bodies
+whose template fits failed in one limb), the consensus with equal votes 1.50; on the
+8-body demo run (short stage I, many bad maps) 4.61 -> 2.97 with equal votes, 2.30
+weighted. Tried and not kept: the medoid path instead of the per-vertex median (1.59 on
+the 24), ZoomOut again on the consensus (worse: it drifts back to ZoomOut's own fixed
+point), a second round (no gain).
+
+Conventions: a map A -> B is an (n_A,) integer array, vertex a of A to vertex T[a] of B;
+``maps`` is a dict (A, B) -> T over names; ``V`` a dict name -> (n, 3) vertices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def invert(T_AB: np.ndarray, V_B: np.ndarray) -> np.ndarray:
+    """A map B -> A from a map A -> B: each vertex b of B goes to the vertex a of A whose
+    image V_B[T_AB[a]] is nearest b. (n_A,), (n_B, 3) -> (n_B,). A bijection is inverted
+    exactly."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(V_B[T_AB]).query(V_B, workers=-1)[1].astype(np.int64)
+
+
+def compose(T_AC: np.ndarray, T_CB: np.ndarray) -> np.ndarray:
+    """The map A -> C -> B: (n_A,), (n_C,) -> (n_A,)."""
+    return T_CB[T_AC]
+
+
+class Legs:
+    """Maps between the names of a collection, direct where given, else by ``invert`` of the
+    reverse map (each inverted once)."""
+
+    def __init__(self, maps: dict, V: dict):
+        self.maps, self.V, self.inverted = maps, V, {}
+
+    def has(self, X, Y) -> bool:
+        return (X, Y) in self.maps or (Y, X) in self.maps
+
+    def __call__(self, X, Y) -> np.ndarray:
+        if (X, Y) in self.maps:
+            return self.maps[(X, Y)]
+        if (X, Y) not in self.inverted:
+            self.inverted[(X, Y)] = invert(self.maps[(Y, X)], self.V[X])  # Y -> X, inverted
+        return self.inverted[(X, Y)]
+
+
+def geometric_median(P: np.ndarray, w: np.ndarray | None = None, iters: int = 10,
+                     eps: float = 1e-9) -> np.ndarray:
+    """Per point, the weighted geometric median argmin_x sum_i w_i |x - P_i| of m candidate
+    positions: P (m, n, 3), w (m,) (default equal) -> (n, 3). Weiszfeld's iterations from
+    the coordinate-wise median."""
+    w = np.ones(len(P)) if w is None else np.asarray(w, dtype=np.float64)
+    x = np.median(P, axis=0)  # (n, 3)
+    for _ in range(iters):
+        r = w[:, None] / np.maximum(np.linalg.norm(P - x[None], axis=2), eps)  # (m, n)
+        x = np.einsum("mn,mnd->nd", r, P) / r.sum(0)[:, None]
+    return x
+
+
+def disagreement(V_B: np.ndarray, T: np.ndarray, S: list) -> float:
+    """Median over the maps of S of the mean distance between their images and T's, in
+    units of B's bounding-box diagonal."""
+    d = [np.linalg.norm(V_B[T] - V_B[T2], axis=1).mean() for T2 in S]
+    return float(np.median(d) / np.linalg.norm(V_B.max(0) - V_B.min(0)))
+
+
+def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
+                min_via: int = 2) -> dict:
+    """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
+    Intermediates C are the other names with both legs A - C and C - B among the maps
+    (either direction), at most ``max_via`` of them (evenly spread over the sorted names);
+    with fewer than ``min_via`` the direct map is kept. Every composition uses the maps as
+    given, so the result does not depend on the order of the pairs.
+
+    ``cost``: (A, B) -> how unreliable each map is (its isometric distortion, from
+    ``spectral.choose``). A path's cost is the sum of its legs' (a leg inverted from B -> A
+    costs what that map costs), and its vote in the median is weighted 1 / cost^2, as an
+    inverse-variance weight with the distortion standing for the error's scale. Where a
+    leg has no cost (a point cloud's unchecked map) the pair's paths vote equally.
+
+    Returns (A, B) -> {"T": (n_A,) map, "via": how many paths voted besides the direct map
+    (0: kept as it was), "changed": share of A's vertices whose image changed,
+    "consistency_before", "consistency_after": ``disagreement`` of the direct and of the
+    new map with the composed ones}."""
+    from scipy.spatial import cKDTree
+
+    legs = Legs(maps, V)
+    names = sorted({n for p in maps for n in p})
+    cost = cost or {}
+
+    def leg_cost(X, Y) -> float:
+        return cost.get((X, Y), cost.get((Y, X), np.nan))
+
+    trees, out = {}, {}
+    for A, B in maps:
+        T_AB = maps[(A, B)]
+        via = [C for C in names if C not in (A, B) and legs.has(A, C) and legs.has(C, B)]
+        if len(via) > max_via:
+            via = [via[i] for i in np.linspace(0, len(via) - 1, max_via).round().astype(int)]
+        if len(via) < min_via:
+            out[(A, B)] = {"T": T_AB, "via": 0, "changed": 0.0,
+                           "consistency_before": float("nan"),
+                           "consistency_after": float("nan")}
+            continue
+        composed = [compose(legs(A, C), legs(C, B)) for C in via]
+        P = np.stack([V[B][T] for T in [T_AB, *composed]])  # (m, n_A, 3)
+        c = np.array([leg_cost(A, B)] + [leg_cost(A, C) + leg_cost(C, B) for C in via])
+        w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
+        if B not in trees:
+            trees[B] = cKDTree(V[B])
+        T = trees[B].query(geometric_median(P, w), workers=-1)[1].astype(np.int64)  # (n_A,)
+        out[(A, B)] = {"T": T, "via": len(via), "changed": float((T != T_AB).mean()),
+                       "consistency_before": disagreement(V[B], T_AB, composed),
+                       "consistency_after": disagreement(V[B], T, composed)}
+    return out
