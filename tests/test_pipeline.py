@@ -110,6 +110,18 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     assert ours["mean_x100"] <= raw["mean_x100"] * 1.02, (ours["mean_x100"], raw["mean_x100"])
 
 
+def test_eval_faust_on_a_run_scores_the_protocol_pairs_with_the_consensus(fitted, synth_set,
+                                                                          tmp_path):
+    out = tmp_path / "faust"
+    res = invoke("-q", "eval", "faust", synth_set, "--model", fitted,
+                 "--shapes", "0..3", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "report.json").read_text())["pairs"] == 6
+    rows = (out / "refine.csv").read_text().splitlines()
+    col = rows[0].split(",").index("via")
+    assert [r.split(",")[col] for r in rows[1:]] == ["2"] * 6  # 2 paths besides each map
+
+
 def test_show_draws_the_template_and_the_shapes(fitted, tmp_path):
     out = tmp_path / "show.png"
     res = invoke("-q", "show", fitted, "anny_000", "anny_002", "--out", out)
