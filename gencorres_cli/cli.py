@@ -754,8 +754,9 @@ def match(a, b, out, run_dir, device, refine):
     fitted to them: about two minutes each on a 2-core CPU, quick profile).
 
     The map goes through the generated meshes of A and B, then ZoomOut refines it (a few
-    seconds; --refine none skips it) and the refined map is kept only where a geodesic
-    check says it is less distorted and not flipped; the line printed says which."""
+    seconds; --refine none skips it) and the refined map is kept unless it is mirrored or
+    more than twice as distorted as the generator's; the line printed says which. (A
+    single pair gets no consensus through other shapes; `eval` maps do.)"""
     from gencorres_cli import pipeline
     from gencorres_cli.run import Run
 

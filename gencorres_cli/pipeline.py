@@ -190,7 +190,7 @@ def refine_csv(done: list[dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
-def pair_maps(run: Run, pairs: list, refiner: Refiner | None = None) -> tuple[dict, dict]:
+def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
     """Maps between run shapes for (Y, X) pairs: each source located once, each target's
     KNN index (and Laplacian basis) built once; refined pair by pair, then (``[maps] sync``)
     each replaced by the consensus of the paths through the other shapes
@@ -211,14 +211,12 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner | None = None) -> tuple[di
                 where[Y] = Located(*cache[Y][:3])
             if X not in near:
                 near[X] = Nearest(cache[X][0])
-            T = map_between(cache[Y], cache[X], where[Y], near[X])
-            info = {"kept": False}
-            if refiner is not None:
-                T, info = refiner(Y, cache[Y], X, cache[X], T)
+            T, info = refiner(Y, cache[Y], X, cache[X],
+                              map_between(cache[Y], cache[X], where[Y], near[X]))
             maps[(Y, X)] = T
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
-    if refiner is None or not refiner.sync:
+    if not refiner.sync:
         return maps, infos
     from registration.synchronize import synchronize
 

@@ -38,14 +38,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from registration.spectral import nearest_rows
+
 
 def invert(T_AB: np.ndarray, V_B: np.ndarray) -> np.ndarray:
     """A map B -> A from a map A -> B: each vertex b of B goes to the vertex a of A whose
     image V_B[T_AB[a]] is nearest b. (n_A,), (n_B, 3) -> (n_B,). A bijection is inverted
     exactly."""
-    from scipy.spatial import cKDTree
-
-    return cKDTree(V_B[T_AB]).query(V_B, workers=-1)[1].astype(np.int64)
+    return nearest_rows(V_B, V_B[T_AB])
 
 
 def compose(T_AC: np.ndarray, T_CB: np.ndarray) -> np.ndarray:
@@ -84,11 +84,10 @@ def geometric_median(P: np.ndarray, w: np.ndarray | None = None, iters: int = 10
     return x
 
 
-def disagreement(V_B: np.ndarray, T: np.ndarray, S: list) -> float:
-    """Median over the maps of S of the mean distance between their images and T's, in
-    units of B's bounding-box diagonal."""
-    d = [np.linalg.norm(V_B[T] - V_B[T2], axis=1).mean() for T2 in S]
-    return float(np.median(d) / np.linalg.norm(V_B.max(0) - V_B.min(0)))
+def disagreement(X: np.ndarray, P: np.ndarray, diag: float) -> float:
+    """Median over m maps of the mean distance between their images P (m, n, 3) and the
+    images X (n, 3) of one map, in units of ``diag`` (B's bounding-box diagonal)."""
+    return float(np.median(np.linalg.norm(P - X[None], axis=2).mean(1)) / diag)
 
 
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
@@ -109,8 +108,6 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     (0: kept as it was), "changed": share of A's vertices whose image changed,
     "consistency_before", "consistency_after": ``disagreement`` of the direct and of the
     new map with the composed ones}."""
-    from scipy.spatial import cKDTree
-
     legs = Legs(maps, V)
     names = sorted({n for p in maps for n in p})
     cost = cost or {}
@@ -118,7 +115,7 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     def leg_cost(X, Y) -> float:
         return cost.get((X, Y), cost.get((Y, X), np.nan))
 
-    trees, out = {}, {}
+    out = {}
     for A, B in maps:
         T_AB = maps[(A, B)]
         via = [C for C in names if C not in (A, B) and legs.has(A, C) and legs.has(C, B)]
@@ -133,10 +130,9 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
         P = np.stack([V[B][T] for T in [T_AB, *composed]])  # (m, n_A, 3)
         c = np.array([leg_cost(A, B)] + [leg_cost(A, C) + leg_cost(C, B) for C in via])
         w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
-        if B not in trees:
-            trees[B] = cKDTree(V[B])
-        T = trees[B].query(geometric_median(P, w), workers=-1)[1].astype(np.int64)  # (n_A,)
+        T = nearest_rows(geometric_median(P, w), V[B])  # (n_A,)
+        diag = float(np.linalg.norm(V[B].max(0) - V[B].min(0)))
         out[(A, B)] = {"T": T, "via": len(via), "changed": float((T != T_AB).mean()),
-                       "consistency_before": disagreement(V[B], T_AB, composed),
-                       "consistency_after": disagreement(V[B], T, composed)}
+                       "consistency_before": disagreement(P[0], P[1:], diag),
+                       "consistency_after": disagreement(V[B][T], P[1:], diag)}
     return out
