@@ -9,7 +9,13 @@ z_0 .. z_T is decoded (marching cubes, simplified to 2000 faces) and the induced
 displacement d = -G (z_{k+1} - z_k) of mesh k (``Eq:Displacement:Defn``) is scored by its
 ARAP and ACAP energies per unit squared motion, d^T L d / |d|^2 (lower: more rigid / more
 conformal), with the mesh's mean edge length squared as the unit. Also counted: latents on
-the lines with no surface, and meshes with more than one component (blobs)."""
+the lines with no surface, and meshes with more than one component (blobs).
+
+Lost limbs: a limb that thins out or vanishes mid-line (the linear blend of two signed
+distances does that to a leg that moves) shows as missing surface. For each line, the area
+of mesh k's largest component is compared with the linear interpolation of the end shapes'
+areas, deficit_k = 1 - A_k / ((1 - t_k) A_0 + t_k A_T); reported are the mean over lines of
+the line's largest deficit, and the number of lines whose largest deficit exceeds 10 %."""
 
 from __future__ import annotations
 
@@ -28,8 +34,8 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
 
     from gencorres_cli.run import Run
     from gencorres_cli.stage1 import load_model
-    from geometry.mesh import components, unique_edges
-    from models.meshing import extract_surface
+    from geometry.mesh import components, submesh, surface_area, unique_edges
+    from models.meshing import extract_surface, simplify
     from models.regularizers import (
         InducedSystem,
         acap_hessian,
@@ -40,22 +46,28 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
     )
 
     model, names, mu, c, dev = load_model(Run(run_dir), "cpu")
-    e_arap, e_acap, empty, blobs, total = [], [], 0, 0, 0
+    e_arap, e_acap, empty, blobs, total, deficits = [], [], 0, 0, 0, []
     for a, b in pairs:
-        zs = [(1 - t) * mu[a] + t * mu[b] for t in np.linspace(0, 1, steps + 1)]
-        for k in range(steps):
-            total += 1
+        ts = np.linspace(0, 1, steps + 1)
+        zs = [(1 - t) * mu[a] + t * mu[b] for t in ts]
+        areas = np.full(steps + 1, np.nan)  # area of the largest component along the line
+        for k in range(steps + 1):
+            total += k < steps
             z = torch.as_tensor(zs[k], dtype=torch.float32)
             raw = extract_surface(decoder_as_numpy(model.decoder, z), resolution=grid,
                                   keep_largest=False)
             if raw is None:
-                empty += 1
+                empty += k < steps
+                areas[k] = 0.0
                 continue
-            if components(len(raw[0]), raw[1]).max() > 0:
+            labels = components(len(raw[0]), raw[1])
+            if labels.max() > 0 and k < steps:
                 blobs += 1
-            mesh = extract_surface(decoder_as_numpy(model.decoder, z), resolution=grid,
-                                   target_faces=2000)
-            g, F = mesh
+            big = submesh(*raw, labels == np.bincount(labels).argmax())
+            areas[k] = surface_area(big[0], big[1])
+            if k == steps:
+                continue
+            g, F = simplify(big[0], big[1], 2000)
             La, Lc = arap_hessian(g, F), acap_hessian(g, F)
             system = InducedSystem(10.0 * La + Lc)
             nrm, Fz = implicit_jacobians(model.decoder, torch.as_tensor(g, dtype=torch.float32),
@@ -68,7 +80,13 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
             norm = (d @ d) * h2
             e_arap.append(d @ (La @ d) / norm)
             e_acap.append(d @ (Lc @ d) / norm)
-    return {"arap": float(np.mean(e_arap)) if e_arap else None,
+        lin = (1 - ts) * areas[0] + ts * areas[-1]
+        deficits.append(float(np.max(1 - areas[1:-1] / lin[1:-1])))
+        print(f"  {names[a]} -> {names[b]}: largest area deficit {100 * deficits[-1]:.1f} % "
+              f"(t = {ts[1:-1][np.argmax(1 - areas[1:-1] / lin[1:-1])]:.2f})", flush=True)
+    return {"deficit_mean": float(np.mean(deficits)),
+            "deficit_over_10": int(np.sum(np.array(deficits) > 0.1)),
+            "arap": float(np.mean(e_arap)) if e_arap else None,
             "acap": float(np.mean(e_acap)) if e_acap else None,
             "no_surface": empty, "multi_component": blobs, "meshes": total}
 
@@ -78,7 +96,7 @@ def main():
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--pairs", type=int, default=10)
     ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--grid", type=int, default=48)
+    ap.add_argument("--grid", type=int, default=64)  # the output grid of stage I
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
@@ -98,11 +116,13 @@ def main():
         rows.append(f"| {run.name} | {label} | {rep['mean_chamfer_pct_height']:.2f} | "
                     f"{rep['max_chamfer_pct_height']:.2f} | {e['arap']:.3f} | {e['acap']:.3f} | "
                     f"{e['no_surface']} / {e['multi_component']} of {e['meshes']} | "
+                    f"{100 * e['deficit_mean']:.1f} | {e['deficit_over_10']} of {len(pairs)} | "
                     f"{rep['train_seconds'] / 60:.1f} |")
         print(rows[-1], flush=True)
     table = ("| run | regularizers | Chamfer mean % height | max | ARAP energy / motion | "
-             "ACAP energy / motion | empty / multi-component | train min |\n"
-             "|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+             "ACAP energy / motion | empty / multi-component | area deficit % | lines > 10 % | "
+             "train min |\n"
+             "|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
     print(table)
     if args.out:
         args.out.write_text(table)

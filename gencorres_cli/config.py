@@ -23,15 +23,22 @@ _STAGE1_QUICK = {
     "batch": 8,  # shapes per step
     "epochs": 700,
     "lr": 1e-3,
+    "lr_decay_start": 0.7,  # fraction of the epochs after which the learning rate decays
+    "lr_final": 0.1,  # ... exponentially, to this fraction of lr at the last epoch
     "grad_weight": 0.1,  # SALD gradient term
+    # clip each step's gradient norm to this multiple of its running mean (0 = off): a rare
+    # regularizer evaluation with r_cyc 100-1000x its median threw the decoder off for good
+    "clip_grad": 2.0,
     "kl_weight": 1e-5,  # SALD latent regularizer (SALD: 1e-3; collapses the latents here)
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)
     # the paper's 1e-3 / 1e-4 assume its scaling (with the Vol(B_d)/d factor we drop); with
-    # ours they outweigh the SALD loss 2:1 and blur every shape (measured: run notes)
-    "lambda_geo": 1e-5,
-    "lambda_cyc": 1e-6,
+    # ours they outweigh the SALD loss 2:1 and blur every shape. 1e-4 / 1e-5 reconstruct as
+    # well as no regularizer only with clip_grad on (24 humans: Chamfer 1.04 % of height,
+    # 4.87 % without the clipping); measured in the README's stage I table
+    "lambda_geo": 1e-4,
+    "lambda_cyc": 1e-5,
     "eps_cyc": 1e-3,
     "alpha": 10.0,  # L_bar = alpha L_arap + L_acap
     "mu": 1e-4,  # damping of the quadratic program
@@ -39,7 +46,9 @@ _STAGE1_QUICK = {
     "n_dirs": 0,  # latent directions for Hutchinson traces; 0 = exact traces
     "reg_start": 0.5,  # fraction of the epochs trained before the regularizers start
     "reg_every": 4,  # steps between regularizer evaluations
-    "reg_grid": 32,  # marching-cubes grid for the regularizer's meshes
+    # marching-cubes grid for the regularizer's meshes: at 32, 8-19 % of a body's vertices
+    # (hands, feet, lower legs) fell outside the largest component, so r_geo never saw them
+    "reg_grid": 64,
     "reg_faces": 2000,  # faces of the simplified regularizer mesh (the paper: 2000)
     "grid": 64,  # marching-cubes grid for outputs
     "checkpoint_every": 50,  # epochs between checkpoints
@@ -104,7 +113,7 @@ PROFILES = {
               "maps": _MAPS},
     "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
                          "enc_points": 8192, "batch_points": 8192, "batch": 16,
-                         "epochs": 2000, "reg_start": 0.25, "reg_every": 1, "reg_grid": 64},
+                         "epochs": 2000, "reg_start": 0.25, "reg_every": 1},
               "stage2": _STAGE2,
               "stage3": {**_STAGE3_QUICK, "latent": 128, "width": 64,
                          "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16},

@@ -87,6 +87,15 @@ def _write_log(path, rows: list[dict]):
     write_text(path, buf.getvalue())
 
 
+def learning_rate(c: dict, epoch: int) -> float:
+    """lr until lr_decay_start of the epochs, then an exponential decay that reaches
+    lr * lr_final at the last epoch (the loss stops oscillating at lr = 1e-3)."""
+    start = int(c["lr_decay_start"] * c["epochs"])
+    if epoch < start or c["epochs"] - 1 <= start:
+        return c["lr"]
+    return c["lr"] * c["lr_final"] ** ((epoch - start) / (c["epochs"] - 1 - start))
+
+
 def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the implicit generator; returns the stage report. Resumes from the last
     checkpoint when ``resume``; refuses to overwrite one otherwise."""
@@ -107,6 +116,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     rng = np.random.default_rng(c["seed"])
     gen = torch.Generator().manual_seed(c["seed"])
     epoch0, step, rows = 0, 0, []
+    grad_mean = None  # running mean of the gradient norm (clip_grad)
     if resume and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location=dev, weights_only=False)
         model.load_state_dict(state["model"])
@@ -114,6 +124,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
         epoch0, step, rows = state["epoch"], state["step"], state["log"]
         rng.bit_generator.state = state["numpy_rng"]
         gen.set_state(state["torch_gen"])
+        grad_mean = state.get("grad_mean")
         torch.set_rng_state(state["torch_rng"])
         log.info("resuming stage I at epoch %d", epoch0)
 
@@ -132,6 +143,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     bar = progress.bar(c["epochs"], "stage I", unit="epoch")
     bar.update(epoch0)
     for epoch in range(epoch0, c["epochs"]):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(c, epoch)
         order = rng.permutation(S)
         acc = {k: 0.0 for k in ("loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc")}
         n_steps, reg_evals, reg_skipped = 0, 0, 0
@@ -172,6 +185,11 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                         acc["r_cyc"] += float(reg["r_cyc"].detach())
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if c["clip_grad"]:  # clip to a multiple of the running mean norm
+                limit = float("inf") if grad_mean is None else c["clip_grad"] * grad_mean
+                total = min(float(torch.nn.utils.clip_grad_norm_(model.parameters(), limit)),
+                            limit)
+                grad_mean = total if grad_mean is None else 0.99 * grad_mean + 0.01 * total
             opt.step()
             step += 1
             n_steps += 1
@@ -193,7 +211,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                 "model": model.state_dict(), "optimizer": opt.state_dict(),
                 "epoch": epoch + 1, "step": step, "log": rows,
                 "numpy_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
-                "torch_rng": torch.get_rng_state(), "config": c})
+                "torch_rng": torch.get_rng_state(), "grad_mean": grad_mean, "config": c})
             _write_log(st / "loss.csv", rows)
     bar.close()
     train_s = time.perf_counter() - t0

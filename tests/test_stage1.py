@@ -115,3 +115,13 @@ def test_bad_inputs_stop_before_training(tmp_path, ellipsoids):
     assert res.exit_code == 1
     assert "broken.off" in str(res.exception)
     assert not (tmp_path / "run" / "stage1").exists()
+
+
+def test_learning_rate_holds_then_decays_to_its_final_fraction():
+    from gencorres_cli.stage1 import learning_rate
+
+    c = {"lr": 1e-3, "epochs": 100, "lr_decay_start": 0.6, "lr_final": 0.1}
+    lrs = np.array([learning_rate(c, e) for e in range(100)])
+    assert (lrs[:60] == 1e-3).all()
+    assert np.isclose(lrs[-1], 1e-4) and (np.diff(lrs[60:]) < 0).all()
+    assert learning_rate({**c, "lr_final": 1.0}, 99) == 1e-3
