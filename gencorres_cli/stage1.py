@@ -89,7 +89,8 @@ def _write_log(path, rows: list[dict]):
 
 def learning_rate(c: dict, epoch: int) -> float:
     """lr until lr_decay_start of the epochs, then an exponential decay that reaches
-    lr * lr_final at the last epoch (the loss stops oscillating at lr = 1e-3)."""
+    lr * lr_final at the last epoch (at a constant 1e-3 the loss kept oscillating to the
+    end, so the last checkpoint landed wherever the last spike left it)."""
     start = int(c["lr_decay_start"] * c["epochs"])
     if epoch < start or c["epochs"] - 1 <= start:
         return c["lr"]
