@@ -34,7 +34,7 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
 
     from gencorres_cli.run import Run
     from gencorres_cli.stage1 import load_model
-    from geometry.mesh import components, submesh, surface_area, unique_edges
+    from geometry.mesh import largest_component, surface_area, unique_edges
     from models.meshing import extract_surface, simplify
     from models.regularizers import (
         InducedSystem,
@@ -60,10 +60,9 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
                 empty += k < steps
                 areas[k] = 0.0
                 continue
-            labels = components(len(raw[0]), raw[1])
-            if labels.max() > 0 and k < steps:
+            big = largest_component(*raw)
+            if len(big[0]) < len(raw[0]) and k < steps:  # more than one component
                 blobs += 1
-            big = submesh(*raw, labels == np.bincount(labels).argmax())
             areas[k] = surface_area(big[0], big[1])
             if k == steps:
                 continue
@@ -80,10 +79,11 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
             norm = (d @ d) * h2
             e_arap.append(d @ (La @ d) / norm)
             e_acap.append(d @ (Lc @ d) / norm)
-        lin = (1 - ts) * areas[0] + ts * areas[-1]
-        deficits.append(float(np.max(1 - areas[1:-1] / lin[1:-1])))
+        deficit = 1 - areas[1:-1] / ((1 - ts) * areas[0] + ts * areas[-1])[1:-1]  # (steps-1,)
+        worst = int(np.argmax(deficit))
+        deficits.append(float(deficit[worst]))
         print(f"  {names[a]} -> {names[b]}: largest area deficit {100 * deficits[-1]:.1f} % "
-              f"(t = {ts[1:-1][np.argmax(1 - areas[1:-1] / lin[1:-1])]:.2f})", flush=True)
+              f"(t = {ts[1 + worst]:.2f})", flush=True)
     return {"deficit_mean": float(np.mean(deficits)),
             "deficit_over_10": int(np.sum(np.array(deficits) > 0.1)),
             "arap": float(np.mean(e_arap)) if e_arap else None,

@@ -220,7 +220,8 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
         return maps, infos
     from registration.synchronize import synchronize
 
-    cost = {p: i["distortion"] for p, i in infos.items() if "distortion" in i}
+    # the returned map's distortion (best = 0, T0, where no candidate was kept)
+    cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
     fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost)
     for p, r in fixed.items():
         maps[p] = r["T"]

@@ -208,8 +208,7 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     score[0] = np.inf  # T0 is the fallback, not a candidate
     best = int(np.argmin(score)) if np.isfinite(score).any() else 0
     kept = best > 0
-    info = {"kept": bool(kept), "distortion": float(dist[best] if kept else dist[0]),
-            "distortion_before": float(dist[0]),
+    info = {"kept": bool(kept), "distortion_before": float(dist[0]),
             "distortion_after": float(dist[best]), "moved": float(moved[best]),
             "orientation_before": float(orient[0]), "orientation_after": float(orient[best]),
             "candidate": best - 1}
