@@ -33,12 +33,11 @@ _STAGE1_QUICK = {
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)
-    # the paper's 1e-3 / 1e-4 assume its scaling (with the Vol(B_d)/d factor we drop); with
-    # ours they outweigh the SALD loss 2:1 and blur every shape. 1e-4 / 1e-5 reconstruct as
-    # well as no regularizer only with clip_grad on (24 humans: Chamfer 1.04 % of height,
-    # 4.87 % without the clipping); measured in the README's stage I table
-    "lambda_geo": 1e-4,
-    "lambda_cyc": 1e-5,
+    # the paper's weights. Without clip_grad they blurred every shape (Chamfer 3.04 % of
+    # height); with it they reconstruct (24 humans: 1.08 %) and halve the ARAP energy of the
+    # interpolations against 1e-4 / 1e-5; measured in the README's stage I table
+    "lambda_geo": 1e-3,
+    "lambda_cyc": 1e-4,
     "eps_cyc": 1e-3,
     "alpha": 10.0,  # L_bar = alpha L_arap + L_acap
     "mu": 1e-4,  # damping of the quadratic program
