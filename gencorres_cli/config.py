@@ -33,9 +33,10 @@ _STAGE1_QUICK = {
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)
-    # the paper's weights. Without clip_grad they blurred every shape (Chamfer 3.04 % of
-    # height); with it they reconstruct (24 humans: 1.08 %) and halve the ARAP energy of the
-    # interpolations against 1e-4 / 1e-5; measured in the README's stage I table
+    # the paper's values (its r_geo carries a Vol(B_d)/d factor we drop, and r_cyc divides by
+    # eps once, so the effective scales differ). Without clip_grad they blurred every shape
+    # (Chamfer 3.04 % of height); with it they reconstruct (24 humans: 1.08 %) and lower the
+    # interpolations' ARAP energy by 40-50 % against 1e-4 / 1e-5 (README, stage I table)
     "lambda_geo": 1e-3,
     "lambda_cyc": 1e-4,
     "eps_cyc": 1e-3,
