@@ -19,7 +19,7 @@ are imported inside them so that a process imports only what its method needs.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from gencorres.geometry.nearest import nearest
 
 UP_AXIS = 2  # z is up in our data
 
@@ -28,8 +28,7 @@ UP_AXIS = 2  # z is up in our data
 
 def nearest_vertex(P: np.ndarray, VX: np.ndarray) -> np.ndarray:
     """Index of the nearest vertex of X for every point. (n, 3), (n_X, 3) -> (n,) int64"""
-    _, idx = cKDTree(VX).query(P)
-    return idx.astype(np.int64)
+    return nearest(P, VX)
 
 
 def rotation_about_axis(angle: float, axis: int = UP_AXIS) -> np.ndarray:

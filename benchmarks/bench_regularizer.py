@@ -28,7 +28,7 @@ def mesh_with(n: int):
 
     try:
         sys.path.insert(0, str(ROOT))
-        from gencorres_cli.synth import BodyModel
+        from gencorres.synth import BodyModel
 
         body = BodyModel(n_samples=10)
         V, F = body.V_rest, body.F
@@ -46,9 +46,8 @@ def mesh_with(n: int):
 def one(method: str, mesh_file: str, latent: int) -> dict:
     import numpy as np
     import torch
-
-    from models.implicit import ImplicitDecoder
-    from models.regularizers import (
+    from gencorres.models.implicit import ImplicitDecoder
+    from gencorres.models.regularizers import (
         InducedSystem,
         deformation_hessian,
         dense_reference,

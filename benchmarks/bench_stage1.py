@@ -31,12 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
     import torch
-
-    from gencorres_cli.run import Run
-    from gencorres_cli.stage1 import load_model
-    from geometry.mesh import largest_component, surface_area, unique_edges
-    from models.meshing import extract_surface, simplify
-    from models.regularizers import (
+    from gencorres.geometry.mesh import largest_component, surface_area, unique_edges
+    from gencorres.models.meshing import extract_surface, simplify
+    from gencorres.models.regularizers import (
         InducedSystem,
         acap_hessian,
         arap_hessian,
@@ -44,6 +41,8 @@ def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
         implicit_jacobians,
         induced,
     )
+    from gencorres.run import Run
+    from gencorres.stage1 import load_model
 
     model, names, mu, c, dev = load_model(Run(run_dir), "cpu")
     e_arap, e_acap, empty, blobs, total, deficits = [], [], 0, 0, 0, []

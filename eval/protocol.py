@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
-
-from eval.geodesic import geodesic_rows
-from geometry.mesh import surface_area
+from gencorres.eval.geodesic import geodesic_rows
+from gencorres.geometry.mesh import surface_area
 
 FAUST_TEST = [f"tr_reg_{i:03d}" for i in range(80, 100)]
 PAIR_SPECS = ("190", "380", "400")
@@ -143,7 +142,7 @@ def ground_truth_map(gt_Y: np.ndarray, gt_X: np.ndarray, V_Y: np.ndarray) -> np.
     """The map Y -> X that the template samples imply: each vertex of Y hit by a sample goes
     where that sample goes on X; every other vertex follows its nearest hit vertex (in
     space). Used to test the evaluator and as an oracle row in benchmark tables."""
-    from scipy.spatial import cKDTree
+    from gencorres.geometry.nearest import nearest
 
     n_Y = len(V_Y)
     pred = -np.ones(n_Y, dtype=np.int64)
@@ -151,6 +150,6 @@ def ground_truth_map(gt_Y: np.ndarray, gt_X: np.ndarray, V_Y: np.ndarray) -> np.
     hit = np.flatnonzero(pred >= 0)
     miss = np.flatnonzero(pred < 0)
     if len(miss):
-        _, j = cKDTree(V_Y[hit]).query(V_Y[miss])
+        j = nearest(V_Y[miss], V_Y[hit])
         pred[miss] = pred[hit[j]]
     return pred

@@ -7,8 +7,7 @@ from __future__ import annotations
 import io
 
 import numpy as np
-
-from eval.protocol import cumulative_curve
+from gencorres.eval.protocol import cumulative_curve
 
 
 def pairs_csv(errors: dict, pairs: list, threshold: float = 10.0) -> str:

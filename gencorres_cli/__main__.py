@@ -1,3 +1,3 @@
-from gencorres_cli.cli import main
+from gencorres.cli import main
 
 main()

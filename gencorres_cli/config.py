@@ -8,8 +8,7 @@ import copy
 from pathlib import Path
 
 import tomllib
-
-from gencorres_cli.errors import GencorresError
+from gencorres.errors import GencorresError
 
 _STAGE1_QUICK = {
     "latent": 64,  # latent dimension d
@@ -26,17 +25,15 @@ _STAGE1_QUICK = {
     "lr_decay_start": 0.7,  # fraction of the epochs after which the learning rate decays
     "lr_final": 0.1,  # ... exponentially, to this fraction of lr at the last epoch
     "grad_weight": 0.1,  # SALD gradient term
-    # clip each step's gradient norm to this multiple of its running mean (0 = off): a rare
-    # regularizer evaluation with r_cyc 100-1000x its median threw the decoder off for good
+    # clip each step's gradient norm to this multiple of its running mean (0 = off): rare
+    # regularizer evaluations with an outlying r_cyc otherwise throw the decoder off
     "clip_grad": 2.0,
     "kl_weight": 1e-5,  # SALD latent regularizer (SALD: 1e-3; collapses the latents here)
     "geo": True,  # r_geo
     "cycle": True,  # r_cyc
     "arap_only": False,  # L_bar = L_arap (the paper's ablation)
     # the paper's values (its r_geo carries a Vol(B_d)/d factor we drop, and r_cyc divides by
-    # eps once, so the effective scales differ). Without clip_grad they blurred every shape
-    # (Chamfer 3.04 % of height); with it they reconstruct (24 humans: 1.08 %) and lower the
-    # interpolations' ARAP energy by 40-50 % against 1e-4 / 1e-5 (README, stage I table)
+    # eps once, so the effective scales differ); they need clip_grad (docs/benchmarks.md)
     "lambda_geo": 1e-3,
     "lambda_cyc": 1e-4,
     "eps_cyc": 1e-3,
@@ -46,8 +43,8 @@ _STAGE1_QUICK = {
     "n_dirs": 0,  # latent directions for Hutchinson traces; 0 = exact traces
     "reg_start": 0.5,  # fraction of the epochs trained before the regularizers start
     "reg_every": 4,  # steps between regularizer evaluations
-    # marching-cubes grid for the regularizer's meshes: at 32, 8-19 % of a body's vertices
-    # (hands, feet, lower legs) fell outside the largest component, so r_geo never saw them
+    # marching-cubes grid for the regularizer's meshes: coarser grids lose thin limbs from
+    # the largest component, and r_geo never sees them
     "reg_grid": 64,
     "reg_faces": 2000,  # faces of the simplified regularizer mesh (the paper: 2000)
     "grid": 64,  # marching-cubes grid for outputs
@@ -104,7 +101,7 @@ _MAPS = {
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,
     # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
-    # costs n_A x n_B x k_final (about 1 s at 5k x 5k, 20 min at 170k x 170k)
+    # costs n_A x n_B x k_final
     "max_vertices": 20000,
 }
 

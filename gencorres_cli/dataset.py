@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from gencorres_cli.errors import GencorresError, ShapeError
-from gencorres_cli.io import MESH_EXTS, read_map, read_shape, read_vts
+from gencorres.errors import GencorresError, ShapeError
+from gencorres.io import MESH_EXTS, read_map, read_shape, read_vts
 
 
 def mesh_folder(root) -> Path:

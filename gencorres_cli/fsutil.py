@@ -11,7 +11,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from gencorres_cli.errors import GencorresError
+from gencorres.errors import GencorresError
 
 
 @contextlib.contextmanager

@@ -21,10 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from gencorres_cli.errors import GencorresError, ShapeError
-from gencorres_cli.fsutil import atomic_path, write_text
-from geometry.mesh import remove_degenerate_faces, surface_area
+from gencorres.errors import GencorresError, ShapeError
+from gencorres.fsutil import atomic_path, write_text
+from gencorres.geometry.mesh import remove_degenerate_faces, surface_area, weld
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
 POINT_EXTS = (".ply", ".pcd", ".xyz", ".pts", ".npy")
@@ -319,6 +318,8 @@ def _load(path: Path, name: str) -> Shape:
         mesh = o3d.io.read_triangle_mesh(str(path))
         V = np.asarray(mesh.vertices, dtype=np.float64).copy()
         F = np.asarray(mesh.triangles, dtype=np.int64).copy()
+        if ext == ".stl" and len(F):  # STL stores three corners per triangle: weld them
+            V, F = weld(V, F)
         if len(F) == 0:
             if len(V) == 0:
                 raise ShapeError(path, "unreadable: the reader found no vertices and no faces "
@@ -454,7 +455,7 @@ class FolderReport:
 def list_shape_files(folder) -> tuple[list[Path], list[Path]]:
     folder = Path(folder)
     if not folder.exists():
-        raise GencorresError(f"{folder}: missing: no such folder")
+        raise GencorresError(f"{folder}: missing: no such file or folder")
     if not folder.is_dir():
         return [folder], []
     files, ignored = [], []

@@ -20,15 +20,16 @@ import json
 import logging
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json
-from gencorres_cli.io import read_shape, write_map
-from gencorres_cli.run import Run
-from geometry.mesh import closest_barycentric
+from gencorres import progress
+from gencorres.errors import GencorresError
+from gencorres.fsutil import atomic_path, write_json
+from gencorres.geometry.mesh import closest_barycentric
+from gencorres.io import read_shape, write_map
+from gencorres.run import Run
 
 log = logging.getLogger("gencorres")
 
@@ -107,7 +108,7 @@ class Refiner:
     with each shape's Laplacian basis computed once (keyed by name or file)."""
 
     def __init__(self, cfg_maps: dict):
-        from registration import spectral
+        from gencorres.registration import spectral
 
         mode = cfg_maps.get("refine", "zoomout")
         if mode not in ("zoomout", "none"):
@@ -130,7 +131,7 @@ class Refiner:
         self.bases: dict = {}
 
     def basis(self, key, V, F):
-        from registration import spectral
+        from gencorres.registration import spectral
 
         if key not in self.bases:
             self.bases[key] = spectral.basis(V, F, k=self.k_max)
@@ -138,7 +139,7 @@ class Refiner:
 
     def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray):
         """-> (the map to keep (n_A,), a dict saying what was done)."""
-        from registration import spectral
+        from gencorres.registration import spectral
 
         if not self.on:
             return T0, {"kept": False, "why": "refine = none"}
@@ -167,7 +168,7 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
     src, dst: (input vertices, generated vertices, faces, input faces) as from
     ``generated``; ``located`` (A's vertices on its generated mesh) and ``nearest_B`` (a
     Nearest over B's vertices) may be passed in when they are reused across pairs."""
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
 
     VA, YA, F = src[:3]
     VB, YB = dst[:2]
@@ -197,8 +198,7 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
     (registration/synchronize.py).
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done})."""
-    from gencorres_cli import progress
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
 
     pairs = list(dict.fromkeys(pairs))
     cache, where, near, maps, infos = {}, {}, {}, {}, {}
@@ -218,7 +218,7 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
             bar.update(1)
     if not refiner.sync:
         return maps, infos
-    from registration.synchronize import synchronize
+    from gencorres.registration.synchronize import synchronize
 
     # the returned map's distortion (best = 0, T0, where no candidate was kept)
     cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
@@ -238,19 +238,19 @@ def write_maps(maps: dict, pairs: list, out: Path):
 
 # ----------------------------------------------------------------------------- new shapes
 
-def fit_new(run: Run, shape, device: str = "auto"):
+def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     """A shape that is not an input of the run, in template topology (input frame):
     encoded by the implicit generator, the template carried to it along the latent line
     (stage II), then, where stage III exists, the mesh generator's latent optimized to
     regress that fit and then by Chamfer to the shape.
     -> (generated vertices (n, 3), template faces (m, 3))"""
     import torch
-
-    from gencorres_cli import config as config_mod
-    from gencorres_cli import stage2, stage3
-    from gencorres_cli.stage1 import encode_points, load_model
+    from gencorres import config as config_mod
+    from gencorres import stage2, stage3
+    from gencorres.stage1 import encode_points, load_model
 
     norm = run.normalization()
+    progress.message(f"{label}: encoding it, then carrying the template to it (stage II)")
     model, names, mu, c1, dev = load_model(run, device)
     cfg = config_mod.for_run(run)
     with np.load(run.stage(2) / "template.npz") as t:
@@ -261,8 +261,8 @@ def fit_new(run: Run, shape, device: str = "auto"):
     X = res.V
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F
-    from models.mesh_generator import chamfer, generate_all
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.models.mesh_generator import chamfer, generate_all
 
     gen, gnames, Z, F3, c3 = stage3.load_generator(run, device)
     steps = c3.get("match_steps", 200)
@@ -273,32 +273,74 @@ def fit_new(run: Run, shape, device: str = "auto"):
     opt = torch.optim.Adam([zc], lr=1e-2)
     Pt = torch.as_tensor(P, dtype=torch.float32, device=dev)
     near = Nearest(P)
-    for it in range(2 * steps):
-        Y = gen(zc)[0]
-        loss = ((Y - Xt) ** 2).sum(-1).mean() if it < steps else chamfer(Y, Pt, near)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    with progress.bar(2 * steps, f"{label}: mesh generator latent", unit="step") as bar:
+        for it in range(2 * steps):
+            Y = gen(zc)[0]
+            loss = ((Y - Xt) ** 2).sum(-1).mean() if it < steps else chamfer(Y, Pt, near)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            bar.update(1)
     return norm.to_input(generate_all(gen, zc.detach())[0]), F
 
 
-def shape_for_match(run: Run, spec: str, device: str):
-    """A name of a run shape, or a file: -> (input vertices, generated vertices, template
-    faces, input faces or None)."""
-    names = run.names()
-    if spec in names:
-        return generated(run, spec)
-    path = Path(spec)
-    if not path.is_file():
-        raise GencorresError(f"{spec}: neither a shape of {run.path} nor a file "
-                             f"(shapes: {', '.join(names[:6])}{' ...' if len(names) > 6 else ''})")
-    from gencorres_cli.io import check_shape
+@dataclass
+class Spec:
+    """A shape named for ``match``: a shape of the run (``name``), or a new shape read and
+    checked (``shape``). ``key`` names it in logs and caches."""
 
-    shape = read_shape(path)
+    key: str
+    name: str | None = None
+    shape: object = None
+
+
+def resolve_spec(run: Run, spec, label: str = "shape") -> Spec:
+    """Check what ``match`` was given before any work: a name of a run shape, a path of a
+    shape file (read and validated), or arrays (V (n, 3), or (V, F))."""
+    from gencorres.io import Shape, check_shape
+
+    names = run.names()
+    if isinstance(spec, (str, Path)) and str(spec) in names:
+        return Spec(str(spec), name=str(spec))
+    if isinstance(spec, (tuple, list, np.ndarray)):
+        V, F = (spec, None) if isinstance(spec, np.ndarray) else (spec[0], spec[1])
+        V = np.asarray(V, dtype=np.float64)
+        if V.ndim != 2 or V.shape[1] != 3:
+            raise GencorresError(f"{label}: vertices must be an (n, 3) array, got {V.shape}")
+        F = None if F is None else np.asarray(F, dtype=np.int64)
+        if F is not None and (F.ndim != 2 or F.shape[1] != 3 or len(F) and (
+                F.min() < 0 or F.max() >= len(V))):
+            raise GencorresError(f"{label}: faces must be an (m, 3) array of vertex indices")
+        shape = Shape(f"array {label}", Path(f"<array {label}>"), V, F)
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise GencorresError(
+                f"{label} = {spec}: neither a shape of {run.path} nor a file (shapes: "
+                f"{', '.join(names[:6])}{' ...' if len(names) > 6 else ''})")
+        shape = read_shape(path)
     problems = check_shape(shape)
     if problems:
-        raise GencorresError(f"{path}: {'; '.join(problems)}")
+        raise GencorresError(f"{shape.path}: {'; '.join(problems)}")
+    return Spec(str(shape.path), shape=shape)
+
+
+def shape_for_match(run: Run, spec: Spec, device: str):
+    """A resolved shape: -> (input vertices, generated vertices, template faces, input
+    faces or None); a new shape is fitted to the run first."""
+    if spec.name is not None:
+        return generated(run, spec.name)
+    shape = spec.shape
     t0 = time.perf_counter()
-    Y, F = fit_new(run, shape, device)
-    log.info("%s fitted in %.1f s", path, time.perf_counter() - t0)
+    Y, F = fit_new(run, shape, device, label=spec.key)
+    log.info("%s fitted in %.1f s", spec.key, time.perf_counter() - t0)
     return shape.V, Y, F, shape.F
+
+
+def require_finished(run: Run):
+    """Refuse a run whose fit has not published its outputs, with what to do."""
+    run.inputs()
+    if not (run.path / "report.json").is_file() or not (run.path / "shapes").is_dir():
+        raise GencorresError(f"{run.path}: the fit is not finished (no RUN/report.json yet); "
+                             f"continue it with `gencorres fit SCANS --out {run.path} "
+                             "--resume`")

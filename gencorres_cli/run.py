@@ -14,9 +14,9 @@ import json
 import os
 from pathlib import Path
 
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import write_json
-from gencorres_cli.io import Normalization, Shape, fit_normalization, read_shape
+from gencorres.errors import GencorresError
+from gencorres.fsutil import write_json
+from gencorres.io import Normalization, Shape, fit_normalization, read_shape
 
 
 def sha256(path) -> str:
@@ -43,8 +43,8 @@ class Run:
 
     def inputs(self) -> dict:
         if not self.exists():
-            raise GencorresError(f"{self.path} is not a gencorres run (no inputs.json); run "
-                                 "`gencorres implicit SCANS --out RUN` first")
+            raise GencorresError(f"{self.path} is not a gencorres run (no inputs.json); "
+                                 "make one with `gencorres fit SCANS --out RUN`")
         try:
             return json.loads(self.inputs_file.read_text())
         except ValueError as exc:
@@ -54,7 +54,49 @@ class Run:
         return Normalization.from_dict(self.inputs()["normalization"])
 
     def names(self) -> list[str]:
+        """The input shapes' names, in the run's order."""
         return [s["name"] for s in self.inputs()["shapes"]]
+
+    def __repr__(self) -> str:
+        return f"Run({str(self.path)!r})"
+
+    def report(self) -> dict:
+        """RUN/report.json: which stage the outputs come from, minutes, Chamfer per stage."""
+        p = self.path / "report.json"
+        if not p.is_file():
+            raise GencorresError(f"{self.path}: no report.json yet (the fit is not finished)")
+        return json.loads(p.read_text())
+
+    def template_name(self) -> str:
+        """The input whose mesh is the template (after stage II's choice)."""
+        p = self.stage(2) / "template.json"
+        if not p.is_file():
+            raise GencorresError(f"{self.path}: no template chosen yet (stage II not run); "
+                                 f"continue with `gencorres fit SCANS --out {self.path} "
+                                 "--resume`")
+        return json.loads(p.read_text())["source"]
+
+    def generated(self, name: str):
+        """The final generated mesh of an input, in template topology and the input frame:
+        (V (n_t, 3), F (m_t, 3))."""
+        p = self.path / "shapes" / f"{name}.ply"
+        if name not in self.names():
+            raise GencorresError(f"{name!r} is not a shape of {self.path}")
+        if not p.is_file():
+            raise GencorresError(f"{self.path}: no RUN/shapes/{name}.ply (the fit is not "
+                                 "finished)")
+        mesh = read_shape(p)
+        return mesh.V, mesh.F
+
+    def vertex_map(self, name: str):
+        """For each vertex of input ``name``, its template vertex: (n,) int64."""
+        from gencorres.io import read_map
+
+        p = self.path / "maps" / f"{name}.txt"
+        if not p.is_file():
+            raise GencorresError(f"{self.path}: no RUN/maps/{name}.txt (the fit is not "
+                                 "finished)")
+        return read_map(p)
 
     def load_shapes(self) -> list[Shape]:
         """The input shapes, re-read from their sources and checked against the checksums."""

@@ -3,36 +3,34 @@ regularizers, checkpoints and resume, latents and the reconstruction report."""
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import time
 
 import numpy as np
 import torch
-
-from gencorres_cli import progress
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json, write_npz, write_text
-from gencorres_cli.run import Run
-from models.implicit import ImplicitVAE, latent_regularizer, sald_loss
-from models.meshing import extract_surface
-from models.regularizers import decoder_as_numpy, induced_losses
-from models.sampling import sald_samples
+from gencorres import progress
+from gencorres.errors import GencorresError
+from gencorres.fsutil import write_json, write_npz
+from gencorres.geometry.nearest import chamfer
+from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
+from gencorres.models.meshing import extract_surface
+from gencorres.models.regularizers import decoder_as_numpy, induced_losses
+from gencorres.models.sampling import sald_samples
+from gencorres.run import Run
+from gencorres.training import (
+    Interrupted,
+    load_checkpoint,
+    pick_device,
+    save_checkpoint,
+    stop_requested,
+    write_log,
+)
 
 log = logging.getLogger("gencorres")
 
 LOG_FIELDS = ["epoch", "step", "loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc",
               "reg_evals", "reg_skipped", "seconds"]
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise GencorresError("--device cuda: no CUDA device is available here")
-    return torch.device(name)
 
 
 def build_model(c: dict) -> ImplicitVAE:
@@ -50,7 +48,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
     if todo:
         norm = run.normalization()
         shapes = {s.name: s for s in run.load_shapes()}
-        from gencorres_cli.io import estimate_normals
+        from gencorres.io import estimate_normals
 
         bar = progress.bar(len(todo), "samples", unit="shape")
         for name in todo:
@@ -73,19 +71,6 @@ def ensure_samples(run: Run, c: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- training
-
-def _save_checkpoint(path, state: dict):
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
-def _write_log(path, rows: list[dict]):
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    write_text(path, buf.getvalue())
-
 
 def learning_rate(c: dict, epoch: int) -> float:
     """lr until lr_decay_start of the epochs, then an exponential decay that reaches
@@ -119,14 +104,11 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     epoch0, step, rows = 0, 0, []
     grad_mean = None  # running mean of the gradient norm (clip_grad)
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        state = load_checkpoint(ckpt_path, dev, rng, gen)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         epoch0, step, rows = state["epoch"], state["step"], state["log"]
-        rng.bit_generator.state = state["numpy_rng"]
-        gen.set_state(state["torch_gen"])
         grad_mean = state.get("grad_mean")
-        torch.set_rng_state(state["torch_rng"])
         log.info("resuming stage I at epoch %d", epoch0)
 
     to_t = lambda a: torch.as_tensor(a, device=dev)  # noqa: E731
@@ -141,8 +123,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     n_surf_q = c["batch_points"] // 4
 
     t0 = time.perf_counter()
-    bar = progress.bar(c["epochs"], "stage I", unit="epoch")
-    bar.update(epoch0)
+    bar = progress.bar(c["epochs"], progress.stage_label(1, "implicit generator"),
+                       unit="epoch", initial=epoch0)
     for epoch in range(epoch0, c["epochs"]):
         for group in opt.param_groups:
             group["lr"] = learning_rate(c, epoch)
@@ -207,13 +189,17 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
         bar.set_postfix(loss=f"{row['loss']:.4f}", r_geo=row["r_geo"] or "-")
         bar.update(1)
         last = epoch + 1 == c["epochs"]
-        if (epoch + 1) % c["checkpoint_every"] == 0 or last:
-            _save_checkpoint(ckpt_path, {
+        stop = stop_requested() and not last
+        if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
+            save_checkpoint(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(),
-                "epoch": epoch + 1, "step": step, "log": rows,
-                "numpy_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
-                "torch_rng": torch.get_rng_state(), "grad_mean": grad_mean, "config": c})
-            _write_log(st / "loss.csv", rows)
+                "epoch": epoch + 1, "step": step, "log": rows, "grad_mean": grad_mean,
+                "config": c}, rng, gen)
+            write_log(st / "loss.csv", rows, LOG_FIELDS)
+        if stop:
+            bar.close()
+            raise Interrupted(f"stage I stopped after epoch {epoch + 1} of {c['epochs']}; "
+                              f"checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
     return finish(run, cfg, model, samples, dev, train_s)
@@ -241,16 +227,6 @@ def encode_points(model: ImplicitVAE, P: np.ndarray, n_points: int, dev, seed: i
         _, mu, _ = model.encode(torch.as_tensor(P[pick][None], dtype=torch.float32,
                                                 device=dev), sample=False)
     return mu[0].cpu().numpy()
-
-
-def chamfer(A: np.ndarray, B: np.ndarray) -> float:
-    """Symmetric mean nearest-neighbour distance between point sets (Open3D KNN)."""
-    import open3d as o3d
-
-    pa = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A))
-    pb = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
-    return 0.5 * (np.mean(pa.compute_point_cloud_distance(pb))
-                  + np.mean(pb.compute_point_cloud_distance(pa)))
 
 
 def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> dict:
@@ -290,7 +266,8 @@ def load_model(run: Run, device: str = "auto"):
     """The trained model and the latents: (model, names, mu (S, d), cfg section)."""
     st = run.stage(1)
     if not (st / "done.json").is_file():
-        raise GencorresError(f"{run.path}: stage I is not finished (run `gencorres implicit`)")
+        raise GencorresError(f"{run.path}: stage I is not finished; "
+                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
     dev = pick_device(device)
     state = torch.load(st / "checkpoint.pt", map_location=dev, weights_only=False)
     c = state["config"]

@@ -14,17 +14,17 @@ import json
 import logging
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
 
 import numpy as np
-
-from gencorres_cli import progress
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import write_json, write_npz
-from gencorres_cli.io import estimate_normals, read_shape, write_map, write_ply
-from gencorres_cli.run import Run
-from geometry.mesh import mean_edge_length, vertex_normals
+from gencorres import progress
+from gencorres.errors import GencorresError
+from gencorres.fsutil import write_json, write_npz
+from gencorres.geometry.mesh import mean_edge_length, vertex_normals
+from gencorres.io import estimate_normals, read_shape, write_map, write_ply
+from gencorres.run import Run
+from gencorres.training import Interrupted, stop_requested
 
 log = logging.getLogger("gencorres")
 
@@ -35,9 +35,8 @@ def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
     """The surface f(x, z) = 0 as (points (p,3), normals (p,3)) in the normalized frame, or
     None when the latent has no surface."""
     import torch
-
-    from models.meshing import extract_surface
-    from models.regularizers import decoder_as_numpy
+    from gencorres.models.meshing import extract_surface
+    from gencorres.models.regularizers import decoder_as_numpy
 
     zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
     mesh = extract_surface(decoder_as_numpy(model.decoder, zt), resolution=grid,
@@ -61,15 +60,15 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
     along the cfg["steps"] shapes decoded on the line z0 -> z1, onto ``target`` (points,
     normals). Returns (ArapResult, number of undecodable path shapes)."""
-    from registration.guided import guided_fit
+    from gencorres.registration.guided import guided_fit
 
     T = cfg["steps"]
     path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
                           cfg["path_faces"], dev) for j in range(1, T + 1)]
     res, missing = guided_fit(V, F, start, path, target)
     if cfg.get("direct", True):  # also straight from the start; keep the better fit
-        from registration.arap import arap_icp
-        from registration.guided import FINAL_SCHEDULE, fit_score
+        from gencorres.registration.arap import arap_icp
+        from gencorres.registration.guided import FINAL_SCHEDULE, fit_score
 
         direct = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
         edge = mean_edge_length(V, F)
@@ -103,9 +102,12 @@ def _init_worker(run_path: str, device: str, threads: int | None, parent: int | 
     import torch
 
     if parent is not None:
-        _die_with_parent(parent)
+        import signal
 
-    from gencorres_cli.stage1 import load_model
+        _die_with_parent(parent)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+
+    from gencorres.stage1 import load_model
 
     if threads:
         torch.set_num_threads(threads)
@@ -147,9 +149,8 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     nearest the medoid of the latent codes (its mesh, or the generator's surface at a fine
     grid when it is a point cloud). Written to stage2/template.npz and template.ply."""
     import torch
-
-    from gencorres_cli.stage1 import encode_points, load_model
-    from models.meshing import simplify
+    from gencorres.models.meshing import simplify
+    from gencorres.stage1 import encode_points, load_model
 
     model, names, mu, c, dev = load_model(run, device)
     norm = run.normalization()
@@ -169,8 +170,8 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         if shape.F is not None:
             V, F = norm.to_unit(shape.V), shape.F
         else:
-            from models.meshing import extract_surface
-            from models.regularizers import decoder_as_numpy
+            from gencorres.models.meshing import extract_surface
+            from gencorres.models.regularizers import decoder_as_numpy
 
             mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
                 z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
@@ -192,8 +193,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
              device: str = "auto") -> dict:
     """Stage II with the [stage2] section ``cfg`` of the configuration. Each shape's fit is
     written as soon as it is done, so a killed run resumes where it stopped."""
-    from gencorres_cli.stage1 import load_model
-    from registration.guided import Quality, knn_graph, path_to, shortest_path_parents
+    from gencorres.registration.guided import Quality, knn_graph, path_to, shortest_path_parents
+    from gencorres.stage1 import load_model
 
     st = run.stage(2)
     if not (st / "template.json").is_file():  # written last: the template is complete
@@ -215,22 +216,38 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         stats = {k: v for k, v in r.items() if k != "X"} | {"route": route}
         write_npz(fits / f"{r['name']}.npz", X=r["X"], stats=json.dumps(stats))
 
+    def stopped(bar, left):
+        bar.close()
+        return Interrupted(f"stage II stopped with {left} shape(s) left to fit; every "
+                           f"finished fit is saved in {fits}")
+
     def run_jobs(jobs, desc):
         workers_n = max(1, min(workers or cfg.get("workers") or os.cpu_count() or 1, len(jobs)))
-        bar = progress.bar(len(jobs), desc, unit="shape")
+        bar = progress.bar(len(jobs), progress.stage_label(2, desc), unit="shape")
         if workers_n == 1:
             _init_worker(str(run.path), device, None)
-            for name, parent in jobs:
+            for k, (name, parent) in enumerate(jobs):
+                if stop_requested():
+                    raise stopped(bar, len(jobs) - k)
                 yield _fit_job(name, parent, cfg)
                 bar.update(1)
         else:
             ctx = get_context("spawn")
-            with ProcessPoolExecutor(workers_n, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(str(run.path), device, 1, os.getpid())) as pool:
-                futs = [pool.submit(_fit_job, n, p, cfg) for n, p in jobs]
-                for fut in as_completed(futs):
-                    yield fut.result()
-                    bar.update(1)
+            pool = ProcessPoolExecutor(workers_n, mp_context=ctx, initializer=_init_worker,
+                                       initargs=(str(run.path), device, 1, os.getpid()))
+            try:
+                todo = {pool.submit(_fit_job, n, p, cfg) for n, p in jobs}
+                while todo:
+                    finished, todo = wait(todo, timeout=0.5, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        yield fut.result()
+                        bar.update(1)
+                    if stop_requested() and todo:
+                        raise stopped(bar, len(todo))
+            finally:  # on a stop or an error, the workers go too
+                for proc in list((pool._processes or {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
 
     # the template fits itself
@@ -239,7 +256,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
               "distortion": 0.0, "missing": 0, "seconds": 0.0}, "template")
     # direct, interpolation-guided paths
     jobs = [(n, None) for n in names if not done(n)]
-    for r in run_jobs(jobs, "stage II"):
+    for r in run_jobs(jobs, "template fitting"):
         save(r, "direct")
     stats = {n: _stats(fits / f"{n}.npz") for n in names}
     # the fallback: through the kNN graph of the latents, for the shapes that failed
@@ -259,7 +276,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
             path = path_to(pred, 1 + names.index(n))
             if len(path) > 2:  # through other inputs
                 jobs.append((n, names[path[-2] - 1]))
-        for r in run_jobs(jobs, "fallback"):
+        for r in run_jobs(jobs, "fallback paths"):
             old = stats[r["name"]]
             r_ok = quality.passes(_as_result(r), edge) and r["missing"] == 0
             if r_ok or r["residual"] < old["residual"] or old["missing"] > 0:
@@ -279,7 +296,7 @@ def stage_done(run: Run) -> dict | None:
 
 
 def _as_result(r: dict):
-    from registration.arap import ArapResult
+    from gencorres.registration.arap import ArapResult
 
     return ArapResult(r["X"], r["residual"], r["coverage"], r["distortion"])
 
@@ -292,7 +309,7 @@ def _stats(path) -> dict:
 def write_outputs(run: Run, names, V, F, stats) -> dict:
     """Shapes in template topology (input frame) and each input's vertex map to the
     template (nearest fitted-template vertex of every input vertex)."""
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
 
     norm = run.normalization()
     st = run.stage(2)

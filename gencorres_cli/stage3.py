@@ -16,22 +16,26 @@ weight depends on its data scaling), and that scale is then held fixed.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import time
 
 import numpy as np
 import torch
-
-from gencorres_cli import progress
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import atomic_path, write_json, write_npz, write_text
-from gencorres_cli.io import read_shape, write_map, write_ply
-from gencorres_cli.run import Run
-from gencorres_cli.stage1 import chamfer as chamfer_np
-from gencorres_cli.stage1 import pick_device
+from gencorres import progress
+from gencorres.errors import GencorresError
+from gencorres.fsutil import atomic_path, write_json, write_npz
+from gencorres.geometry.nearest import chamfer as chamfer_np
+from gencorres.io import read_shape, write_map, write_ply
+from gencorres.run import Run
+from gencorres.training import (
+    Interrupted,
+    load_checkpoint,
+    pick_device,
+    save_checkpoint,
+    stop_requested,
+    write_log,
+)
 
 log = logging.getLogger("gencorres")
 
@@ -55,7 +59,8 @@ def _inputs(run: Run):
     names = run.names()
     st2 = run.stage(2)
     if not (st2 / "report.json").is_file():
-        raise GencorresError(f"{run.path}: stage II is not finished (run `gencorres register`)")
+        raise GencorresError(f"{run.path}: stage II is not finished; "
+                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
     X = []
     for n in names:
         with np.load(st2 / "fits" / f"{n}.npz") as f:
@@ -70,7 +75,7 @@ def _inputs(run: Run):
 
 
 def hierarchy(run: Run, V, F, levels: int) -> dict:
-    from models.mesh_generator import build_hierarchy, hierarchy_arrays, load_hierarchy
+    from gencorres.models.mesh_generator import build_hierarchy, hierarchy_arrays, load_hierarchy
 
     path = run.stage(3) / "hierarchy.npz"
     if path.is_file():
@@ -82,25 +87,17 @@ def hierarchy(run: Run, V, F, levels: int) -> dict:
     return h
 
 
-def _write_log(path, rows):
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    write_text(path, buf.getvalue())
-
-
 def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
     """L_acap (3n, 3n) of each generated mesh Y (S, n, 3), scipy CSR."""
-    from models.regularizers import acap_hessian
+    from gencorres.models.regularizers import acap_hessian
 
     return [acap_hessian(y, F) for y in Y]
 
 
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
-    from models.mesh_generator import MeshGenerator, chamfer, generate_all, pca_init, r_d
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.models.mesh_generator import MeshGenerator, chamfer, generate_all, pca_init, r_d
 
     c = cfg["stage3"]
     dev = pick_device(device)
@@ -124,16 +121,13 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     tgen = torch.Generator().manual_seed(c["seed"])
     epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+        state = load_checkpoint(ckpt_path, dev, rng, tgen)
         gen.load_state_dict(state["generator"])
         with torch.no_grad():
             Z.copy_(state["Z"])
         opt.load_state_dict(state["optimizer"])
         epoch0, rows, rd_scale = state["epoch"], state["log"], state["rd_scale"]
         acap_meshes = state["acap_meshes"]
-        rng.bit_generator.state = state["numpy_rng"]
-        tgen.set_state(state["torch_gen"])
-        torch.set_rng_state(state["torch_rng"])
         log.info("resuming stage III at epoch %d", epoch0)
 
     Xt = torch.as_tensor(X_init, dtype=torch.float32, device=dev)  # (S, n, 3)
@@ -145,8 +139,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     # that a resumed run is the same run)
     L_acap = None if acap_meshes is None else _acap_list(acap_meshes, F, dev)
     t0 = time.perf_counter()
-    bar = progress.bar(E1 + E2, "stage III", unit="epoch")
-    bar.update(epoch0)
+    bar = progress.bar(E1 + E2, progress.stage_label(3, "mesh generator"), unit="epoch",
+                       initial=epoch0)
     for epoch in range(epoch0, E1 + E2):
         phase = "regress" if epoch < E1 else "refine"
         if phase == "refine" and (L_acap is None or (epoch - E1) % c["acap_every"] == 0):
@@ -183,15 +177,17 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         bar.set_postfix(phase=phase, fit=f"{row['fit']:.2e}")
         bar.update(1)
         last = epoch + 1 == E1 + E2
-        if (epoch + 1) % c["checkpoint_every"] == 0 or last:
-            with atomic_path(ckpt_path) as tmp:
-                torch.save({"generator": gen.state_dict(), "Z": Z.detach(),
-                            "optimizer": opt.state_dict(), "epoch": epoch + 1, "log": rows,
-                            "rd_scale": rd_scale, "acap_meshes": acap_meshes,
-                            "numpy_rng": rng.bit_generator.state,
-                            "torch_gen": tgen.get_state(), "torch_rng": torch.get_rng_state(),
-                            "config": c}, tmp)
-            _write_log(st / "loss.csv", rows)
+        stop = stop_requested() and not last
+        if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
+            save_checkpoint(ckpt_path, {
+                "generator": gen.state_dict(), "Z": Z.detach(), "optimizer": opt.state_dict(),
+                "epoch": epoch + 1, "log": rows, "rd_scale": rd_scale,
+                "acap_meshes": acap_meshes, "config": c}, rng, tgen)
+            write_log(st / "loss.csv", rows, LOG_FIELDS)
+        if stop:
+            bar.close()
+            raise Interrupted(f"stage III stopped after epoch {epoch + 1} of {E1 + E2}; "
+                              f"checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
     with atomic_path(st / "generator.pt") as tmp:
@@ -203,7 +199,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
 
 def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
     """Generated shapes and maps, and the Chamfer of stage II and III to the inputs."""
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
 
     st = run.stage(3)
     norm = run.normalization()
@@ -231,11 +227,12 @@ def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
 
 def load_generator(run: Run, device: str = "auto"):
     """(generator, names, Z (S, d) tensor, template faces, hierarchy) of a finished stage III."""
-    from models.mesh_generator import MeshGenerator, load_hierarchy
+    from gencorres.models.mesh_generator import MeshGenerator, load_hierarchy
 
     st = run.stage(3)
     if not (st / "done.json").is_file():
-        raise GencorresError(f"{run.path}: stage III is not finished (run `gencorres refine`)")
+        raise GencorresError(f"{run.path}: stage III is not finished; "
+                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
     dev = pick_device(device)
     state = torch.load(st / "generator.pt", map_location=dev, weights_only=False)
     h = load_hierarchy(st / "hierarchy.npz")

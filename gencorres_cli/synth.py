@@ -30,18 +30,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from gencorres_cli import __version__
-from gencorres_cli.errors import GencorresError
-from gencorres_cli.fsutil import write_json
-from gencorres_cli.io import write_off, write_ply, write_vts
-from geometry.mesh import (
+from gencorres import __version__
+from gencorres.errors import GencorresError
+from gencorres.fsutil import write_json
+from gencorres.geometry.mesh import (
     farthest_points,
     k_ring,
     largest_component,
     nearest_in_rows,
     vertex_normals,
 )
+from gencorres.io import write_off, write_ply, write_vts
 
 N_TEMPLATE_SAMPLES = 5000
 POSE_KINDS = ("relaxed", "arms_up", "squat", "step", "reach", "twist")
@@ -107,10 +106,10 @@ def mirror_table(V: np.ndarray, tol: float = 1e-3) -> np.ndarray:
     anny's template is symmetric to a fraction of a millimetre (its own skinning
     symmetrization relies on it); every mirror vertex is checked to lie within ``tol``
     metres of the mirrored position."""
-    from scipy.spatial import cKDTree
+    from gencorres.geometry.nearest import Nearest
 
     M = V * np.array([-1.0, 1.0, 1.0])
-    dist, j = cKDTree(V).query(M)
+    j, dist = Nearest(V)(M)
     if dist.max() > tol:
         raise GencorresError("anny template is not left-right symmetric: no mirror table")
     return j
@@ -276,3 +275,40 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     write_json(out / "meta.json", meta)
     meta["_timing"] = {"model_s": t_model, "per_shape_s": (time.perf_counter() - t1) / n}
     return meta
+
+
+def prepare_dir(out, force: bool, options: dict) -> str:
+    """Get ``out`` ready for a synthetic set made with ``options`` (n, seed, points,
+    noise_m, target_vertices): "new" (empty or missing), "replaced" (an earlier set removed,
+    with ``force``), or "same" (a finished set with these very options is already there and
+    is kept). Any other content is refused, never deleted."""
+    import json
+    import shutil
+
+    out = Path(out)
+    if not out.exists() or not any(out.iterdir()):
+        return "new"
+    meta = out / "meta.json"  # written last: its presence means the set is complete
+    ours = {"off", "points", "corres"}
+    if not meta.exists() and {p.name for p in out.iterdir()} <= ours:
+        for sub in ours:  # an unfinished set (synth was stopped): made again
+            shutil.rmtree(out / sub, ignore_errors=True)
+        return "new"
+    old = None
+    if meta.is_file():
+        try:
+            old = json.loads(meta.read_text())
+        except ValueError:
+            old = None
+    if not (isinstance(old, dict) and "synth" in old.get("generator", "")):
+        raise GencorresError(f"{out} is not empty and holds no synthetic set; choose another "
+                             "folder")
+    if all(old.get(k) == v for k, v in options.items()) and not force:
+        return "same"
+    if not force:
+        raise GencorresError(f"{out} already holds another synthetic set (n {old.get('n')}, "
+                             f"seed {old.get('seed')}); pass --force to replace it")
+    for sub in ("off", "points", "corres"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+    meta.unlink()
+    return "replaced"

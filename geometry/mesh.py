@@ -133,20 +133,30 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-30)
 
 
-def closest_barycentric(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
-    """The closest point on the mesh (V, F) of each query (q, 3), as (face index (q,),
-    barycentric weights (q, 3)): point = sum_c W[:, c] V[F[face, c]] (Open3D's
-    RaycastingScene)."""
+def closest_points(V: np.ndarray, F: np.ndarray, Q: np.ndarray) -> dict:
+    """The closest point on the triangle mesh (V (n, 3), F (m, 3)) of each query Q (q, 3),
+    by Open3D's RaycastingScene (float32 inside): a dict of ``points`` (q, 3), ``face``
+    (q,) int64, ``W`` (q, 3) barycentric weights (point = sum_c W[:, c] V[F[face, c]]) and
+    ``normals`` (q, 3), the closest face's unit normal."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, dtype=np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(F, dtype=np.uint32)))
     r = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float32)))
-    face = r["primitive_ids"].numpy().astype(np.int64)
     uv = r["primitive_uvs"].numpy().astype(np.float64)  # point = (1-u-v) v0 + u v1 + v v2
-    W = np.column_stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]])
-    return face, np.clip(W, 0.0, 1.0) / np.clip(W, 0.0, 1.0).sum(axis=1, keepdims=True)
+    W = np.clip(np.column_stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]]), 0.0, 1.0)
+    return {"points": r["points"].numpy().astype(np.float64),
+            "face": r["primitive_ids"].numpy().astype(np.int64),
+            "W": W / W.sum(axis=1, keepdims=True),
+            "normals": r["primitive_normals"].numpy().astype(np.float64)}
+
+
+def closest_barycentric(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
+    """The closest point on the mesh (V, F) of each query (q, 3), as (face index (q,),
+    barycentric weights (q, 3)): point = sum_c W[:, c] V[F[face, c]]."""
+    hit = closest_points(V, F, Q)
+    return hit["face"], hit["W"]
 
 
 def barycentric_matrix(V: np.ndarray, F: np.ndarray, Q: np.ndarray) -> sp.csr_matrix:
@@ -168,3 +178,14 @@ def farthest_points(V: np.ndarray, k: int) -> np.ndarray:
         chosen[i] = int(d.argmax())
         np.minimum(d, np.linalg.norm(V - V[chosen[i]], axis=1), out=d)
     return np.sort(chosen)
+
+
+def weld(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices with identical coordinates (STL stores every triangle's corners
+    apart), keeping the first occurrence's order; faces that collapse are dropped.
+    (n, 3), (m, 3) -> (V (n', 3), F (m', 3))"""
+    _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # unique rows in the order they first appear
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return V[first[order]], remove_degenerate_faces(rank[inverse.ravel()][F])

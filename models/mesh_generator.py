@@ -31,9 +31,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import torch
+from gencorres.geometry.mesh import adjacency, barycentric_matrix
 from torch import nn
-
-from geometry.mesh import adjacency, barycentric_matrix
 
 LEVELS = 4  # coarser levels below the template (the paper: 4)
 CHEB_K = 6  # Chebyshev polynomials (the paper: 6)
@@ -47,7 +46,7 @@ def build_hierarchy(V: np.ndarray, F: np.ndarray, levels: int = LEVELS, factor: 
 
     Returns {"V": [V_0..V_L], "F": [F_0..F_L], "up": [U_0..U_{L-1}], "down": [...]} with
     U_k (n_k, n_{k+1}) and D_k (n_{k+1}, n_k) scipy CSR matrices."""
-    from models.meshing import simplify
+    from gencorres.models.meshing import simplify
 
     Vs, Fs = [np.asarray(V, np.float64)], [np.asarray(F, np.int64)]
     for _ in range(levels):
@@ -207,9 +206,9 @@ def pca_init(X: np.ndarray, d: int):
 
 def chamfer(Y: torch.Tensor, P: torch.Tensor, nearest_P, normals_Y=None) -> torch.Tensor:
     """Two-sided Chamfer distance (mean squared) between generated vertices Y (n, 3) and
-    input points P (p, 3). ``nearest_P`` is a KNN index of P (registration.arap.Nearest):
+    input points P (p, 3). ``nearest_P`` is a KNN index of P (geometry.nearest.Nearest):
     the neighbour search needs no gradient; the distances carry it."""
-    from registration.arap import Nearest
+    from gencorres.geometry.nearest import Nearest
 
     Yd = Y.detach().cpu().numpy()
     iy, _ = nearest_P(Yd)  # (n,) nearest input point of each vertex

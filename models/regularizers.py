@@ -33,8 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
-
-from geometry.mesh import directed_edges, graph_laplacian
+from gencorres.geometry.mesh import directed_edges, graph_laplacian
 
 ALPHA = 10.0
 MU = 1e-4
@@ -288,7 +287,7 @@ def induced_losses(decoder, z: torch.Tensor, grid: int = 32, faces: int = 2000,
     ``faces`` faces), L_bar is built on that mesh, and C, F come from autograd at its
     vertices. Returns {'r_geo': tensor, 'r_cyc': tensor, 'n': vertices}, or None when the
     latent has no surface (the caller logs it and goes on)."""
-    from models.meshing import extract_surface
+    from gencorres.models.meshing import extract_surface
 
     mesh = extract_surface(decoder_as_numpy(decoder, z), resolution=grid, target_faces=faces)
     if mesh is None or len(mesh[0]) < 8:

@@ -9,9 +9,8 @@ use the nearest input point (Open3D KNN search). Numpy in, numpy (float32) out.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
-
-from geometry.mesh import face_areas
+from gencorres.geometry.mesh import closest_points, face_areas
+from gencorres.geometry.nearest import Nearest
 
 
 def sample_mesh_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator):
@@ -50,8 +49,8 @@ def local_sigmas(P: np.ndarray, k: int = 50) -> np.ndarray:
 
     (n, 3) -> (n,) float64; k is capped at n - 1."""
     k = max(1, min(k, len(P) - 1))
-    d, _ = cKDTree(P).query(P, k=[k + 1], workers=-1)  # column 0 would be the point itself
-    return d[:, 0]
+    _, d = Nearest(P).knn(P, k + 1)  # (n, k + 1); column 0 is the point itself
+    return d[:, -1]
 
 
 def sald_queries(P: np.ndarray, n: int, k_local: int = 50, sigma_global: float = 0.3,
@@ -96,15 +95,9 @@ def mesh_distance(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
     query on the surface). Closest points by Open3D's RaycastingScene (float32 inside).
 
     V: (v, 3), F: (m, 3), Q: (q, 3) -> (dist (q,) float64, grad (q, 3) float64)"""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(F, dtype=np.uint32)))
-    ans = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(Q, np.float32)))
-    C = ans["points"].numpy().astype(np.float64)  # (q, 3)
-    normals = ans["primitive_normals"].numpy().astype(np.float64)
-    return _distance_and_gradient(np.asarray(Q, dtype=np.float64), C, normals)
+    hit = closest_points(V, F, Q)
+    return _distance_and_gradient(np.asarray(Q, dtype=np.float64), hit["points"],
+                                  hit["normals"])
 
 
 def points_distance(V: np.ndarray, Q: np.ndarray, N: np.ndarray | None = None):
@@ -114,13 +107,8 @@ def points_distance(V: np.ndarray, Q: np.ndarray, N: np.ndarray | None = None):
     (nanoflann; about 3x faster than cKDTree for queries far from the cloud).
 
     V: (v, 3), Q: (q, 3), N: (v, 3) or None -> (dist (q,) float64, grad (q, 3) float64)"""
-    import open3d as o3d
-
     V = np.asarray(V, dtype=np.float64)
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(V.astype(np.float32)))
-    nns.knn_index()
-    idx, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float32)), 1)
-    nearest = idx.numpy()[:, 0].astype(np.int64)  # (q,)
+    nearest, _ = Nearest(V)(Q)  # (q,)
     fallback = (np.asarray(N, dtype=np.float64)[nearest] if N is not None
                 else np.tile([0.0, 0.0, 1.0], (len(Q), 1)))
     return _distance_and_gradient(np.asarray(Q, dtype=np.float64), V[nearest], fallback)

@@ -1,1 +1,4 @@
-"""Placeholder: filled by the stage issues (see ../shared/DESIGN.md)."""
+"""Correspondence by registration (``gencorres.registration``): non-rigid ARAP ICP
+(``arap``), template fitting guided by the implicit generator's latent lines with the
+kNN-graph fallback (``guided``), ZoomOut refinement of maps (``spectral``), and the
+consensus of a collection's maps through the other shapes (``synchronize``)."""

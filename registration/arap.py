@@ -21,14 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-
-from geometry.mesh import (
+from gencorres.geometry.mesh import (
     directed_edges,
     graph_laplacian,
     mean_edge_length,
     unique_edges,
     vertex_normals,
 )
+from gencorres.geometry.nearest import Nearest
 
 log = logging.getLogger("gencorres")
 
@@ -42,25 +42,6 @@ class ArapResult:
     coverage: float  # share of source vertices with a kept pair
     distortion: float  # mean |log(edge length ratio)| over the source's edges
     history: list = field(default_factory=list)
-
-
-class Nearest:
-    """Nearest neighbours in a fixed point set (Open3D's KNN)."""
-
-    def __init__(self, P: np.ndarray):
-        import open3d as o3d
-
-        self.o3d = o3d
-        self.P = P
-        self.nns = o3d.core.nns.NearestNeighborSearch(
-            o3d.core.Tensor(np.ascontiguousarray(P, dtype=np.float64)))
-        self.nns.knn_index()
-
-    def __call__(self, Q: np.ndarray):
-        """(q, 3) -> (indices (q,), distances (q,))."""
-        idx, d2 = self.nns.knn_search(
-            self.o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float64)), 1)
-        return idx.numpy()[:, 0].astype(np.int64), np.sqrt(d2.numpy()[:, 0])
 
 
 def procrustes_rotations(P: np.ndarray, X: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -102,7 +83,7 @@ def rigid_align(X: np.ndarray, nearest, max_dist: float, normals: np.ndarray | N
         keep = cd < max_dist
         if keep.sum() < 6:
             break
-        C = nearest.P[ci[keep]]
+        C = nearest.R[ci[keep]]
         if normals is None:
             R, t = kabsch(X[keep], C)
         else:

@@ -15,14 +15,10 @@ Conventions (one pair A -> B):
     C     (k, k)     the functional map B -> A in the two bases, C = Phi_A^T M_A Pi Phi_B,
                      so that Pi Phi_B ~ Phi_A C
 The pointwise map of a C gives each vertex a of A the vertex b of B for which Phi_B[b] C^T
-is nearest to Phi_A[a] (the adjoint recovery of pyFM and the ZoomOut paper; comparing
-Phi_A[a] C with Phi_B[b] instead was measured worse: on 28 pairs of synthetic humans its
-median error stayed at 3.6 against 1.7).
+is nearest to Phi_A[a] (the adjoint recovery of pyFM and the ZoomOut paper).
 
-Measured (28 pairs of 8 synthetic humans, errors x100, `benchmarks/` in the README): the
-generator's maps 7.99 mean / 13.4 % above 10; refined from k = 5 in steps of 1 up to 20,
-then of 5 up to 100: 1.68 / 0.1 %. Starting at k = 20 instead kept most of the wrong limbs
-(4.94 / 6.7 %); the coarsest maps can move a whole limb, later steps only sharpen.
+The schedule starts coarse (k = 5): the coarsest maps can move a whole limb back, later
+steps only sharpen. Measurements of these choices: docs/benchmarks.md, "Map refinement".
 """
 
 from __future__ import annotations
@@ -32,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
-
-from geometry.mesh import surface_area
+from gencorres.geometry.mesh import surface_area
+from gencorres.geometry.nearest import nearest
 
 
 class SpectralError(RuntimeError):
@@ -90,24 +86,6 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     return Basis(np.maximum(evals, 0.0), Phi, m)
 
 
-def nearest_rows(Q: np.ndarray, R: np.ndarray, chunk: int = 2048) -> np.ndarray:
-    """For each row of Q (n_q, d), the index of the nearest row of R (n_r, d) (Euclidean):
-    a k-d tree in low dimension, blocked float32 matrix products above (where a tree no
-    longer prunes)."""
-    if Q.shape[1] <= 12:
-        from scipy.spatial import cKDTree
-
-        return cKDTree(R).query(Q, workers=-1)[1].astype(np.int64)
-    Q = np.ascontiguousarray(Q, dtype=np.float32)
-    R = np.ascontiguousarray(R, dtype=np.float32)
-    r2 = (R * R).sum(1)  # (n_r,)
-    out = np.empty(len(Q), dtype=np.int64)
-    for s in range(0, len(Q), chunk):
-        q = Q[s:s + chunk]  # (c, d)
-        out[s:s + chunk] = np.argmin(r2[None] - 2.0 * q @ R.T, axis=1)  # |q|^2 is constant
-    return out
-
-
 def pullback(Pi, Phi_B: np.ndarray) -> np.ndarray:
     """Pi Phi_B: B's basis at the points that A's vertices map to, (n_A, k). ``Pi`` is a
     vertex map (n_A,) of indices into B or a sparse (n_A, n_B) barycentric matrix."""
@@ -125,7 +103,7 @@ def pointwise(A: Basis, B: Basis, C: np.ndarray) -> np.ndarray:
     """The vertex map A -> B of a functional map C (k, k): (n_A,) indices into B, each
     vertex a to the b with Phi_B[b] C^T nearest Phi_A[a]."""
     k = C.shape[0]
-    return nearest_rows(A.Phi[:, :k], B.Phi[:, :k] @ C.T)
+    return nearest(A.Phi[:, :k], B.Phi[:, :k] @ C.T)
 
 
 def schedule(k_init: int = 5, k_fine: int = 20, k_final: int = 100, step: int = 5) -> list:
@@ -153,7 +131,7 @@ def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -
     (a, b, c) of A whose image is not collapsed. About +0.6 for good maps between
     consistently oriented meshes (noise flips some small images), near 0 or below where a
     map mirrors part of the shape (a left-right flip reverses orientation)."""
-    from geometry.mesh import vertex_normals
+    from gencorres.geometry.mesh import vertex_normals
 
     n_B = vertex_normals(VB, FB)  # (n_B, 3)
     TF = T[FA]  # (m_A, 3)
@@ -183,14 +161,13 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
 
     Distortion is not asked to improve on T0's: between bodies of different builds the
     true map is not an isometry, and a generator's map that slides smoothly over the
-    surface can be less distorted than a far more accurate ZoomOut map. Measured on 24
-    synthetic humans (276 pairs, errors x100): requiring it kept the generator's map for
-    33 pairs and scored 2.01 mean; without it, 1.85. ZoomOut from k = 5 lands on a
-    half-mirrored map (orientation ~0.1 against ~0.6) for about a tenth of the pairs.
+    surface can be less distorted than a far more accurate ZoomOut map. ZoomOut from a
+    coarse start sometimes lands on a half-mirrored map, which the orientation test
+    catches (docs/benchmarks.md).
 
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
-    from eval.geodesic import geodesic_rows
-    from geometry.mesh import farthest_points
+    from gencorres.eval.geodesic import geodesic_rows
+    from gencorres.geometry.mesh import farthest_points
 
     s = farthest_points(VA, n_sources)  # (s,)
     a_A, a_B = np.sqrt(surface_area(VA, FA)), np.sqrt(surface_area(VB, FB))

@@ -22,13 +22,7 @@ synchronization by cycle consistency in a simple robust form (compare Nguyen et 
 2019, Consistent ZoomOut). Positions are compared in space on B, so it works for point
 clouds too.
 
-Measured (errors x100, README "Map refinement"): on 24 synthetic humans (276 pairs) the
-pair-wise refined maps score 1.85 mean, with 23 pairs above 3 (they touch the 2-3 bodies
-whose template fits failed in one limb), the consensus with equal votes 1.50; on the
-8-body demo run (short stage I, many bad maps) 4.61 -> 2.97 with equal votes, 2.30
-weighted. Tried and not kept: the medoid path instead of the per-vertex median (1.59 on
-the 24), ZoomOut again on the consensus (worse: it drifts back to ZoomOut's own fixed
-point), a second round (no gain).
+What it gains, and the variants that were tried: docs/benchmarks.md, "Consensus".
 
 Conventions: a map A -> B is an (n_A,) integer array, vertex a of A to vertex T[a] of B;
 ``maps`` is a dict (A, B) -> T over names; ``V`` a dict name -> (n, 3) vertices.
@@ -37,15 +31,14 @@ Conventions: a map A -> B is an (n_A,) integer array, vertex a of A to vertex T[
 from __future__ import annotations
 
 import numpy as np
-
-from registration.spectral import nearest_rows
+from gencorres.geometry.nearest import nearest
 
 
 def invert(T_AB: np.ndarray, V_B: np.ndarray) -> np.ndarray:
     """A map B -> A from a map A -> B: each vertex b of B goes to the vertex a of A whose
     image V_B[T_AB[a]] is nearest b. (n_A,), (n_B, 3) -> (n_B,). A bijection is inverted
     exactly."""
-    return nearest_rows(V_B, V_B[T_AB])
+    return nearest(V_B, V_B[T_AB])
 
 
 def compose(T_AC: np.ndarray, T_CB: np.ndarray) -> np.ndarray:
@@ -130,7 +123,7 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
         P = np.stack([V[B][T] for T in [T_AB, *composed]])  # (m, n_A, 3)
         c = np.array([leg_cost(A, B)] + [leg_cost(A, C) + leg_cost(C, B) for C in via])
         w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
-        T = nearest_rows(geometric_median(P, w), V[B])  # (n_A,)
+        T = nearest(geometric_median(P, w), V[B])  # (n_A,)
         diag = float(np.linalg.norm(V[B].max(0) - V[B].min(0)))
         out[(A, B)] = {"T": T, "via": len(via), "changed": float((T != T_AB).mean()),
                        "consistency_before": disagreement(P[0], P[1:], diag),

@@ -32,7 +32,7 @@ def sphere_mesh():
 def synth_set(tmp_path_factory):
     """Six synthetic humans from anny (skipped where the synth extra is not installed)."""
     pytest.importorskip("anny")
-    from gencorres_cli.synth import synthesize
+    from gencorres.synth import synthesize
 
     out = tmp_path_factory.mktemp("synth6")
     synthesize(out, 6, seed=0)

@@ -5,12 +5,11 @@ import sys
 
 import numpy as np
 from conftest import sphere
-
-from gencorres_cli.io import write_off
+from gencorres.io import write_off
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "gencorres_cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "gencorres", *args], capture_output=True,
                           text=True, timeout=300)
 
 
@@ -53,9 +52,58 @@ def test_inspect_good_folder_exits_0(tmp_path):
 
 
 def test_failures_are_one_line_unless_debug(tmp_path):
-    r = run("inspect", str(tmp_path / "missing"))
+    (tmp_path / "notarun").mkdir()
+    r = run("eval", str(tmp_path / "notarun"), "--gt", str(tmp_path))
     assert r.returncode == 1
-    assert "Traceback" not in r.stderr and "missing" in r.stderr
+    assert "Traceback" not in r.stderr and "not a gencorres run" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
-    r = run("--debug", "inspect", str(tmp_path / "missing"))
+    r = run("--debug", "eval", str(tmp_path / "notarun"), "--gt", str(tmp_path))
     assert r.returncode == 1 and "Traceback" in r.stderr
+
+
+def test_a_missing_path_is_a_usage_error_for_every_command(tmp_path):
+    missing = str(tmp_path / "missing")
+    for args in (["inspect", missing], ["fit", missing, "--out", str(tmp_path / "r")],
+                 ["eval", missing, "--gt", str(tmp_path)], ["show", missing, "--out", "x.png"],
+                 ["match", "a", "b", "o.txt", "--model", missing]):
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "missing" in r.stderr and "does not exist" in r.stderr, args
+
+
+def test_eval_takes_a_run_folder_called_run_and_its_help_shows_the_run_options(tmp_path):
+    (tmp_path / "run").mkdir()
+    r = subprocess.run([sys.executable, "-m", "gencorres", "eval", "run", "--gt", "."],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 1 and "run is not a gencorres run" in r.stderr, r.stderr
+    r = run("eval", "--help")
+    assert r.returncode == 0 and "--gt" in r.stdout and "faust" in r.stdout
+    assert "__run__" not in r.stdout
+
+
+def test_eval_and_show_on_an_unfinished_run_say_how_to_continue(tmp_path):
+    from gencorres.io import read_shape
+    from gencorres.run import Run
+
+    V, F = sphere()
+    write_off(tmp_path / "scans" / "a.off", V, F)
+    write_off(tmp_path / "scans" / "b.off", V * 1.1, F)
+    Run(tmp_path / "r").initialize([read_shape(tmp_path / "scans" / n) for n in ("a.off",
+                                                                                  "b.off")])
+    for args in (["eval", str(tmp_path / "r"), "--gt", str(tmp_path)],
+                 ["show", str(tmp_path / "r"), "--out", str(tmp_path / "s.png")],
+                 ["match", "a", "b", str(tmp_path / "o.txt"), "--model", str(tmp_path / "r")]):
+        r = run(*args)
+        assert r.returncode == 1, (args, r.stderr)
+        assert "not finished" in r.stderr and "--resume" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+
+
+def test_quiet_prints_only_errors(tmp_path):
+    V, F = sphere()
+    write_off(tmp_path / "a.off", V, F)
+    r = run("-q", "inspect", str(tmp_path))
+    assert r.returncode == 0 and r.stdout == "" and r.stderr == ""
+    (tmp_path / "bad.off").write_bytes(b"")
+    r = run("-q", "inspect", str(tmp_path))
+    assert r.returncode == 1 and "bad.off" in r.stdout and "a.off" not in r.stdout

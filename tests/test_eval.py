@@ -5,9 +5,8 @@ import json
 import numpy as np
 import pytest
 from conftest import grid, sphere
-
-from eval.geodesic import geodesic_rows
-from eval.protocol import (
+from gencorres.eval.geodesic import geodesic_rows
+from gencorres.eval.protocol import (
     FAUST_TEST,
     cumulative_curve,
     ground_truth_map,
@@ -106,9 +105,8 @@ def test_cumulative_curve_is_monotone_to_one():
 def test_eval_faust_command_on_a_tiny_set(tmp_path):
     """Two shapes in the FAUST_r layout: perfect maps score 0, the report files exist."""
     from click.testing import CliRunner
-
-    from gencorres_cli.cli import cli
-    from gencorres_cli.io import write_map, write_off, write_vts
+    from gencorres.cli import cli
+    from gencorres.io import write_map, write_off, write_vts
 
     X, Y, gt_X, gt_Y, perm = _two_spheres()
     data = tmp_path / "data"

@@ -12,12 +12,11 @@ import time
 import numpy as np
 import pytest
 from conftest import sphere
-
-from gencorres_cli.io import read_map, read_shape, write_off
+from gencorres.io import read_map, read_shape, write_off
 
 
 def _fit(scans, run, timeout=None):
-    cmd = [sys.executable, "-m", "gencorres_cli", "-q", "fit", str(scans), "--out", str(run),
+    cmd = [sys.executable, "-m", "gencorres", "-q", "fit", str(scans), "--out", str(run),
            "--profile", "tiny", "--workers", "1", "--resume"]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -133,9 +132,8 @@ def test_a_failing_disk_stops_cleanly_and_the_run_resumes(scans, tmp_path, monke
     import errno
 
     from click.testing import CliRunner
-
-    from gencorres_cli import fsutil
-    from gencorres_cli.cli import cli, main
+    from gencorres import fsutil
+    from gencorres.cli import cli, main
 
     run = tmp_path / "run"
     real = fsutil.os.replace
@@ -186,7 +184,7 @@ def test_a_killed_fit_leaves_no_stage_II_workers_behind(scans, tmp_path):
 
     run = tmp_path / "run"
     marker = f"GENCORRES_TEST_{uuid.uuid4().hex}"
-    cmd = [sys.executable, "-m", "gencorres_cli", "-q", "fit", str(scans), "--out", str(run),
+    cmd = [sys.executable, "-m", "gencorres", "-q", "fit", str(scans), "--out", str(run),
            "--profile", "tiny", "--workers", "2"]
     env = dict(os.environ, OMP_NUM_THREADS="1", **{marker: "1"})
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

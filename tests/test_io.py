@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 from conftest import sphere
-
-from gencorres_cli.errors import GencorresError, ShapeError
-from gencorres_cli.io import (
+from gencorres.errors import GencorresError, ShapeError
+from gencorres.io import (
     Normalization,
     estimate_normals,
     fit_normalization,
@@ -51,6 +50,19 @@ def test_mesh_formats_round_trip(tmp_path, ext):
     if ext != ".stl":  # STL stores a triangle soup: no vertex order to keep
         assert np.allclose(s.V, V, atol=1e-5), "the file's vertex order must be kept"
         assert np.array_equal(s.F, F)
+
+
+def test_stl_is_welded_into_one_connected_mesh(tmp_path):
+    """STL stores three corners per triangle; read unwelded, a sphere is a soup of
+    separate triangles (7080 vertices in 1800 components was seen)."""
+    from gencorres.geometry.mesh import components, face_areas
+
+    V, F = sphere()
+    write_with_open3d(tmp_path / "s.stl", V, F)
+    s = read_shape(tmp_path / "s.stl")
+    assert len(s.V) == len(V) and len(s.F) == len(F)
+    assert len(np.unique(components(len(s.V), s.F))) == 1
+    assert np.isclose(face_areas(s.V, s.F).sum(), face_areas(V, F).sum(), rtol=1e-5)
 
 
 @pytest.mark.parametrize("ext", [".ply", ".pcd", ".xyz", ".pts", ".npy"])
@@ -174,7 +186,7 @@ def test_point_cloud_normals_point_outward():
 
 
 def test_normalization_round_trip():
-    from gencorres_cli.io import Shape
+    from gencorres.io import Shape
 
     rng = np.random.default_rng(0)
     shapes = [Shape(f"s{i}", None, rng.normal(size=(300, 3)) * 40 + 100) for i in range(3)]

@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from geometry.mesh import components, unique_edges
-from models.meshing import extract_surface, refine_cells, sampled_volume, surface_cells
+from gencorres.geometry.mesh import components, unique_edges
+from gencorres.models.meshing import extract_surface, refine_cells, sampled_volume, surface_cells
 
 
 def ball(center=(0.0, 0.0, 0.0), radius=0.5):

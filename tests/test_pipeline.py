@@ -8,9 +8,8 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
-from gencorres_cli.cli import cli
-from gencorres_cli.io import read_map, read_shape, write_off
+from gencorres.cli import cli
+from gencorres.io import read_map, read_shape, write_off
 
 
 def invoke(*args):
@@ -76,9 +75,10 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
 
 
 def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
+    from gencorres.dataset import load_gt
+    from gencorres.eval.protocol import make_pairs, score_pairs, summarize
+
     from benchmarks.baselines import rigid_icp
-    from eval.protocol import make_pairs, score_pairs, summarize
-    from gencorres_cli.dataset import load_gt
 
     run = tmp_path / "run"
     shutil.copytree(fitted, run)
@@ -122,12 +122,46 @@ def test_eval_faust_on_a_run_scores_the_protocol_pairs_with_the_consensus(fitted
     assert [r.split(",")[col] for r in rows[1:]] == ["2"] * 6  # 2 paths besides each map
 
 
-def test_show_draws_the_template_and_the_shapes(fitted, tmp_path):
+def _panel_chroma_spread(png: bytes, row: int, col: int, rows: int, cols: int) -> float:
+    """How much the colour (not the shading) varies over the drawn pixels of one panel."""
+    import io
+
+    import matplotlib.image
+
+    img = matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3]  # (H, W, 3)
+    H, W = img.shape[:2]
+    top = int(0.05 * H) + 12  # below the titles
+    panel = img[top + row * (H - top) // rows:top + (row + 1) * (H - top) // rows - 12,
+                col * W // cols:(col + 1) * W // cols].reshape(-1, 3)
+    drawn = panel[(panel.min(axis=1) < 0.9) & (panel.sum(axis=1) > 0.3)]  # not background
+    assert len(drawn) > 500, "the panel is empty"
+    chroma = drawn / drawn.sum(axis=1, keepdims=True)
+    return float(chroma.std(axis=0).sum())
+
+
+def test_show_carries_the_template_colours_through_each_map(fitted, tmp_path):
+    import gencorres
+
     out = tmp_path / "show.png"
-    res = invoke("-q", "show", fitted, "anny_000", "anny_002", "--out", out)
+    res = invoke("show", fitted, "anny_000", "anny_002", "--out", out)
     assert res.exit_code == 0, res.output
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "the template and 2 shapes" in res.output
+    assert "the template and 2 shapes, front and back" in res.output
+    png = out.read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    # a map that sends every vertex of anny_000 to template vertex 0 paints it one colour:
+    # the picture must follow the map, front (row 0) and back (row 1)
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    n = len(read_map(run / "maps" / "anny_000.txt"))
+    (run / "maps" / "anny_000.txt").write_text("0\n" * n)
+    collapsed = gencorres.show(run, ["anny_000", "anny_002"])
+    for row in (0, 1):
+        real = _panel_chroma_spread(png, row, 1, 2, 3)
+        one = _panel_chroma_spread(collapsed, row, 1, 2, 3)
+        assert one < 0.25 * real, (row, one, real)
+        # the other shape's panel is unchanged
+        assert np.isclose(_panel_chroma_spread(collapsed, row, 2, 2, 3),
+                          _panel_chroma_spread(png, row, 2, 2, 3))
 
 
 def test_fit_refuses_bad_files_before_any_work(synth_set, tmp_path):

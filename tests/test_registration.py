@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 from conftest import sphere
-
-from geometry.mesh import vertex_normals
-from registration.arap import arap_icp, procrustes_rotations
-from registration.guided import guided_fit, knn_graph, path_to, shortest_path_parents
+from gencorres.geometry.mesh import vertex_normals
+from gencorres.registration.arap import arap_icp, procrustes_rotations
+from gencorres.registration.guided import guided_fit, knn_graph, path_to, shortest_path_parents
 
 
 def test_procrustes_recovers_a_rotation():
@@ -14,7 +13,7 @@ def test_procrustes_recovers_a_rotation():
 
     V, F = sphere(resolution=10)
     R = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
-    from geometry.mesh import directed_edges
+    from gencorres.geometry.mesh import directed_edges
 
     Rs = procrustes_rotations(V, V @ R.T, directed_edges(F))
     assert np.allclose(Rs, R[None], atol=1e-9)
@@ -38,8 +37,7 @@ def _body_pair(kind_b, n_src=2500, n_tgt=4000, steps=0, seed=3):
     pytest.importorskip("anny")
     import fast_simplification as fs
     import open3d as o3d
-
-    from gencorres_cli.synth import BodyModel, sample_pose
+    from gencorres.synth import BodyModel, sample_pose
 
     body = BodyModel(n_samples=10)
     ph = {"gender": 0.3, "age": 0.7, "muscle": 0.5, "weight": 0.5, "height": 0.5,

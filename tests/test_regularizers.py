@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import sphere
-
-from models.regularizers import (
+from gencorres.models.regularizers import (
     InducedSystem,
     acap_hessian,
     arap_hessian,

@@ -3,15 +3,14 @@
 import numpy as np
 import pytest
 from conftest import sphere
-from scipy.spatial import cKDTree
-
-from models.sampling import (
+from gencorres.models.sampling import (
     local_sigmas,
     mesh_distance,
     sald_queries,
     sald_samples,
     sample_mesh_surface,
 )
+from scipy.spatial import cKDTree
 
 R = 0.5
 

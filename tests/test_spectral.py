@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 from conftest import sphere
-
-from registration import spectral
+from gencorres.registration import spectral
 
 
 def blob(resolution=24):
@@ -68,14 +67,6 @@ def test_schedule():
     assert spectral.schedule(5, 20, 10, 5)[-1] == 10
 
 
-def test_nearest_rows_matches_brute_force_in_low_and_high_dimension():
-    rng = np.random.default_rng(0)
-    for d in (3, 40):
-        Q, R = rng.standard_normal((300, d)), rng.standard_normal((500, d))
-        truth = np.argmin(((Q[:, None] - R[None]) ** 2).sum(-1), axis=1)
-        assert (spectral.nearest_rows(Q, R) == truth).mean() > 0.99  # float32 ties aside
-
-
 def test_choose_keeps_a_repair_and_not_the_mirror_map():
     """No ground truth: between a repaired map and the mirror map of a mirror-symmetric
     shape (just as isometric), the choice is the repair, because the mirror map moves the
@@ -110,9 +101,9 @@ def test_point_clouds_get_a_basis():
     ("k_init", "5,500", "between 2 and k_final"),
 ])
 def test_refiner_refuses_bad_settings(key, value, message):
-    from gencorres_cli.config import PROFILES
-    from gencorres_cli.errors import GencorresError
-    from gencorres_cli.pipeline import Refiner
+    from gencorres.config import PROFILES
+    from gencorres.errors import GencorresError
+    from gencorres.pipeline import Refiner
 
     with pytest.raises(GencorresError, match=message):
         Refiner({**PROFILES["quick"]["maps"], key: value})
@@ -133,8 +124,8 @@ def test_orientation_sees_a_mirror_map():
 def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
     """Too many vertices, or an eigensolver failure: the generator's map comes back as it
     was, with the reason; a good map on an isometric copy is kept or improved."""
-    from gencorres_cli.config import PROFILES
-    from gencorres_cli.pipeline import Refiner
+    from gencorres.config import PROFILES
+    from gencorres.pipeline import Refiner
 
     V, F = blob()
     V_B, F_B, perm = moved_copy(V, F)

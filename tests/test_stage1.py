@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import sphere
-
-from gencorres_cli.cli import cli
-from gencorres_cli.io import write_off
+from gencorres.cli import cli
+from gencorres.io import write_off
 
 
 @pytest.fixture(scope="module")
@@ -55,19 +54,18 @@ def test_resume_gives_the_uninterrupted_result(ellipsoids, tmp_path, monkeypatch
     import shutil
 
     import torch
-
-    from gencorres_cli import stage1
+    from gencorres import stage1
 
     saved = []
-    real_save = stage1._save_checkpoint
+    real_save = stage1.save_checkpoint
 
-    def save_and_keep(path, state):  # keep a copy of the epoch-2 checkpoint
-        real_save(path, state)
+    def save_and_keep(path, state, *rngs):  # keep a copy of the epoch-2 checkpoint
+        real_save(path, state, *rngs)
         if state["epoch"] == 2:
             shutil.copy(path, tmp_path / "epoch2.pt")
             saved.append(2)
 
-    monkeypatch.setattr(stage1, "_save_checkpoint", save_and_keep)
+    monkeypatch.setattr(stage1, "save_checkpoint", save_and_keep)
     full = tmp_path / "full"
     assert invoke("-q", "implicit", ellipsoids, "--out", full, "--profile", "tiny",
                   "--epochs", "4").exit_code == 0
@@ -93,9 +91,9 @@ def test_resume_gives_the_uninterrupted_result(ellipsoids, tmp_path, monkeypatch
 
 
 def test_a_latent_without_surface_does_not_crash(ellipsoids, tmp_path, monkeypatch):
-    import models.meshing
+    import gencorres.models.meshing
 
-    monkeypatch.setattr(models.meshing, "extract_surface", lambda *a, **k: None)
+    monkeypatch.setattr(gencorres.models.meshing, "extract_surface", lambda *a, **k: None)
     res = invoke("-q", "implicit", ellipsoids, "--out", tmp_path / "run", "--profile", "tiny",
                  "--epochs", "3")
     assert res.exit_code == 0, res.output
@@ -118,7 +116,7 @@ def test_bad_inputs_stop_before_training(tmp_path, ellipsoids):
 
 
 def test_learning_rate_holds_then_decays_to_its_final_fraction():
-    from gencorres_cli.stage1 import learning_rate
+    from gencorres.stage1 import learning_rate
 
     c = {"lr": 1e-3, "epochs": 100, "lr_decay_start": 0.6, "lr_final": 0.1}
     lrs = np.array([learning_rate(c, e) for e in range(100)])

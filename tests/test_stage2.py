@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import sphere
-
-from gencorres_cli import config
-from gencorres_cli.cli import cli
-from gencorres_cli.io import read_map, read_shape, write_off
+from gencorres import config
+from gencorres.cli import cli
+from gencorres.io import read_map, read_shape, write_off
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +58,8 @@ def test_register_writes_valid_maps_and_resumes(trained, tmp_path):
 
 
 def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
-    from gencorres_cli import stage2
-    from gencorres_cli.run import Run
+    from gencorres import stage2
+    from gencorres.run import Run
 
     run = _copy_run(trained, tmp_path)
     cfg = dict(config.resolve("quick")["stage2"], steps=2)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 from conftest import grid, sphere
-
-from geometry.mesh import barycentric_matrix, closest_barycentric, unique_edges
-from models.mesh_generator import (
+from gencorres.geometry.mesh import barycentric_matrix, closest_barycentric, unique_edges
+from gencorres.geometry.nearest import Nearest
+from gencorres.models.mesh_generator import (
     ChebConv,
     MeshGenerator,
     build_hierarchy,
@@ -19,8 +19,7 @@ from models.mesh_generator import (
     scaled_laplacian,
     to_torch_sparse,
 )
-from models.regularizers import acap_hessian
-from registration.arap import Nearest
+from gencorres.models.regularizers import acap_hessian
 
 
 def test_closest_barycentric_reproduces_points_on_the_mesh():
@@ -119,8 +118,7 @@ def test_r_d_vanishes_on_similarities_and_not_on_stretches():
 
 def test_quadratic_form_gradient_matches_finite_differences():
     import scipy.sparse as sp
-
-    from models.mesh_generator import quadratic_form
+    from gencorres.models.mesh_generator import quadratic_form
 
     A = sp.random(30, 30, 0.2, random_state=0)
     L = (A + A.T).tocsr()

@@ -2,8 +2,7 @@
 
 import numpy as np
 from conftest import sphere
-
-from registration.synchronize import compose, invert, synchronize
+from gencorres.registration.synchronize import compose, invert, synchronize
 
 
 def collection(n_shapes=6, seed=0):

@@ -6,16 +6,15 @@ import json
 
 import numpy as np
 import pytest
-
-from eval.protocol import ground_truth_map, make_pairs, score_pairs, summarize
-from gencorres_cli.dataset import gt_names, load_gt
-from gencorres_cli.io import read_shape, read_vts
+from gencorres.dataset import gt_names, load_gt
+from gencorres.eval.protocol import ground_truth_map, make_pairs, score_pairs, summarize
+from gencorres.io import read_shape, read_vts
 
 pytest.importorskip("anny")
 
 
 def test_same_seed_same_files(synth_set, tmp_path):
-    from gencorres_cli.synth import synthesize
+    from gencorres.synth import synthesize
 
     synthesize(tmp_path / "again", 6, seed=0)
     cmp = filecmp.dircmp(synth_set, tmp_path / "again")

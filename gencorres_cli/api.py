@@ -1,0 +1,453 @@
+"""The Python API: every command of the command line as a function (paths or numpy arrays
+in; numpy arrays, report dicts and :class:`Run` objects out). The CLI is a thin layer over
+it that parses options and prints.
+
+    import gencorres
+
+    run = gencorres.fit("scans/", "run/")                  # stages I, II, III -> Run
+    T = gencorres.match(run, "bob_03", "alice_07")         # (n_A,) vertex of B per vertex of A
+    T = gencorres.match(run, (V, F), "alice_07")           # a new shape given as arrays
+    V_g, F_t = run.generated("bob_03")                     # the fitted mesh, template topology
+    scores = gencorres.evaluate(run, "data/")              # geodesic errors vs ground truth
+
+Progress goes to stderr (``gencorres.progress.QUIET = True`` silences it); Ctrl-C or SIGTERM
+during a fit saves a checkpoint and raises :class:`Interrupted`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from gencorres import config as config_mod
+from gencorres import pipeline, progress
+from gencorres.errors import GencorresError
+from gencorres.fsutil import atomic_path, write_json, write_text
+from gencorres.run import Run
+from gencorres.training import Interrupted, StopOnSignal
+
+log = logging.getLogger("gencorres")
+
+__all__ = ["Run", "Interrupted", "fit", "implicit", "register", "refine", "match",
+           "evaluate", "evaluate_protocol", "interpolate", "show", "open_run"]
+
+
+def open_run(run) -> Run:
+    """A :class:`Run` for a run folder (a path, or a Run, returned as it is)."""
+    return run if isinstance(run, Run) else Run(run)
+
+
+def _stage1_overrides(geo: bool, cycle: bool, arap_only: bool, epochs) -> dict:
+    """The [stage1] values the ablation switches and ``epochs`` set."""
+    over = {}
+    if not geo:
+        over["geo"] = False
+    if not cycle:
+        over["cycle"] = False
+    if arap_only:
+        over["arap_only"] = True
+    if epochs:
+        over["epochs"] = int(epochs)
+    return over
+
+
+# ----------------------------------------------------------------------------- fit
+
+def fit(scans, out, *, profile: str | None = None, config=None, template=None,
+        resume: bool = False, force: bool = False, device: str = "auto",
+        workers: int | None = None, epochs: int | None = None, geo: bool = True,
+        cycle: bool = True, arap_only: bool = False, implicit_only: bool = False) -> Run:
+    """Correspond every shape of ``scans`` (a folder or file of meshes / point clouds):
+    stages I (implicit generator), II (template fitting along its latent lines) and III
+    (mesh generator), skipping what is finished; ``resume`` continues a stage that was cut
+    off. ``profile``: quick (this CPU, the default for a new run), paper, tiny; ``config``:
+    a TOML file overriding any value. ``geo``/``cycle``/``arap_only``/``implicit_only``:
+    the ablations of the paper's Table 2. Returns the run; RUN/shapes, RUN/maps and
+    RUN/report.json hold the outputs."""
+    from gencorres import stage1, stage2, stage3
+    from gencorres.io import require_folder
+
+    out = Path(out)
+    over = _stage1_overrides(geo, cycle, arap_only, epochs)
+    shapes = require_folder(scans, load_normals=False)
+    run = Run(out)
+    stored = out / "config.toml"
+    if force and run.exists():
+        with run.lock():
+            pipeline.clear(run)
+    if stored.is_file() and profile is None and config is None:
+        cfg = config_mod.for_run(run)
+        cfg["stage1"].update(over)
+    else:
+        cfg = config_mod.resolve(profile or "quick", config, {"stage1": over})
+    if workers:
+        cfg["stage2"]["workers"] = workers
+    run.initialize(shapes, force=force)
+    stages = [(1, "implicit generator", stage1,
+               lambda: stage1.train(run, cfg, resume=resume, device=device)),
+              (2, "template fitting", stage2,
+               lambda: stage2.register(run, cfg["stage2"], template, None, device))]
+    if not implicit_only:
+        stages.append((3, "mesh generator", stage3,
+                       lambda: stage3.refine(run, cfg, resume=resume, device=device)))
+    with run.lock(), StopOnSignal(), progress.stages(len(stages)):
+        if stored.is_file():
+            # how many cores a run uses may change between calls, and how maps between
+            # its shapes are refined (used after the fit); nothing else may
+            diff = config_mod.differences(config_mod.for_run(run), cfg,
+                                          ignore=("workers", "threads", "maps"))
+            if diff:
+                raise GencorresError(f"{out} was made with another configuration ("
+                                     f"{'; '.join(diff[:3])}); use another --out, or --force "
+                                     "to start it over")
+        write_text(stored, config_mod.to_toml(cfg))
+        timings = {}
+        for k, name, module, work in stages:
+            if module.stage_done(run):
+                progress.header(k, name, "done before, skipped")
+                continue
+            progress.header(k, name)
+            t = time.perf_counter()
+            work()
+            timings[f"stage{k}"] = round(time.perf_counter() - t, 1)
+        old = run.report().get("seconds", {}) if (out / "report.json").is_file() else {}
+        pipeline.publish(run, len(stages), {**old, **timings})
+    return run
+
+
+def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = False,
+             force: bool = False, device: str = "auto", epochs: int | None = None,
+             geo: bool = True, cycle: bool = True, arap_only: bool = False) -> dict:
+    """Stage I alone: the implicit generator of ``scans`` with r_geo and r_cyc. Returns the
+    stage report (``already_done`` is set when a finished stage was found and kept)."""
+    from gencorres import stage1
+    from gencorres.io import require_folder
+
+    over = _stage1_overrides(geo, cycle, arap_only, epochs)
+    cfg = config_mod.resolve(profile, config, {"stage1": over})
+    shapes = require_folder(scans, load_normals=False)
+    run = Run(out)
+    run.initialize(shapes, force=force)
+    with run.lock(), StopOnSignal():
+        if force and run.stage(1).exists():
+            for p in ("checkpoint.pt", "done.json", "report.json", "latents.npz", "loss.csv"):
+                (run.stage(1) / p).unlink(missing_ok=True)
+        elif stage1.stage_done(run) and not resume:
+            return {**stage1.stage_done(run), "already_done": True}
+        write_text(run.path / "config.toml", config_mod.to_toml(cfg))
+        return stage1.train(run, cfg, resume=resume, device=device)
+
+
+def register(run, *, template=None, workers: int | None = None, steps: int | None = None,
+             knn: int | None = None, device: str = "auto") -> dict:
+    """Stage II alone (after stage I): the template carried to every input along the latent
+    lines, with the kNN-graph fallback. Returns the stage report."""
+    from gencorres import stage2
+
+    run = open_run(run)
+    run.inputs()
+    cfg = dict(config_mod.for_run(run)["stage2"])
+    if steps is not None:
+        cfg["steps"] = steps
+    if knn is not None:
+        cfg["knn"] = knn
+    with run.lock(), StopOnSignal():
+        return stage2.register(run, cfg, template, workers, device)
+
+
+def refine(run, *, resume: bool = False, force: bool = False, device: str = "auto") -> dict:
+    """Stage III alone (after stage II): the mesh generator. Returns the stage report
+    (``already_done`` set when a finished stage was kept)."""
+    from gencorres import stage3
+
+    run = open_run(run)
+    run.inputs()
+    cfg = config_mod.for_run(run)
+    with run.lock(), StopOnSignal():
+        if force:
+            for p in ("checkpoint.pt", "done.json", "report.json", "generator.pt"):
+                (run.stage(3) / p).unlink(missing_ok=True)
+        elif stage3.stage_done(run) and not resume:
+            return {**stage3.stage_done(run), "already_done": True}
+        return stage3.refine(run, cfg, resume=resume, device=device)
+
+
+def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None = None,
+                device: str = "auto") -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Shapes decoded on stage I's latent line from shape ``a`` to ``b`` (input frame):
+    [(t, V (n, 3), F (m, 3))], the steps with no surface left out. With ``out``, also
+    writes OUT/interp_KK.ply and OUT/strip.png."""
+    import torch
+    from gencorres import stage1
+    from gencorres.io import write_ply
+    from gencorres.models.meshing import extract_surface
+    from gencorres.models.regularizers import decoder_as_numpy
+    from gencorres.render import mesh_strip_png
+
+    run = open_run(run)
+    model, names, mu, c, dev = stage1.load_model(run, device)
+    for n in (a, b):
+        if n not in names:
+            raise GencorresError(f"{n!r} is not a shape of {run.path} (shapes: "
+                                 f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''})")
+    za, zb = mu[names.index(a)], mu[names.index(b)]
+    norm = run.normalization()
+    meshes = []
+    with progress.bar(steps, "interpolate", unit="shape") as bar:
+        for k, t in enumerate(np.linspace(0.0, 1.0, steps)):
+            z = torch.as_tensor((1 - t) * za + t * zb, device=dev, dtype=torch.float32)
+            mesh = extract_surface(decoder_as_numpy(model.decoder, z),
+                                   resolution=grid or c["grid"])
+            bar.update(1)
+            if mesh is None:
+                log.warning("t = %.2f: no surface", t)
+                continue
+            meshes.append((float(t), norm.to_input(mesh[0]), mesh[1]))
+            if out is not None:
+                write_ply(Path(out) / f"interp_{k:02d}.ply", meshes[-1][1], mesh[1])
+    if not meshes:
+        raise GencorresError("no surface along the whole line")
+    if out is not None:
+        with atomic_path(Path(out) / "strip.png") as tmp:
+            tmp.write_bytes(mesh_strip_png([(V, F) for _, V, F in meshes],
+                                           [f"t={t:.2f}" for t, _, _ in meshes]))
+    return meshes
+
+
+# ----------------------------------------------------------------------------- match
+
+def _refiner(run: Run, refine: str | None) -> pipeline.Refiner:
+    cfg = dict(config_mod.for_run(run)["maps"])
+    if refine is not None:
+        cfg["refine"] = refine
+    return pipeline.Refiner(cfg)
+
+
+def match(run, a, b, *, refine: str | None = None, device: str = "auto",
+          return_info: bool = False):
+    """The map from shape ``a`` to shape ``b``: (n_A,) int64, the 0-based vertex of B for
+    each vertex of A. ``a`` and ``b`` are names of shapes of the run, paths of new shape
+    files, or arrays: V (n, 3) for a point cloud, or (V, F) for a mesh. New shapes are fitted
+    to the run first (encoded, the template carried to them, the mesh generator's latent
+    fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. With
+    ``return_info``, returns (map, dict of what the refinement did)."""
+    run = open_run(run)
+    pipeline.require_finished(run)
+    specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
+    refiner = _refiner(run, refine)  # the configuration is checked before any work too
+    src, dst = (pipeline.shape_for_match(run, s, device) for s in specs)
+    T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst))
+    T = np.asarray(T, dtype=np.int64)
+    return (T, info) if return_info else T
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def score(data, mapdir, pair_list: list, geodesics: str = "heat", out=None,
+          label: str = "maps", extra: dict | None = None) -> dict:
+    """Geodesic errors of the map files ``mapdir/Y__X.txt`` for ``pair_list`` against the
+    ground truth in ``data`` (FAUST_r layout). With ``out``, writes report.json, pairs.csv,
+    curve.png and worst_pairs.png there. Returns the summary (mean_x100, median_x100, ...)."""
+    from gencorres.dataset import load_gt, load_maps, read_meta, unit_to_cm
+    from gencorres.eval.protocol import score_pairs, summarize
+    from gencorres.eval.report import curve_png, pairs_csv
+
+    data, mapdir = Path(data), Path(mapdir)
+    t0 = time.perf_counter()
+    needed = sorted({n for p in pair_list for n in p})
+    meshes, gt = load_gt(data, needed)
+    maps = load_maps(mapdir, pair_list, meshes)
+    targets = sorted({X for _, X in pair_list})
+    with progress.bar(len(targets), "geodesics", unit="shape") as bar:
+        errors = score_pairs(meshes, gt, maps, geodesics, progress=lambda _: bar.update(1))
+    summary = summarize(errors, pair_list, unit_to_cm(read_meta(data)))
+    summary.update(geodesics=geodesics, shapes=needed, data=str(data), maps=str(mapdir),
+                   seconds=round(time.perf_counter() - t0, 2), **(extra or {}))
+    if out is not None:
+        out = Path(out)
+        write_json(out / "report.json", summary)
+        write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
+        all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
+        with atomic_path(out / "curve.png") as tmp:
+            tmp.write_bytes(curve_png({label: all_err}, f"{data.name}: {len(pair_list)} pairs"))
+        _worst_pairs_png(out / "worst_pairs.png", errors, pair_list, meshes, gt)
+    return summary
+
+
+def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt: dict,
+                     k: int = 4):
+    """Heat-maps of the per-sample error on the source shape of the k worst pairs (black:
+    right, yellow: 10 x100 or more wrong), front and back."""
+    from gencorres.render import error_colors, mesh_strip_png
+
+    worst = sorted(pair_list, key=lambda p: -float(errors[p]["err"].mean()))[:k]
+    shown, cols, titles = [], [], []
+    for Y, X in worst:
+        V, F = meshes[Y]
+        shown.append((V, F))
+        cols.append(error_colors(V, gt[Y], errors[(Y, X)]["err"] * 100, vmax=10.0))
+        titles.append(f"{Y} -> {X}: {100 * errors[(Y, X)]['err'].mean():.1f}")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(mesh_strip_png(shown, titles, colors=cols))
+
+
+def run_maps(run, groups: dict, refine: str | None = None) -> dict:
+    """Map files of a fitted run: for each folder OUT of ``groups`` (OUT -> [(Y, X)]),
+    OUT/maps/Y__X.txt and OUT/refine.csv (what the refinement and the consensus did per
+    pair). All groups are computed together, so that each pair is computed once and the
+    consensus sees every pair. Returns {OUT: (OUT/maps, [refinement info per pair])}."""
+    run = open_run(run)
+    pipeline.require_finished(run)
+    names = set(run.names())
+    every = [p for pairs in groups.values() for p in pairs]
+    missing = sorted({n for p in every for n in p} - names)
+    if missing:
+        raise GencorresError(f"{run.path} has no shape {', '.join(missing[:5])}: fit the "
+                             "ground truth's meshes to evaluate them")
+    refiner = _refiner(run, refine)
+    maps, infos = pipeline.pair_maps(run, every, refiner)
+    result = {}
+    for out, pairs in groups.items():
+        out = Path(out)
+        pipeline.write_maps(maps, pairs, out / "maps")
+        done = [infos[p] for p in pairs]
+        if refiner.on:
+            write_text(out / "refine.csv", pipeline.refine_csv(done))
+        result[out] = (out / "maps", done if refiner.on else [])
+    return result
+
+
+def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
+             out=None) -> dict:
+    """Template-to-all and all-pairs geodesic errors of a fitted run against the ground
+    truth ``gt`` (FAUST_r layout, the run's shape names). Writes RUN/eval/ (or ``out``):
+    template_to_all/ and all_pairs/ with maps, report.json, pairs.csv, curve.png,
+    worst_pairs.png, refine.csv. Returns {"template_to_all": summary, "all_pairs": summary}
+    (template_to_all is left out when the template has no ground truth)."""
+    from gencorres.dataset import gt_names
+    from gencorres.eval.protocol import make_pairs
+
+    run = open_run(run)
+    pipeline.require_finished(run)
+    gt = Path(gt)
+    have = set(gt_names(gt))
+    names = [n for n in run.names() if n in have]
+    if len(names) < 2:
+        raise GencorresError(f"{gt}: ground truth for {len(names)} of the run's shapes; "
+                             "need at least 2 (names must match)")
+    out = Path(out) if out is not None else run.path / "eval"
+    template = run.template_name()
+    groups = {}
+    if template in names:
+        groups[out / "template_to_all"] = [(n, template) for n in names if n != template]
+    else:
+        progress.message(f"template-to-all: skipped (the template {template} has no "
+                         "ground truth)")
+    groups[out / "all_pairs"] = make_pairs(sorted(names), "190")
+    for group, pairs in groups.items():
+        progress.message(f"{group.name}: {len(pairs)} pairs over {len(names)} shapes; "
+                         f"geodesics: {geodesics}")
+    made = run_maps(run, groups, refine)
+    results = {}
+    for group, pair_list in groups.items():
+        mapdir, done = made[group]
+        results[group.name] = score(gt, mapdir, pair_list, geodesics, group, run.path.name,
+                                    {"refinement": refinement_summary(done)})
+    write_json(out / "report.json", {k: {m: v[m] for m in ("mean_x100", "median_x100",
+                                                           "share_above_10")}
+                                     for k, v in results.items()})
+    return results
+
+
+def evaluate_protocol(data, *, maps=None, model=None, shapes: str | None = None,
+                      pairs: str = "190", geodesics: str = "heat", refine: str | None = None,
+                      out=None) -> dict:
+    """The standard protocol on a FAUST_r-layout folder ``data``: the map files of ``maps``
+    (Y__X.txt), or the maps of the fitted run ``model`` (fitted to data/off), over the
+    shapes ``shapes`` ('all', 'A,B', '80..99'; default 80..99 for FAUST names) and the
+    ``pairs`` (190, 380, 400 or a file of 'Y X' lines). Returns the summary."""
+    from gencorres.dataset import gt_names
+    from gencorres.eval.protocol import make_pairs, select_shapes
+
+    if (maps is None) == (model is None):
+        raise ValueError("give exactly one of maps and model")
+    if maps is not None and refine is not None:
+        raise ValueError("refine applies to a model; map files are scored as they are")
+    data = Path(data)
+    names = gt_names(data)
+    if not names:
+        raise GencorresError(f"{data}: no shape has both a mesh and a corres/NAME.vts file")
+    chosen = select_shapes(shapes, names)
+    pair_list = make_pairs(chosen, pairs)
+    unknown = sorted({n for p in pair_list for n in p} - set(names))
+    if unknown:
+        raise ValueError(f"pairs name unknown shapes: {', '.join(unknown[:5])}")
+    extra = {"pairs_spec": pairs}
+    if model is not None:
+        run = open_run(model)
+        out = Path(out) if out is not None else run.path / "eval" / "faust"
+        mapdir, done = run_maps(run, {out: pair_list}, refine)[out]
+        extra["refinement"] = refinement_summary(done)
+        label = run.path.name
+    else:
+        mapdir = Path(maps)
+        out = Path(out) if out is not None else mapdir / "eval"
+        label = mapdir.name
+    return score(data, mapdir, pair_list, geodesics, out, label, extra)
+
+
+def refinement_summary(done: list[dict]) -> dict:
+    """How many of the pairs kept their ZoomOut refinement, and what the consensus did."""
+    if not done:
+        return {}
+    synced = [d for d in done if d.get("via")]
+    out = {"pairs": len(done), "zoomout_kept": int(sum(bool(d.get("kept")) for d in done))}
+    if synced:
+        out["consensus_paths"] = int(max(d["via"] for d in synced) + 1)
+        out["consensus_moved"] = float(np.mean([d["changed"] for d in synced]))
+    return out
+
+
+# ----------------------------------------------------------------------------- pictures
+
+def show(run, names=(), out=None, max_shapes: int = 6, up: str = "auto") -> bytes:
+    """Picture of a fitted run: the template and the input shapes ``names`` (default: up to
+    ``max_shapes`` spread over the run) side by side, front and back, the template's smooth
+    colours carried onto each input through its map. ``up``: the vertical axis, x, y, z
+    or auto (the collection's longest extent). Returns the PNG bytes (and writes them to
+    ``out``)."""
+    from gencorres.io import read_map, read_shape
+    from gencorres.render import mesh_strip_png, parse_up, template_colors
+
+    run = open_run(run)
+    pipeline.require_finished(run)
+    all_names = run.names()
+    unknown = [n for n in names if n not in all_names]
+    if unknown:
+        raise GencorresError(f"not shapes of {run.path}: {', '.join(unknown)}")
+    if not names:
+        pick = np.unique(np.linspace(0, len(all_names) - 1, min(max_shapes, len(all_names)))
+                         .round().astype(int))
+        names = [all_names[i] for i in pick]
+    tmpl = read_shape(run.stage(2) / "template.ply")
+    colors = template_colors(tmpl.V)
+    meshes, cols, titles = [(tmpl.V, tmpl.F)], [colors], ["template"]
+    entries = {e["name"]: e for e in run.inputs()["shapes"]}
+    for n in names:
+        shape = read_shape(entries[n]["source"], n)
+        m = read_map(run.path / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
+        if shape.F is None:  # a point cloud: show its generated mesh, coloured as the template
+            gen = read_shape(run.path / "shapes" / f"{n}.ply")
+            meshes.append((gen.V, gen.F))
+            cols.append(colors)
+        else:
+            meshes.append((shape.V, shape.F))
+            cols.append(colors[m])
+        titles.append(n)
+    png = mesh_strip_png(meshes, titles, colors=cols, up=parse_up(up))
+    if out is not None:
+        with atomic_path(Path(out)) as tmp:
+            tmp.write_bytes(png)
+    return png

@@ -1,0 +1,105 @@
+"""What the training stages (I and III) share: the device choice, checkpoints that carry
+every random state (so that a resumed run is the same run, bit for bit), the per-epoch
+loss log, and a stop on Ctrl-C / SIGTERM that saves a checkpoint first."""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import signal
+import threading
+
+import numpy as np
+import torch
+from gencorres.errors import GencorresError
+from gencorres.fsutil import atomic_path, write_text
+
+log = logging.getLogger("gencorres")
+
+
+def pick_device(name: str) -> torch.device:
+    """``auto`` (CUDA where there is one, else the CPU), ``cpu`` or ``cuda``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise GencorresError("--device cuda: no CUDA device is available here")
+    if name not in ("cpu", "cuda"):
+        raise GencorresError(f"device {name!r}: choose auto, cpu or cuda")
+    return torch.device(name)
+
+
+def save_checkpoint(path, state: dict, rng: np.random.Generator, gen: torch.Generator):
+    """Write ``state`` plus the three random states (numpy generator, torch generator,
+    torch global) to ``path`` (temporary name, then renamed)."""
+    state = {**state, "numpy_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
+             "torch_rng": torch.get_rng_state()}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path, dev, rng: np.random.Generator, gen: torch.Generator) -> dict:
+    """Read a checkpoint of :func:`save_checkpoint` and restore its random states into
+    ``rng``, ``gen`` and torch's global generator; returns the state."""
+    try:
+        state = torch.load(path, map_location=dev, weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - a truncated or foreign file
+        raise GencorresError(f"{path}: unreadable checkpoint ({type(exc).__name__}); start "
+                             "the stage over with --force")
+    rng.bit_generator.state = state["numpy_rng"]
+    gen.set_state(state["torch_gen"])
+    torch.set_rng_state(state["torch_rng"])
+    return state
+
+
+def write_log(path, rows: list[dict], fields: list[str]):
+    """The per-epoch loss log as CSV."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+class Interrupted(GencorresError):
+    """A stage stopped by Ctrl-C or SIGTERM after saving what it had."""
+
+
+class StopOnSignal:
+    """While active, the first SIGINT or SIGTERM only sets ``requested`` (the loop saves a
+    checkpoint at its next epoch boundary and raises :class:`Interrupted`); a second one
+    stops at once. Only in the main thread (elsewhere signals cannot be caught); nested
+    uses share the outer one."""
+
+    _active: StopOnSignal | None = None
+
+    def __init__(self):
+        self.requested = False
+        self._old = {}
+
+    def __enter__(self):
+        if StopOnSignal._active is not None:
+            return StopOnSignal._active
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        StopOnSignal._active = self
+        return self
+
+    def __exit__(self, *exc):
+        if StopOnSignal._active is self:
+            for sig, old in self._old.items():
+                signal.signal(sig, old)
+            StopOnSignal._active = None
+        return False
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("stopping at the next checkpoint boundary (again to stop at once)")
+
+
+def stop_requested() -> bool:
+    """Whether a stop was asked for in the active :class:`StopOnSignal` (False if none)."""
+    return StopOnSignal._active is not None and StopOnSignal._active.requested

@@ -1,0 +1,93 @@
+"""Nearest-neighbour search and Chamfer distances, numpy in and numpy out: the one place
+where the package looks up nearest points.
+
+``Nearest(R)`` indexes a fixed point set once and answers many queries. The search behind
+it depends on the dimension d of the rows: Open3D's KNN (nanoflann) for 3-D points, scipy's
+k-d tree up to 12 dimensions, and blocked float32 matrix products above (spectral
+embeddings, where a tree no longer prunes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_TREE_MAX_DIM = 12
+
+
+class Nearest:
+    """Nearest neighbours in a fixed point set R (n, d)."""
+
+    def __init__(self, R: np.ndarray, chunk: int = 2048):
+        R = np.asarray(R)
+        if R.ndim != 2 or len(R) == 0:
+            raise ValueError(f"Nearest needs a non-empty (n, d) array, got shape {R.shape}")
+        self.R = R
+        self.d = R.shape[1]
+        self.chunk = chunk
+        if self.d == 3:
+            import open3d as o3d
+
+            self._o3d = o3d
+            self._nns = o3d.core.nns.NearestNeighborSearch(
+                o3d.core.Tensor(np.ascontiguousarray(R, dtype=np.float64)))
+            self._nns.knn_index()
+        elif self.d <= _TREE_MAX_DIM:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(R)
+        else:
+            self._R32 = np.ascontiguousarray(R, dtype=np.float32)  # (n, d)
+            self._r2 = (self._R32 * self._R32).sum(1)  # (n,)
+
+    def knn(self, Q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest rows of R for each row of Q (q, d), nearest first:
+        (indices (q, k) int64, distances (q, k) float64)."""
+        Q = np.asarray(Q)
+        k = min(int(k), len(self.R))
+        if self.d == 3:
+            idx, d2 = self._nns.knn_search(
+                self._o3d.core.Tensor(np.ascontiguousarray(Q, dtype=np.float64)), k)
+            return idx.numpy().astype(np.int64), np.sqrt(np.maximum(d2.numpy(), 0.0))
+        if self.d <= _TREE_MAX_DIM:
+            dist, idx = self._tree.query(Q, k=k, workers=-1)
+            return (np.asarray(idx, np.int64).reshape(len(Q), k),
+                    np.asarray(dist, np.float64).reshape(len(Q), k))
+        Q32 = np.ascontiguousarray(Q, dtype=np.float32)
+        idx = np.empty((len(Q), k), dtype=np.int64)
+        for s in range(0, len(Q), self.chunk):
+            D = self._r2[None] - 2.0 * Q32[s:s + self.chunk] @ self._R32.T  # (c, n), + |q|^2
+            if k == 1:
+                idx[s:s + self.chunk, 0] = np.argmin(D, axis=1)
+                continue
+            part = np.argpartition(D, k - 1, axis=1)[:, :k]  # (c, k), unordered
+            order = np.argsort(np.take_along_axis(D, part, 1), axis=1)
+            idx[s:s + self.chunk] = np.take_along_axis(part, order, 1)
+        dist = np.linalg.norm(self.R[idx] - Q[:, None, :], axis=-1)  # (q, k)
+        return idx, dist
+
+    def __call__(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nearest row of R for each row of Q (q, d): (indices (q,), distances (q,))."""
+        idx, dist = self.knn(Q, 1)
+        return idx[:, 0], dist[:, 0]
+
+
+def nearest(Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """For each row of Q (q, d), the index of the nearest row of R (n, d): (q,) int64."""
+    return Nearest(R)(Q)[0]
+
+
+def chamfer_pairs(A: np.ndarray, B: np.ndarray, nearest_B: Nearest | None = None):
+    """The two nearest-point assignments of a Chamfer distance between point sets A (a, 3)
+    and B (b, 3): (for each point of A its nearest in B (a,), for each point of B its
+    nearest in A (b,)). ``nearest_B`` may be passed in when B is reused."""
+    iA, _ = (nearest_B or Nearest(B))(A)
+    iB, _ = Nearest(A)(B)
+    return iA, iB
+
+
+def chamfer(A: np.ndarray, B: np.ndarray) -> float:
+    """Symmetric Chamfer distance: the mean of the two mean nearest-point distances between
+    point sets A (a, 3) and B (b, 3), in their units."""
+    iA, iB = chamfer_pairs(A, B)
+    return 0.5 * float(np.linalg.norm(A - B[iA], axis=1).mean()
+                       + np.linalg.norm(B - A[iB], axis=1).mean())
