@@ -97,7 +97,7 @@ class StopOnSignal:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        log.warning("stopping at the next checkpoint boundary (again to stop at once)")
+        log.warning("stop requested: saving what is done, then stopping (again to stop at once)")
 
 
 def stop_requested() -> bool:

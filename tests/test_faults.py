@@ -198,3 +198,78 @@ def test_a_killed_fit_leaves_no_stage_II_workers_behind(scans, tmp_path):
     while _processes_with(marker) and time.time() - t0 < 10:
         time.sleep(0.1)
     assert _processes_with(marker) == []
+
+
+def _continue_command(stderr: str) -> list[str]:
+    """The command an interrupted gencorres printed to continue, ready to run."""
+    import shlex
+
+    line = next(ln for ln in stderr.splitlines() if "to continue:" in ln)
+    cmd = shlex.split(line.split("to continue:", 1)[1])
+    assert cmd[0] == "gencorres" and "--resume" in cmd, line
+    return [sys.executable, "-m", "gencorres", *cmd[1:]]
+
+
+def _wait_for(cond, p, timeout=300):
+    t0 = time.time()
+    while not cond() and p.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.02)
+    assert p.poll() is None, "the command ended before the signal could be sent"
+
+
+def test_sigterm_in_stage_I_saves_a_checkpoint_and_the_printed_command_continues(scans,
+                                                                                 tmp_path):
+    import torch
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    args = ["-q", "implicit", str(scans), "--profile", "tiny", "--epochs", "120"]
+    ref = tmp_path / "ref"
+    r = subprocess.run([sys.executable, "-m", "gencorres", *args, "--out", str(ref)],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "gencorres", *args, "--out", str(run)],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples = run / "stage1" / "samples"
+    _wait_for(lambda: samples.is_dir() and len(list(samples.glob("*.npz"))) == 4, p)
+    time.sleep(1.0)  # into the training loop
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "stage I stopped after epoch" in err and "Traceback" not in err, err
+    state = torch.load(run / "stage1" / "checkpoint.pt", weights_only=False)
+    assert 0 < state["epoch"] < 120  # saved where it stopped, not at the last epoch
+    assert not (run / ".lock").exists()
+    r = subprocess.run(_continue_command(err), env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    a = torch.load(ref / "stage1" / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(run / "stage1" / "checkpoint.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a), "the resumed run is not the same run"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_in_stage_II_stops_the_workers_and_the_fit_continues(scans, tmp_path):
+    import uuid
+
+    run = tmp_path / "run"
+    marker = f"GENCORRES_TEST_{uuid.uuid4().hex}"
+    env = dict(os.environ, OMP_NUM_THREADS="1", **{marker: "1"})
+    cmd = [sys.executable, "-m", "gencorres", "fit", str(scans), "--out", str(run),
+           "--profile", "tiny", "--workers", "2"]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    _wait_for(lambda: len(_processes_with(marker)) >= 3, p)  # the fit and its two workers
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "stage II stopped" in err and "Traceback" not in err, err
+    t0 = time.time()
+    while _processes_with(marker) and time.time() - t0 < 10:
+        time.sleep(0.1)
+    assert _processes_with(marker) == []
+    assert not (run / ".lock").exists()
+    r = subprocess.run(_continue_command(err), env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert len(list((run / "maps").glob("*.txt"))) == 4

@@ -51,16 +51,25 @@ def test_fit_refuses_another_configuration(fitted, synth_set):
 
 
 def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
+    """A new file that is a copy of a run shape (moved, with noise) must get the map of
+    that run shape: the maps' images on B agree far better than a wrong map would."""
+    import gencorres
+
     a, b = "anny_000", "anny_003"
-    VA = read_shape(synth_set / "off" / f"{a}.off").V
-    VB = read_shape(synth_set / "off" / f"{b}.off")
+    SA = read_shape(synth_set / "off" / f"{a}.off")
+    VB = read_shape(synth_set / "off" / f"{b}.off").V
+    height = np.ptp(VB, axis=0).max()
     out = tmp_path / "a2b.txt"
     res = invoke("-q", "match", a, b, out, "--model", fitted)
     assert res.exit_code == 0, res.output
-    m = read_map(out, len(VA), len(VB.V))
-    assert len(m) == len(VA) and m.min() >= 0 and m.max() < len(VB.V)
-    # new files: a moved, slightly noisy copy of each, under names the run does not know
+    m = read_map(out, len(SA.V), len(VB))
+    assert np.array_equal(gencorres.match(fitted, a, b), m)  # the API is the same map
+
+    def gap(T):  # mean distance on B between where T and m send each vertex of A
+        return np.linalg.norm(VB[T] - VB[m], axis=1).mean() / height
+
     rng = np.random.default_rng(0)
+    # new files: a moved, slightly noisy copy of each, under names the run does not know
     for src, dst in ((a, "new_a"), (b, "new_b")):
         s = read_shape(synth_set / "off" / f"{src}.off")
         write_off(tmp_path / f"{dst}.off", s.V + rng.normal(0, 1e-4, s.V.shape) + 0.01, s.F)
@@ -69,7 +78,23 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
                  "--model", fitted)
     assert res.exit_code == 0, res.output
     m2 = np.load(out2)
-    assert m2.shape == (len(VA),) and m2.min() >= 0 and m2.max() < len(VB.V)
+    assert m2.shape == (len(SA.V),) and m2.min() >= 0 and m2.max() < len(VB)
+    # a new shape given as arrays, mapped to a run shape
+    m3 = gencorres.match(fitted, (SA.V + 0.01, SA.F), b)
+    # scored against the ground truth, the new shapes' maps are as good as the run
+    # shapes' (the tiny profile's generator is coarse, so they are not the same map)
+    from gencorres.dataset import load_gt
+    from gencorres.eval.protocol import score_pairs
+
+    meshes, gt = load_gt(synth_set, [a, b])
+    err = {k: 100 * float(score_pairs(meshes, gt, {(a, b): T}, "heat")[(a, b)]["err"].mean())
+           for k, T in (("run", m), ("files", m2), ("arrays", m3),
+                        ("wrong", m[rng.permutation(len(m))]))}
+    print(f"error x100 of the map {a} -> {b}: {err}; distance on B to the run-shape map / "
+          f"height: files {gap(m2):.3f}, arrays {gap(m3):.3f}")
+    for k in ("files", "arrays"):
+        assert err[k] < max(1.5 * err["run"], err["run"] + 2.0), err
+    assert err["run"] < 0.3 * err["wrong"], err
     res = CliRunner().invoke(cli, ["match", "nobody", b, str(out), "--model", str(fitted)])
     assert res.exit_code != 0 and "neither a shape of" in str(res.exception)
 
@@ -132,8 +157,12 @@ def _panel_chroma_spread(png: bytes, row: int, col: int, rows: int, cols: int) -
     H, W = img.shape[:2]
     top = int(0.05 * H) + 12  # below the titles
     panel = img[top + row * (H - top) // rows:top + (row + 1) * (H - top) // rows - 12,
-                col * W // cols:(col + 1) * W // cols].reshape(-1, 3)
-    drawn = panel[(panel.min(axis=1) < 0.9) & (panel.sum(axis=1) > 0.3)]  # not background
+                col * W // cols:(col + 1) * W // cols]  # (h, w, 3)
+    mask = (panel.min(axis=2) < 0.9) & (panel.sum(axis=2) > 0.3)  # not background
+    inner = mask.copy()  # drop the outline, where the colour blends with the background
+    for shift in ((1, 0), (-1, 0), (0, 1), (0, -1), (2, 0), (-2, 0), (0, 2), (0, -2)):
+        inner &= np.roll(mask, shift, axis=(0, 1))
+    drawn = panel[inner]
     assert len(drawn) > 500, "the panel is empty"
     chroma = drawn / drawn.sum(axis=1, keepdims=True)
     return float(chroma.std(axis=0).sum())

@@ -43,12 +43,24 @@ def test_register_writes_valid_maps_and_resumes(trained, tmp_path):
     tmpl = read_shape(st / "template.ply")
     report = json.loads((st / "report.json").read_text())
     assert report["total"] == 4
+    # the ellipsoids share the sphere's vertex order, so vertex i of every input truly
+    # corresponds to vertex i of the template's source input: the exact ground truth
+    source = json.loads((st / "template.json").read_text())["source"]
+    truth = read_shape(trained / "scans" / f"{source}.off").V  # template frame
+    size = np.ptp(truth, axis=0).max()
     for k in range(4):
         shape = read_shape(trained / "scans" / f"e{k}.off")
         m = read_map(st / "maps" / f"e{k}.txt", len(shape.V), len(tmpl.V))
-        assert len(m) == len(shape.V)
         fitted = read_shape(st / "shapes" / f"e{k}.ply")
         assert np.array_equal(fitted.F, tmpl.F)  # template topology
+        err = np.linalg.norm(tmpl.V[m] - truth, axis=1) / size  # (n,)
+        mirrored = np.linalg.norm(tmpl.V[m] - truth * [-1, 1, 1], axis=1) / size
+        print(f"e{k} -> template {source}: mean error {err.mean():.4f} of the size, "
+              f"90th percentile {np.quantile(err, 0.9):.4f} (mirror {mirrored.mean():.3f})")
+        assert err.mean() < 0.05 and np.quantile(err, 0.9) < 0.15, (k, err.mean())
+        # the fitted template lies on the input
+        assert np.abs(np.linalg.norm(fitted.V / (np.ptp(shape.V, 0) / 2), axis=1) - 1).mean() \
+            < 0.05
     # a rerun finds every fit done and redoes nothing
     before = {p.name: p.stat().st_mtime_ns for p in (st / "fits").iterdir()}
     res = CliRunner().invoke(cli, ["-q", "register", str(run), "--workers", "1"],

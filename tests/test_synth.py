@@ -57,3 +57,29 @@ def test_ground_truth_floor_and_flipped_maps(synth_set):
     s_flip = summarize(score_pairs(meshes, gt, flip), pairs)
     assert s_truth["mean_x100"] < 1.0
     assert s_flip["mean_x100"] > 20.0
+
+
+def test_synth_keeps_a_finished_set_and_never_deletes_foreign_files(tmp_path):
+    import json
+
+    from gencorres.errors import GencorresError
+    from gencorres.synth import prepare_dir
+
+    opts = {"n": 3, "seed": 0, "points": False, "noise_m": 0.0, "target_vertices": 5000}
+    out = tmp_path / "data"
+    assert prepare_dir(out, False, opts) == "new"
+    (out / "off").mkdir(parents=True)
+    (out / "off" / "anny_000.off").write_text("OFF\n")
+    assert prepare_dir(out, False, opts) == "new"  # an unfinished set: made again
+    assert not (out / "off").exists()
+    (out / "off").mkdir()
+    (out / "meta.json").write_text(json.dumps({"generator": "gencorres 0.2.0 synth", **opts}))
+    assert prepare_dir(out, False, opts) == "same"  # the demo line can run again
+    with pytest.raises(GencorresError, match="another synthetic set"):
+        prepare_dir(out, False, {**opts, "seed": 1})
+    assert prepare_dir(out, True, {**opts, "seed": 1}) == "replaced"
+    assert not (out / "meta.json").exists() and not (out / "off").exists()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(GencorresError, match="holds no synthetic set"):
+        prepare_dir(out, True, opts)
+    assert (out / "notes.txt").read_text() == "mine"
