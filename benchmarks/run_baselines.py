@@ -48,7 +48,6 @@ from gencorres.dataset import (  # noqa: E402
     unit_to_cm,
 )
 from gencorres.errors import GencorresError  # noqa: E402
-from gencorres.eval.geodesic import METHODS as GEODESICS  # noqa: E402
 from gencorres.eval.protocol import (  # noqa: E402
     ground_truth_map,
     make_pairs,
@@ -58,6 +57,7 @@ from gencorres.eval.protocol import (  # noqa: E402
 )
 from gencorres.eval.report import curve_png  # noqa: E402
 from gencorres.fsutil import atomic_path, write_json, write_text  # noqa: E402
+from gencorres.geometry.geodesic import METHODS as GEODESICS  # noqa: E402
 from gencorres.io import write_map  # noqa: E402
 
 from benchmarks.baselines import IMPORTS, METHODS  # noqa: E402

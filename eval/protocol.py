@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
-from gencorres.eval.geodesic import geodesic_rows
+from gencorres.geometry.geodesic import geodesic_rows
 from gencorres.geometry.mesh import surface_area
 
 FAUST_TEST = [f"tr_reg_{i:03d}" for i in range(80, 100)]

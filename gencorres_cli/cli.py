@@ -216,7 +216,8 @@ class _EvalGroup(click.Group):
         super().format_help(ctx, formatter)
         run_cmd = self.commands[self.RUN_COMMAND]
         with click.Context(run_cmd, info_name="eval", parent=ctx.parent) as sub:
-            rows = [r for r in (p.get_help_record(sub) for p in run_cmd.get_params(sub)) if r]
+            rows = [r for r in (p.get_help_record(sub) for p in run_cmd.get_params(sub)
+                                if isinstance(p, click.Option) and p.name != "help") if r]
         with formatter.section("Options of `gencorres eval RUN`"):
             formatter.write_dl(rows)
 

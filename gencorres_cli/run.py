@@ -57,6 +57,22 @@ class Run:
         """The input shapes' names, in the run's order."""
         return [s["name"] for s in self.inputs()["shapes"]]
 
+    def stage_report(self, k: int) -> dict | None:
+        """Stage k's report.json if the stage is finished (stages I and III also write
+        done.json last), else None."""
+        st = self.stage(k)
+        p = st / "report.json"
+        if p.is_file() and (k == 2 or (st / "done.json").is_file()):
+            return json.loads(p.read_text())
+        return None
+
+    def require_stage(self, k: int):
+        """Refuse to go on before stage k is finished, saying how to finish it."""
+        if self.stage_report(k) is None:
+            raise GencorresError(f"{self.path}: stage {'I' * k if k < 4 else k} is not "
+                                 "finished; continue the fit with `gencorres fit SCANS "
+                                 f"--out {self.path} --resume`")
+
     def __repr__(self) -> str:
         return f"Run({str(self.path)!r})"
 

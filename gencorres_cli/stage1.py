@@ -3,14 +3,12 @@ regularizers, checkpoints and resume, latents and the reconstruction report."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 
 import numpy as np
 import torch
 from gencorres import progress
-from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
@@ -20,6 +18,7 @@ from gencorres.models.sampling import sald_samples
 from gencorres.run import Run
 from gencorres.training import (
     Interrupted,
+    begin,
     load_checkpoint,
     pick_device,
     save_checkpoint,
@@ -86,21 +85,12 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     """Train the implicit generator; returns the stage report. Resumes from the last
     checkpoint when ``resume``; refuses to overwrite one otherwise."""
     c = cfg["stage1"]
-    dev = pick_device(device)
     st = run.stage(1)
-    ckpt_path = st / "checkpoint.pt"
-    if ckpt_path.exists() and not resume:
-        raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
-                             "start stage I over")
-    if c.get("threads"):
-        torch.set_num_threads(c["threads"])
-    torch.manual_seed(c["seed"])
+    dev, ckpt_path, rng, gen = begin(run, 1, c, resume, device)
     samples = ensure_samples(run, c)
     names = run.names()
     model = build_model(c).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
-    rng = np.random.default_rng(c["seed"])
-    gen = torch.Generator().manual_seed(c["seed"])
     epoch0, step, rows = 0, 0, []
     grad_mean = None  # running mean of the gradient norm (clip_grad)
     if resume and ckpt_path.exists():
@@ -265,9 +255,7 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> di
 def load_model(run: Run, device: str = "auto"):
     """The trained model and the latents: (model, names, mu (S, d), cfg section)."""
     st = run.stage(1)
-    if not (st / "done.json").is_file():
-        raise GencorresError(f"{run.path}: stage I is not finished; "
-                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
+    run.require_stage(1)
     dev = pick_device(device)
     state = torch.load(st / "checkpoint.pt", map_location=dev, weights_only=False)
     c = state["config"]
@@ -280,7 +268,4 @@ def load_model(run: Run, device: str = "auto"):
 
 
 def stage_done(run: Run) -> dict | None:
-    p = run.stage(1) / "report.json"
-    if (run.stage(1) / "done.json").is_file() and p.is_file():
-        return json.loads(p.read_text())
-    return None
+    return run.stage_report(1)

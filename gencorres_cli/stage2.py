@@ -291,8 +291,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
 
 def stage_done(run: Run) -> dict | None:
-    p = run.stage(2) / "report.json"
-    return json.loads(p.read_text()) if p.is_file() else None
+    return run.stage_report(2)
 
 
 def _as_result(r: dict):

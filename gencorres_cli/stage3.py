@@ -16,26 +16,16 @@ weight depends on its data scaling), and that scale is then held fixed.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 
 import numpy as np
 import torch
-from gencorres import progress
-from gencorres.errors import GencorresError
+from gencorres import progress, training
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
 from gencorres.io import read_shape, write_map, write_ply
 from gencorres.run import Run
-from gencorres.training import (
-    Interrupted,
-    load_checkpoint,
-    pick_device,
-    save_checkpoint,
-    stop_requested,
-    write_log,
-)
 
 log = logging.getLogger("gencorres")
 
@@ -48,19 +38,14 @@ def channels(c: dict) -> tuple:
 
 
 def stage_done(run: Run) -> dict | None:
-    p = run.stage(3) / "report.json"
-    if (run.stage(3) / "done.json").is_file() and p.is_file():
-        return json.loads(p.read_text())
-    return None
+    return run.stage_report(3)
 
 
 def _inputs(run: Run):
     """Stage II results X (S, n, 3) and the input surface samples (normalized frame)."""
     names = run.names()
     st2 = run.stage(2)
-    if not (st2 / "report.json").is_file():
-        raise GencorresError(f"{run.path}: stage II is not finished; "
-                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
+    run.require_stage(2)
     X = []
     for n in names:
         with np.load(st2 / "fits" / f"{n}.npz") as f:
@@ -100,15 +85,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     from gencorres.models.mesh_generator import MeshGenerator, chamfer, generate_all, pca_init, r_d
 
     c = cfg["stage3"]
-    dev = pick_device(device)
     st = run.stage(3)
-    ckpt_path = st / "checkpoint.pt"
-    if ckpt_path.exists() and not resume:
-        raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
-                             "start stage III over")
-    if c.get("threads"):
-        torch.set_num_threads(c["threads"])
-    torch.manual_seed(c["seed"])
+    dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
     names, X_init, P, V, F = _inputs(run)
     S = len(names)
     h = hierarchy(run, V, F, c["levels"])
@@ -117,11 +95,9 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     Z = torch.nn.Parameter(torch.as_tensor(Z0, device=dev))
     opt = torch.optim.Adam([{"params": gen.parameters(), "lr": c["lr"]},
                             {"params": [Z], "lr": c["latent_lr"]}])
-    rng = np.random.default_rng(c["seed"])
-    tgen = torch.Generator().manual_seed(c["seed"])
     epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
     if resume and ckpt_path.exists():
-        state = load_checkpoint(ckpt_path, dev, rng, tgen)
+        state = training.load_checkpoint(ckpt_path, dev, rng, tgen)
         gen.load_state_dict(state["generator"])
         with torch.no_grad():
             Z.copy_(state["Z"])
@@ -177,17 +153,17 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         bar.set_postfix(phase=phase, fit=f"{row['fit']:.2e}")
         bar.update(1)
         last = epoch + 1 == E1 + E2
-        stop = stop_requested() and not last
+        stop = training.stop_requested() and not last
         if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
-            save_checkpoint(ckpt_path, {
+            training.save_checkpoint(ckpt_path, {
                 "generator": gen.state_dict(), "Z": Z.detach(), "optimizer": opt.state_dict(),
                 "epoch": epoch + 1, "log": rows, "rd_scale": rd_scale,
                 "acap_meshes": acap_meshes, "config": c}, rng, tgen)
-            write_log(st / "loss.csv", rows, LOG_FIELDS)
+            training.write_log(st / "loss.csv", rows, LOG_FIELDS)
         if stop:
             bar.close()
-            raise Interrupted(f"stage III stopped after epoch {epoch + 1} of {E1 + E2}; "
-                              f"checkpoint saved in {ckpt_path}")
+            raise training.Interrupted(f"stage III stopped after epoch {epoch + 1} of "
+                                       f"{E1 + E2}; checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
     with atomic_path(st / "generator.pt") as tmp:
@@ -230,10 +206,8 @@ def load_generator(run: Run, device: str = "auto"):
     from gencorres.models.mesh_generator import MeshGenerator, load_hierarchy
 
     st = run.stage(3)
-    if not (st / "done.json").is_file():
-        raise GencorresError(f"{run.path}: stage III is not finished; "
-                             "continue the fit with `gencorres fit SCANS --out RUN --resume`")
-    dev = pick_device(device)
+    run.require_stage(3)
+    dev = training.pick_device(device)
     state = torch.load(st / "generator.pt", map_location=dev, weights_only=False)
     h = load_hierarchy(st / "hierarchy.npz")
     gen = MeshGenerator(h, state["config"]["latent"], state["channels"]).to(dev)

@@ -29,6 +29,23 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def begin(run, k: int, c: dict, resume: bool, device: str):
+    """The common start of a training stage k with config section ``c``: the device, the
+    checkpoint path (an existing one is refused unless ``resume``), torch's threads and
+    global seed, and the stage's own random generators.
+    -> (device, checkpoint path, numpy Generator, torch Generator)"""
+    dev = pick_device(device)
+    ckpt_path = run.stage(k) / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
+                             f"start stage {'I' * k} over")
+    if c.get("threads"):
+        torch.set_num_threads(c["threads"])
+    torch.manual_seed(c["seed"])  # the networks' initial weights
+    return (dev, ckpt_path, np.random.default_rng(c["seed"]),
+            torch.Generator().manual_seed(c["seed"]))
+
+
 def save_checkpoint(path, state: dict, rng: np.random.Generator, gen: torch.Generator):
     """Write ``state`` plus the three random states (numpy generator, torch generator,
     torch global) to ``path`` (temporary name, then renamed)."""

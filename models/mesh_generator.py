@@ -208,11 +208,10 @@ def chamfer(Y: torch.Tensor, P: torch.Tensor, nearest_P, normals_Y=None) -> torc
     """Two-sided Chamfer distance (mean squared) between generated vertices Y (n, 3) and
     input points P (p, 3). ``nearest_P`` is a KNN index of P (geometry.nearest.Nearest):
     the neighbour search needs no gradient; the distances carry it."""
-    from gencorres.geometry.nearest import Nearest
+    from gencorres.geometry.nearest import chamfer_pairs
 
-    Yd = Y.detach().cpu().numpy()
-    iy, _ = nearest_P(Yd)  # (n,) nearest input point of each vertex
-    ip, _ = Nearest(Yd)(P.detach().cpu().numpy())  # (p,) nearest vertex of each point
+    # (n,) nearest input point of each vertex, (p,) nearest vertex of each point
+    iy, ip = chamfer_pairs(Y.detach().cpu().numpy(), P.detach().cpu().numpy(), nearest_P)
     iy = torch.as_tensor(iy, device=Y.device)
     ip = torch.as_tensor(ip, device=Y.device)
     return ((Y - P[iy]) ** 2).sum(-1).mean() + ((P - Y[ip]) ** 2).sum(-1).mean()

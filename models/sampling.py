@@ -103,8 +103,7 @@ def mesh_distance(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
 def points_distance(V: np.ndarray, Q: np.ndarray, N: np.ndarray | None = None):
     """Unsigned distance from each query to its nearest point of a point cloud and its
     gradient (the unit direction from that point to the query; the point's normal N, or
-    +z without normals, for a query on a point). Nearest points by Open3D's KNN search
-    (nanoflann; about 3x faster than cKDTree for queries far from the cloud).
+    +z without normals, for a query on a point). Nearest points by geometry.nearest.Nearest.
 
     V: (v, 3), Q: (q, 3), N: (v, 3) or None -> (dist (q,) float64, grad (q, 3) float64)"""
     V = np.asarray(V, dtype=np.float64)

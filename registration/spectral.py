@@ -166,7 +166,7 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     catches (docs/benchmarks.md).
 
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
-    from gencorres.eval.geodesic import geodesic_rows
+    from gencorres.geometry.geodesic import geodesic_rows
     from gencorres.geometry.mesh import farthest_points
 
     s = farthest_points(VA, n_sources)  # (s,)

@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 from conftest import grid, sphere
-from gencorres.eval.geodesic import geodesic_rows
 from gencorres.eval.protocol import (
     FAUST_TEST,
     cumulative_curve,
@@ -15,6 +14,7 @@ from gencorres.eval.protocol import (
     select_shapes,
     summarize,
 )
+from gencorres.geometry.geodesic import geodesic_rows
 
 
 def test_geodesics_on_a_plane_are_euclidean():

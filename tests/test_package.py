@@ -35,6 +35,14 @@ def test_the_layers_import_downwards_only():
     for name, mods in _imports("models").items():
         bad = [m for m in mods if m.startswith("gencorres.registration")]
         assert not bad, f"models/{name} imports registration: {bad}"
+    for name, mods in _imports("eval").items():  # eval: nothing of ours but geometry
+        bad = [m for m in mods if m.startswith("gencorres.") and not m.startswith(
+            ("gencorres.eval", "gencorres.geometry"))]
+        assert not bad, f"eval/{name} imports {bad}"
+    for name, mods in _imports("registration").items():  # may decode shapes with models
+        bad = [m for m in mods if m.startswith("gencorres.") and not m.startswith(
+            ("gencorres.registration", "gencorres.models", "gencorres.geometry"))]
+        assert not bad, f"registration/{name} imports {bad}"
     for name, mods in _imports("geometry").items():
         bad = [m for m in mods if m.startswith("gencorres.")
                and not m.startswith("gencorres.geometry")]
