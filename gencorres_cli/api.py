@@ -320,12 +320,15 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
 
 
 def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
-             out=None) -> dict:
+             out=None, pairs="all", seed: int = 0) -> dict:
     """Template-to-all and all-pairs geodesic errors of a fitted run against the ground
-    truth ``gt`` (FAUST_r layout, the run's shape names). Writes RUN/eval/ (or ``out``):
-    template_to_all/ and all_pairs/ with maps, report.json, pairs.csv, curve.png,
-    worst_pairs.png, refine.csv. Returns {"template_to_all": summary, "all_pairs": summary}
-    (template_to_all is left out when the template has no ground truth)."""
+    truth ``gt`` (FAUST_r layout, the run's shape names). ``pairs``: "all" (template-to-all
+    and every unordered pair), "template" (template-to-all only), or a number N
+    (template-to-all and N of the unordered pairs drawn with ``seed``: a large collection
+    need not mean S^2 / 2 maps). Writes RUN/eval/ (or ``out``): template_to_all/ and
+    all_pairs/ (or random_pairs/) with maps, report.json, pairs.csv, curve.png,
+    worst_pairs.png, refine.csv. Returns {group: summary} (template_to_all is left out when
+    the template has no ground truth)."""
     from gencorres.dataset import gt_names
     from gencorres.eval.protocol import make_pairs
 
@@ -345,7 +348,24 @@ def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
     else:
         progress.message(f"template-to-all: skipped (the template {template} has no "
                          "ground truth)")
-    groups[out / "all_pairs"] = make_pairs(sorted(names), "190")
+    every = make_pairs(sorted(names), "190")
+    if str(pairs) == "all":
+        groups[out / "all_pairs"] = every
+    elif str(pairs) != "template":
+        try:
+            n = int(pairs)
+        except ValueError:
+            raise ValueError(f"pairs = {pairs!r}: 'all', 'template' or a number of pairs")
+        if n < 1:
+            raise ValueError(f"pairs = {pairs!r}: at least 1 pair")
+        if n >= len(every):
+            groups[out / "all_pairs"] = every
+        else:
+            pick = np.sort(np.random.default_rng(seed).choice(len(every), n, replace=False))
+            groups[out / "random_pairs"] = [every[i] for i in pick]
+    if not groups:
+        raise GencorresError(f"the template {template} has no ground truth in {gt}: "
+                             "nothing to score with pairs = 'template'")
     for group, pairs in groups.items():
         progress.message(f"{group.name}: {len(pairs)} pairs over {len(names)} shapes; "
                          f"geodesics: {geodesics}")

@@ -301,16 +301,25 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, refine, out):
               help="Ground truth in the FAUST_r layout for the run's shapes (same names).")
 @_geodesics_option
 @_refine_option
+@click.option("--pairs", default="all", show_default=True,
+              help="all (template-to-all and every unordered pair), template (template-to-all "
+                   "only), or a number N: template-to-all and N random pairs (--seed).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="The draw of --pairs N.")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="Report folder [default: RUN/eval].")
-def eval_run(run_dir, data, geodesics, refine, out):
+def eval_run(run_dir, data, geodesics, refine, pairs, seed, out):
     """Template-to-all and all-pairs errors of a fitted RUN against the ground truth DIR.
 
     Template-to-all: every shape mapped to the template input (the paper's DFAUST protocol);
     all pairs: the unordered pairs i < j of the shapes with ground truth (map i -> j)."""
     from gencorres import api
 
-    results = api.evaluate(run_dir, data, geodesics=geodesics, refine=refine, out=out)
+    try:
+        results = api.evaluate(run_dir, data, geodesics=geodesics, refine=refine, out=out,
+                               pairs=pairs, seed=seed)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--pairs")
     base = out or run_dir / "eval"
     for group, summary in results.items():
         echo(f"{group} ({summary['pairs']} pairs):")

@@ -162,8 +162,9 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         z = encode_points(model, V, c["enc_points"], dev)
         source = str(template_file)
     else:
-        D = np.linalg.norm(mu[:, None] - mu[None], axis=2).sum(axis=1)
-        k = int(D.argmin())
+        from gencorres.geometry.nearest import medoid
+
+        k = medoid(mu)
         z = mu[k]
         entry = run.inputs()["shapes"][k]
         shape = read_shape(entry["source"], entry["name"])

@@ -91,3 +91,15 @@ def chamfer(A: np.ndarray, B: np.ndarray) -> float:
     iA, iB = chamfer_pairs(A, B)
     return 0.5 * float(np.linalg.norm(A - B[iA], axis=1).mean()
                        + np.linalg.norm(B - A[iB], axis=1).mean())
+
+
+def medoid(Z: np.ndarray, chunk: int = 1024) -> int:
+    """The row of Z (S, d) with the least sum of Euclidean distances to all rows, computed
+    in blocks of ``chunk`` rows (memory chunk x S, not S x S x d)."""
+    Z = np.asarray(Z, dtype=np.float64)
+    z2 = (Z * Z).sum(1)  # (S,)
+    sums = np.empty(len(Z))
+    for s in range(0, len(Z), chunk):
+        d2 = z2[s:s + chunk, None] + z2[None] - 2.0 * Z[s:s + chunk] @ Z.T  # (c, S)
+        sums[s:s + chunk] = np.sqrt(np.maximum(d2, 0.0)).sum(1)
+    return int(sums.argmin())

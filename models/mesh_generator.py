@@ -152,9 +152,13 @@ class MeshGenerator(nn.Module):
         # the linear (PCA) path: z @ basis, (d, n0, 3), trained with the rest
         self.basis = nn.Parameter(torch.zeros(latent, len(Vs[0]), 3) if basis is None else
                                   torch.as_tensor(basis, dtype=torch.float32))
-        self.lap = [to_torch_sparse(scaled_laplacian(len(V), F))
-                    for V, F in zip(Vs, Fs, strict=True)]
-        self.up = [to_torch_sparse(U) for U in hierarchy["up"]]
+        # the fixed sparse operators are buffers, so that .to(device / dtype) moves them;
+        # not persistent: they are rebuilt from the hierarchy, not stored in checkpoints
+        for k, (V, F) in enumerate(zip(Vs, Fs, strict=True)):
+            self.register_buffer(f"lap{k}", to_torch_sparse(scaled_laplacian(len(V), F)),
+                                 persistent=False)  # (n_k, n_k)
+        for k, U in enumerate(hierarchy["up"]):
+            self.register_buffer(f"up{k}", to_torch_sparse(U), persistent=False)  # (n_k, n_k+1)
         self.c0 = channels[0]
         self.fc = nn.Linear(latent, self.n[L] * channels[0])
         # block b: up from level L-b to L-b-1, conv channels[b] -> channels[b+1] (or last)
@@ -163,6 +167,16 @@ class MeshGenerator(nn.Module):
         self.head = ChebConv(outs[-1], 3)
         with torch.no_grad():  # start at the template: zero displacement
             self.head.weight.mul_(0.01)
+
+    @property
+    def lap(self) -> list[torch.Tensor]:
+        """L~ of every level, level 0 (the template) first."""
+        return [getattr(self, f"lap{k}") for k in range(len(self.n))]
+
+    @property
+    def up(self) -> list[torch.Tensor]:
+        """U_k (n_k, n_{k+1}) for k = 0 .. L-1."""
+        return [getattr(self, f"up{k}") for k in range(len(self.n) - 1)]
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         L = len(self.up)
@@ -250,7 +264,7 @@ def r_d(generator: MeshGenerator, z: torch.Tensor, Y: torch.Tensor, L_acap: list
     ``nuclear``: the same with each direction's energy square-rooted (sum sqrt eig when the
     directions are the eigenvectors; a cheap surrogate otherwise)."""
     B, d = z.shape
-    v = torch.randn(n_dirs, B, d, generator=generator_rng).to(z.device)
+    v = torch.randn(n_dirs, B, d, generator=generator_rng).to(device=z.device, dtype=z.dtype)
     v = v / v.norm(dim=-1, keepdim=True)  # (n_dirs, B, d)
     Yp = generator((z[None] + h * v).reshape(-1, d)).reshape(n_dirs, B, -1, 3)
     Jv = ((Yp - Y[None]) / h).reshape(n_dirs, B, -1)  # (n_dirs, B, 3n)

@@ -66,13 +66,20 @@ def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
 
 
 def knn_graph(Z: np.ndarray, k: int) -> sp.csr_matrix:
-    """Symmetric kNN graph over latent codes Z (S, d), weighted by latent distance."""
+    """Symmetric kNN graph over latent codes Z (S, d), weighted by latent distance: (S, S)
+    sparse, memory O(S k) (the search runs in blocks, never S x S x d)."""
+    from gencorres.geometry.nearest import Nearest
+
     S = len(Z)
     k = min(k, S - 1)
-    D = np.linalg.norm(Z[:, None] - Z[None], axis=2)  # (S, S); S is tens to thousands
-    nbr = np.argsort(D, axis=1)[:, 1:k + 1]
+    idx, dist = Nearest(Z).knn(Z, k + 1)  # (S, k + 1), nearest first
+    own = idx == np.arange(S)[:, None]  # each row's own index, wherever ties put it
+    keep = ~own
+    keep[own.sum(1) == 0, -1] = False  # a duplicate code pushed itself out: drop the last
+    nbr = idx[keep].reshape(S, k)
+    w = dist[keep].reshape(S, k)
     rows = np.repeat(np.arange(S), k)
-    W = sp.coo_matrix((D[rows, nbr.ravel()], (rows, nbr.ravel())), shape=(S, S)).tocsr()
+    W = sp.coo_matrix((w.ravel(), (rows, nbr.ravel())), shape=(S, S)).tocsr()
     return W.maximum(W.T).tocsr()
 
 

@@ -36,3 +36,21 @@ def test_chamfer_known_answers():
 def test_nearest_refuses_an_empty_set():
     with pytest.raises(ValueError, match="non-empty"):
         Nearest(np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("d", [3, 64])
+def test_knn_graph_and_medoid_match_the_dense_formulas(d):
+    from gencorres.geometry.nearest import medoid
+    from gencorres.registration.guided import knn_graph
+
+    rng = np.random.default_rng(1)
+    Z = rng.standard_normal((60, d))
+    D = np.linalg.norm(Z[:, None] - Z[None], axis=2)  # (S, S): the dense reference
+    assert medoid(Z, chunk=7) == int(D.sum(1).argmin())
+    k = 5
+    nbr = np.argsort(D, axis=1)[:, 1:k + 1]
+    dense = np.zeros_like(D)
+    dense[np.repeat(np.arange(60), k), nbr.ravel()] = D[np.repeat(np.arange(60), k),
+                                                         nbr.ravel()]
+    dense = np.maximum(dense, dense.T)
+    np.testing.assert_allclose(knn_graph(Z, k).toarray(), dense, rtol=1e-9, atol=1e-12)

@@ -135,6 +135,26 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     assert ours["mean_x100"] <= raw["mean_x100"] * 1.02, (ours["mean_x100"], raw["mean_x100"])
 
 
+def test_eval_run_scores_a_sample_of_pairs_or_only_template_to_all(fitted, synth_set,
+                                                                   tmp_path):
+    import gencorres
+
+    res = invoke("-q", "eval", fitted, "--gt", synth_set, "--refine", "none", "--pairs", "4",
+                 "--out", tmp_path / "some")
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "some" / "random_pairs" / "report.json").read_text())
+    assert rep["pairs"] == 4 and not (tmp_path / "some" / "all_pairs").exists()
+    again = gencorres.evaluate(fitted, synth_set, refine="none", pairs=4,
+                               out=tmp_path / "again")
+    assert again["random_pairs"]["mean_x100"] == rep["mean_x100"]  # the same seeded draw
+    only = gencorres.evaluate(fitted, synth_set, refine="none", pairs="template",
+                              out=tmp_path / "t2a")
+    assert set(only) == {"template_to_all"} and only["template_to_all"]["pairs"] == 5
+    res = CliRunner().invoke(cli, ["eval", str(fitted), "--gt", str(synth_set), "--pairs",
+                                   "many"])
+    assert res.exit_code == 2 and "--pairs" in res.output
+
+
 def test_eval_faust_on_a_run_scores_the_protocol_pairs_with_the_consensus(fitted, synth_set,
                                                                           tmp_path):
     out = tmp_path / "faust"
