@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from gencorres import config as config_mod
-from gencorres import pipeline, progress
+from gencorres import distributed, pipeline, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json, write_text
 from gencorres.run import Run
@@ -69,6 +69,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
     from gencorres import stage1, stage2, stage3
     from gencorres.io import require_folder
 
+    distributed.setup(device)
     out = Path(out)
     over = _stage1_overrides(geo, cycle, arap_only, epochs)
     shapes = require_folder(scans, load_normals=False)
@@ -76,7 +77,9 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
     stored = out / "config.toml"
     if force and run.exists():
         with run.lock():
-            pipeline.clear(run)
+            if distributed.is_main():
+                pipeline.clear(run)
+        distributed.barrier()
     if stored.is_file() and profile is None and config is None:
         cfg = config_mod.for_run(run)
         cfg["stage1"].update(over)
@@ -102,7 +105,9 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
                 raise GencorresError(f"{out} was made with another configuration ("
                                      f"{'; '.join(diff[:3])}); use another --out, or --force "
                                      "to start it over")
-        write_text(stored, config_mod.to_toml(cfg))
+        distributed.barrier()  # every rank compared with the file before rank 0 writes it
+        if distributed.is_main():
+            write_text(stored, config_mod.to_toml(cfg))
         timings = {}
         for k, name, module, work in stages:
             if module.stage_done(run):
@@ -112,8 +117,10 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
             t = time.perf_counter()
             work()
             timings[f"stage{k}"] = round(time.perf_counter() - t, 1)
-        old = run.report().get("seconds", {}) if (out / "report.json").is_file() else {}
-        pipeline.publish(run, len(stages), {**old, **timings})
+        if distributed.is_main():
+            old = run.report().get("seconds", {}) if (out / "report.json").is_file() else {}
+            pipeline.publish(run, len(stages), {**old, **timings})
+        distributed.barrier()
     return run
 
 
@@ -125,18 +132,23 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
     from gencorres import stage1
     from gencorres.io import require_folder
 
+    distributed.setup(device)
     over = _stage1_overrides(geo, cycle, arap_only, epochs)
     cfg = config_mod.resolve(profile, config, {"stage1": over})
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
     run.initialize(shapes, force=force)
     with run.lock(), StopOnSignal():
-        if force and run.stage(1).exists():
-            for p in ("checkpoint.pt", "done.json", "report.json", "latents.npz", "loss.csv"):
-                (run.stage(1) / p).unlink(missing_ok=True)
-        elif stage1.stage_done(run) and not resume:
+        if stage1.stage_done(run) and not resume and not force:
             return {**stage1.stage_done(run), "already_done": True}
-        write_text(run.path / "config.toml", config_mod.to_toml(cfg))
+        distributed.barrier()
+        if distributed.is_main():
+            if force and run.stage(1).exists():
+                for p in ("checkpoint.pt", "done.json", "report.json", "latents.npz",
+                          "loss.csv"):
+                    (run.stage(1) / p).unlink(missing_ok=True)
+            write_text(run.path / "config.toml", config_mod.to_toml(cfg))
+        distributed.barrier()
         return stage1.train(run, cfg, resume=resume, device=device)
 
 
@@ -146,6 +158,7 @@ def register(run, *, template=None, workers: int | None = None, steps: int | Non
     lines, with the kNN-graph fallback. Returns the stage report."""
     from gencorres import stage2
 
+    distributed.setup(device)
     run = open_run(run)
     run.inputs()
     cfg = dict(config_mod.for_run(run)["stage2"])
@@ -162,15 +175,18 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
     (``already_done`` set when a finished stage was kept)."""
     from gencorres import stage3
 
+    distributed.setup(device)
     run = open_run(run)
     run.inputs()
     cfg = config_mod.for_run(run)
     with run.lock(), StopOnSignal():
-        if force:
+        if stage3.stage_done(run) and not resume and not force:
+            return {**stage3.stage_done(run), "already_done": True}
+        distributed.barrier()
+        if force and distributed.is_main():
             for p in ("checkpoint.pt", "done.json", "report.json", "generator.pt"):
                 (run.stage(3) / p).unlink(missing_ok=True)
-        elif stage3.stage_done(run) and not resume:
-            return {**stage3.stage_done(run), "already_done": True}
+        distributed.barrier()
         return stage3.refine(run, cfg, resume=resume, device=device)
 
 

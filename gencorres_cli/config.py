@@ -43,6 +43,7 @@ _STAGE1_QUICK = {
     "n_dirs": 0,  # latent directions for Hutchinson traces; 0 = exact traces
     "reg_start": 0.5,  # fraction of the epochs trained before the regularizers start
     "reg_every": 4,  # steps between regularizer evaluations
+    "reg_latents": 1,  # latents per regularizer evaluation and process (N ranks: N of them)
     # marching-cubes grid for the regularizer's meshes: coarser grids lose thin limbs from
     # the largest component, and r_geo never sees them
     "reg_grid": 64,

@@ -127,7 +127,14 @@ class Run:
 
     def initialize(self, shapes: list[Shape], force: bool = False):
         """Write inputs.json for a new run, or check that an existing run was made for the
-        same inputs."""
+        same inputs (several processes: rank 0 does it, the others wait)."""
+        from gencorres import distributed
+
+        if distributed.is_main():
+            self._initialize(shapes, force)
+        distributed.barrier()
+
+    def _initialize(self, shapes: list[Shape], force: bool):
         entries = [{"name": s.name, "source": str(Path(s.path).resolve()),
                     "sha256": sha256(s.path), "kind": s.kind, "vertices": int(len(s.V)),
                     "faces": 0 if s.F is None else int(len(s.F))} for s in shapes]
@@ -148,7 +155,13 @@ class Run:
 
     @contextlib.contextmanager
     def lock(self):
-        """Refuse a second writer on the same run folder; a stale lock (dead pid) is taken."""
+        """Refuse a second writer on the same run folder; a stale lock (dead pid) is taken.
+        Several processes of one torchrun launch are one writer: rank 0 holds the lock."""
+        from gencorres import distributed
+
+        if not distributed.is_main():
+            yield
+            return
         self.path.mkdir(parents=True, exist_ok=True)
         lock = self.path / ".lock"
         try:

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import torch
-from gencorres import progress
+from gencorres import distributed, progress
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
@@ -22,7 +22,7 @@ from gencorres.training import (
     load_checkpoint,
     pick_device,
     save_checkpoint,
-    stop_requested,
+    stop_everywhere,
     write_log,
 )
 
@@ -44,7 +44,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
     folder = run.stage(1) / "samples"
     names = run.names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
-    if todo:
+    if todo and distributed.is_main():
         norm = run.normalization()
         shapes = {s.name: s for s in run.load_shapes()}
         from gencorres.io import estimate_normals
@@ -62,6 +62,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
             write_npz(folder / f"{name}.npz", **data)
             bar.update(1)
         bar.close()
+    distributed.barrier()  # the other ranks read what rank 0 wrote
     out = {}
     for n in names:
         with np.load(folder / f"{n}.npz") as z:
@@ -86,7 +87,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     checkpoint when ``resume``; refuses to overwrite one otherwise."""
     c = cfg["stage1"]
     st = run.stage(1)
-    dev, ckpt_path, rng, gen = begin(run, 1, c, resume, device)
+    dev, ckpt_path, rng, gen = begin(run, 1, c, resume, device, rank_seeded=True)
     samples = ensure_samples(run, c)
     names = run.names()
     model = build_model(c).to(dev)
@@ -111,6 +112,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     B = min(c["batch"], S)
     reg_from = int(c["reg_start"] * c["epochs"])
     n_surf_q = c["batch_points"] // 4
+    world, me = distributed.world_size(), distributed.rank()
+    R = int(c.get("reg_latents", 1))  # regularizer latents per process and step
 
     t0 = time.perf_counter()
     bar = progress.bar(c["epochs"], progress.stage_label(1, "implicit generator"),
@@ -125,39 +128,56 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             idx = torch.as_tensor(order[b0:b0 + B], device=dev)
             if len(idx) < 2 and S >= 2:  # keep pairs for the interpolated latents
                 idx = torch.as_tensor(order[:B], device=dev)
+            # the draws the whole batch shares, alike on every rank
             pe = torch.as_tensor(rng.integers(0, Ns, c["enc_points"]), device=dev)
-            z, mu, logvar = model.encode(surf[idx][:, pe])
+            eps = torch.randn(len(idx), c["latent"], device=dev)  # the encoder's noise (b, d)
             pq = torch.as_tensor(rng.integers(0, Nq, c["batch_points"] - n_surf_q), device=dev)
             ps = torch.as_tensor(rng.integers(0, Ns, n_surf_q), device=dev)
-            q = torch.cat([qry[idx][:, pq], surf[idx][:, ps]], dim=1)
-            d = torch.cat([dst[idx][:, pq], torch.zeros(len(idx), n_surf_q, device=dev)], 1)
-            gq = torch.cat([grd[idx][:, pq], nrms[idx][:, ps]], dim=1)
-            rec, v_term, g_term = sald_loss(model.decoder, z, q, d, gq, c["grad_weight"])
-            lat = latent_regularizer(mu, logvar)
-            loss = rec + c["kl_weight"] * lat
+            # this rank's part of the batch, its loss weighted by its share (one process:
+            # the whole batch, weight 1)
+            pos = distributed.local_positions(len(idx))
+            mine = idx[pos]
+            w = len(pos) / len(idx)
+            loss = torch.zeros((), device=dev)
+            if len(pos):
+                z, mu, logvar = model.encode(surf[mine][:, pe], noise=eps[pos])
+                q = torch.cat([qry[mine][:, pq], surf[mine][:, ps]], dim=1)
+                d = torch.cat([dst[mine][:, pq], torch.zeros(len(pos), n_surf_q, device=dev)],
+                              1)
+                gq = torch.cat([grd[mine][:, pq], nrms[mine][:, ps]], dim=1)
+                rec, v_term, g_term = sald_loss(model.decoder, z, q, d, gq, c["grad_weight"])
+                lat = latent_regularizer(mu, logvar)
+                loss = (rec + c["kl_weight"] * lat) * w
+                for k, val in (("sald_value", v_term), ("sald_grad", g_term), ("latent", lat)):
+                    acc[k] += w * float(val.detach())
             if (epoch >= reg_from and (c["geo"] or c["cycle"])
                     and step % c["reg_every"] == 0):
-                a, b = rng.choice(len(idx), 2, replace=len(idx) < 2)
-                t = float(rng.random())
-                zr = ((1 - t) * z[a] + t * z[b]).detach()
-                reg = induced_losses(model.decoder, zr, c["reg_grid"], c["reg_faces"],
-                                     c["alpha"], c["mu"], c["arap_only"], c["norm"],
-                                     c["n_dirs"] or None, c["eps_cyc"], c["geo"], c["cycle"],
-                                     gen)
-                if reg is None:
-                    reg_skipped += 1
-                    log.warning("epoch %d: a latent with no surface; regularizers skipped",
-                                epoch)
-                else:
+                z_mine = z if len(pos) else torch.zeros(0, c["latent"], device=dev)
+                z_all = distributed.fill_batch(z_mine, pos, len(idx))  # (b, d), detached
+                for k in range(world * R):  # latent k is evaluated by rank k // R
+                    a, b = rng.choice(len(idx), 2, replace=len(idx) < 2)
+                    t = float(rng.random())
+                    if k // R != me:
+                        continue
+                    zr = (1 - t) * z_all[a] + t * z_all[b]
+                    reg = induced_losses(model.decoder, zr, c["reg_grid"], c["reg_faces"],
+                                         c["alpha"], c["mu"], c["arap_only"], c["norm"],
+                                         c["n_dirs"] or None, c["eps_cyc"], c["geo"],
+                                         c["cycle"], gen)
+                    if reg is None:
+                        reg_skipped += 1
+                        log.warning("epoch %d: a latent with no surface; regularizers "
+                                    "skipped", epoch)
+                        continue
                     reg_evals += 1
-                    if "r_geo" in reg:
-                        loss = loss + c["lambda_geo"] * reg["r_geo"].to(loss.dtype)
-                        acc["r_geo"] += float(reg["r_geo"].detach())
-                    if "r_cyc" in reg:
-                        loss = loss + c["lambda_cyc"] * reg["r_cyc"].to(loss.dtype)
-                        acc["r_cyc"] += float(reg["r_cyc"].detach())
+                    for key, lam in (("r_geo", c["lambda_geo"]), ("r_cyc", c["lambda_cyc"])):
+                        if key in reg:  # the mean over the step's world * R latents
+                            loss = loss + lam / (world * R) * reg[key].to(loss.dtype)
+                            acc[key] += float(reg[key].detach())
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if loss.requires_grad:
+                loss.backward()
+            distributed.sum_gradients(model.parameters())
             if c["clip_grad"]:  # clip to a multiple of the running mean norm
                 limit = float("inf") if grad_mean is None else c["clip_grad"] * grad_mean
                 total = min(float(torch.nn.utils.clip_grad_norm_(model.parameters(), limit)),
@@ -166,9 +186,13 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             opt.step()
             step += 1
             n_steps += 1
-            for k, val in (("loss", loss), ("sald_value", v_term), ("sald_grad", g_term),
-                           ("latent", lat)):
-                acc[k] += float(val.detach())
+            acc["loss"] += float(loss.detach())
+        if world > 1:  # the epoch's sums over the ranks
+            keys = list(acc)
+            total = distributed.sum_values([acc[k] for k in keys] + [reg_evals, reg_skipped],
+                                           dev)
+            acc = dict(zip(keys, total[:len(keys)], strict=True))
+            reg_evals, reg_skipped = int(total[-2]), int(total[-1])
         row = {"epoch": epoch + 1, "step": step, "reg_evals": reg_evals,
                "reg_skipped": reg_skipped, "seconds": round(time.perf_counter() - t0, 2)}
         for k in ("loss", "sald_value", "sald_grad", "latent"):
@@ -179,7 +203,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
         bar.set_postfix(loss=f"{row['loss']:.4f}", r_geo=row["r_geo"] or "-")
         bar.update(1)
         last = epoch + 1 == c["epochs"]
-        stop = stop_requested() and not last
+        stop = stop_everywhere(dev) and not last
         if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
             save_checkpoint(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(),
@@ -192,7 +216,9 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                               f"checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
-    return finish(run, cfg, model, samples, dev, train_s)
+    report = finish(run, cfg, model, samples, dev, train_s) if distributed.is_main() else None
+    distributed.barrier()
+    return report or run.stage_report(1)
 
 
 def encode_all(model: ImplicitVAE, samples: dict, names: list[str], c: dict,

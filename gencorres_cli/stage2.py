@@ -18,7 +18,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
 
 import numpy as np
-from gencorres import progress
+from gencorres import distributed, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.mesh import mean_edge_length, vertex_normals
@@ -198,8 +198,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     from gencorres.stage1 import load_model
 
     st = run.stage(2)
-    if not (st / "template.json").is_file():  # written last: the template is complete
+    if not (st / "template.json").is_file() and distributed.is_main():  # written last
         choose_template(run, cfg, template_file, device)
+    distributed.barrier()
     with np.load(st / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     tmpl_name = json.loads((st / "template.json").read_text())["source"]
@@ -223,7 +224,10 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                            f"finished fit is saved in {fits}")
 
     def run_jobs(jobs, desc):
-        workers_n = max(1, min(workers or cfg.get("workers") or os.cpu_count() or 1, len(jobs)))
+        if not jobs:  # this rank's share can be empty
+            return
+        cores = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+        workers_n = max(1, min(workers or cfg.get("workers") or cores, len(jobs)))
         bar = progress.bar(len(jobs), progress.stage_label(2, desc), unit="shape")
         if workers_n == 1:
             _init_worker(str(run.path), device, None)
@@ -252,13 +256,15 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         bar.close()
 
     # the template fits itself
-    if tmpl_name in names and not done(tmpl_name):
+    if tmpl_name in names and not done(tmpl_name) and distributed.is_main():
         save({"name": tmpl_name, "parent": None, "X": V, "residual": 0.0, "coverage": 1.0,
               "distortion": 0.0, "missing": 0, "seconds": 0.0}, "template")
-    # direct, interpolation-guided paths
-    jobs = [(n, None) for n in names if not done(n)]
+    distributed.barrier()
+    # direct, interpolation-guided paths (several processes: each fits its share)
+    jobs = distributed.shard([(n, None) for n in names if not done(n)])
     for r in run_jobs(jobs, "template fitting"):
         save(r, "direct")
+    distributed.barrier()
     stats = {n: _stats(fits / f"{n}.npz") for n in names}
     # the fallback: through the kNN graph of the latents, for the shapes that failed
     failed = [n for n in names if not stats[n]["passed"] and stats[n]["route"] == "direct"]
@@ -277,18 +283,21 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
             path = path_to(pred, 1 + names.index(n))
             if len(path) > 2:  # through other inputs
                 jobs.append((n, names[path[-2] - 1]))
-        for r in run_jobs(jobs, "fallback paths"):
+        for r in run_jobs(distributed.shard(jobs), "fallback paths"):
             old = stats[r["name"]]
             r_ok = quality.passes(_as_result(r), edge) and r["missing"] == 0
             if r_ok or r["residual"] < old["residual"] or old["missing"] > 0:
                 save(r, f"graph via {r['parent']}")
+        distributed.barrier()
         stats = {n: _stats(fits / f"{n}.npz") for n in names}
-    report = write_outputs(run, names, V, F, stats)
-    report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
-                  fallback_tried=len(failed), fallback_used=sum(
-                      s["route"].startswith("graph") for s in stats.values()))
-    write_json(st / "report.json", report)
-    return report
+    if distributed.is_main():
+        report = write_outputs(run, names, V, F, stats)
+        report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
+                      fallback_tried=len(failed), fallback_used=sum(
+                          s["route"].startswith("graph") for s in stats.values()))
+        write_json(st / "report.json", report)
+    distributed.barrier()
+    return run.stage_report(2)
 
 
 def stage_done(run: Run) -> dict | None:

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 import torch
-from gencorres import progress, training
+from gencorres import distributed, progress, training
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
 from gencorres.io import read_shape, write_map, write_ply
@@ -67,9 +67,12 @@ def hierarchy(run: Run, V, F, levels: int) -> dict:
         h = load_hierarchy(path)
         if len(h["up"]) == levels and len(h["V"][0]) == len(V):
             return h
-    h = build_hierarchy(V, F, levels)
-    write_npz(path, **hierarchy_arrays(h))
-    return h
+    distributed.barrier()  # every rank has looked before rank 0 replaces the file
+    if distributed.is_main():
+        h = build_hierarchy(V, F, levels)
+        write_npz(path, **hierarchy_arrays(h))
+    distributed.barrier()
+    return h if distributed.is_main() else load_hierarchy(path)
 
 
 def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
@@ -127,33 +130,49 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         steps = 0
         for b0 in range(0, S, B):
             idx = order[b0:b0 + B]
-            Y = gen(Z[idx])  # (b, n, 3)
-            if phase == "regress":
-                fit = ((Y - Xt[idx]) ** 2).sum(-1).mean()
-                reg = torch.zeros((), device=dev)
+            # r_d's directions for the whole batch, drawn alike on every rank
+            dirs = (torch.randn(c["n_dirs"], len(idx), c["latent"], generator=tgen)
+                    if phase == "refine" else None)
+            # this rank's part of the batch; each term is its share of the batch mean
+            pos = distributed.local_positions(len(idx))
+            mine = idx[pos]
+            w = len(pos) / len(idx)
+            fit = reg = loss = torch.zeros((), device=dev)
+            if len(pos):
+                Y = gen(Z[mine])  # (b, n, 3)
+            if phase == "regress" and len(pos):
+                fit = ((Y - Xt[mine]) ** 2).sum(-1).mean() * w
                 loss = fit
-            else:
-                fit = sum(chamfer(Y[k], Pt[i], near[i]) for k, i in enumerate(idx)) / len(idx)
-                reg = r_d(gen, Z[idx], Y, [L_acap[i] for i in idx], c["n_dirs"], c["fd_step"],
-                          c["norm"], tgen)
+            elif phase == "refine":
+                if len(pos):
+                    fit = sum(chamfer(Y[k], Pt[i], near[i]) for k, i in enumerate(mine)) / len(
+                        idx)
+                    reg = r_d(gen, Z[mine], Y, [L_acap[i] for i in mine], c["n_dirs"],
+                              c["fd_step"], c["norm"], directions=dirs[:, pos]) * w
                 if rd_scale is None:  # lambda_d is relative to the Chamfer term
-                    rd_scale = float(fit.detach()) / max(float(reg.detach()), 1e-30)
+                    f_all, r_all = distributed.sum_values([float(fit.detach()),
+                                                           float(reg.detach())], dev)
+                    rd_scale = f_all / max(r_all, 1e-30)
                 loss = fit + c["lambda_d"] * rd_scale * reg
-                if c["anchor"]:
-                    loss = loss + c["anchor"] * ((Y - Xt[idx]) ** 2).sum(-1).mean()
+                if c["anchor"] and len(pos):
+                    loss = loss + c["anchor"] * ((Y - Xt[mine]) ** 2).sum(-1).mean() * w
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if loss.requires_grad:
+                loss.backward()
+            distributed.sum_gradients([*gen.parameters(), Z])
             opt.step()
             steps += 1
             for k, v in (("loss", loss), ("fit", fit), ("r_d", reg)):
                 acc[k] += float(v.detach())
+        if distributed.world_size() > 1:  # the epoch's sums over the ranks
+            acc = dict(zip(acc, distributed.sum_values(list(acc.values()), dev), strict=True))
         row = {"epoch": epoch + 1, "phase": phase, "seconds": round(time.perf_counter() - t0, 2)}
         row.update({k: round(v / steps, 8) for k, v in acc.items()})
         rows.append(row)
         bar.set_postfix(phase=phase, fit=f"{row['fit']:.2e}")
         bar.update(1)
         last = epoch + 1 == E1 + E2
-        stop = training.stop_requested() and not last
+        stop = training.stop_everywhere(dev) and not last
         if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
             training.save_checkpoint(ckpt_path, {
                 "generator": gen.state_dict(), "Z": Z.detach(), "optimizer": opt.state_dict(),
@@ -166,11 +185,15 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
                                        f"{E1 + E2}; checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
-    with atomic_path(st / "generator.pt") as tmp:
-        torch.save({"generator": gen.state_dict(), "Z": Z.detach().cpu(), "names": names,
-                    "config": c, "channels": channels(c)}, tmp)
-    Y = generate_all(gen, Z.detach(), B)
-    return finish(run, names, Y, X_init, P, F, train_s, c)
+    report = None
+    if distributed.is_main():
+        with atomic_path(st / "generator.pt") as tmp:
+            torch.save({"generator": gen.state_dict(), "Z": Z.detach().cpu(), "names": names,
+                        "config": c, "channels": channels(c)}, tmp)
+        Y = generate_all(gen, Z.detach(), B)
+        report = finish(run, names, Y, X_init, P, F, train_s, c)
+    distributed.barrier()
+    return report or run.stage_report(3)
 
 
 def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:

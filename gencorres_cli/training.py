@@ -29,11 +29,15 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def begin(run, k: int, c: dict, resume: bool, device: str):
+def begin(run, k: int, c: dict, resume: bool, device: str, rank_seeded: bool = False):
     """The common start of a training stage k with config section ``c``: the device, the
     checkpoint path (an existing one is refused unless ``resume``), torch's threads and
-    global seed, and the stage's own random generators.
+    global seed, and the stage's own random generators: a numpy one that every rank draws
+    alike, and a torch one, alike too unless ``rank_seeded`` (then rank r adds r to the
+    seed; rank 0 and a single process draw the same).
     -> (device, checkpoint path, numpy Generator, torch Generator)"""
+    from gencorres import distributed
+
     dev = pick_device(device)
     ckpt_path = run.stage(k) / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
@@ -41,16 +45,25 @@ def begin(run, k: int, c: dict, resume: bool, device: str):
                              f"start stage {'I' * k} over")
     if c.get("threads"):
         torch.set_num_threads(c["threads"])
-    torch.manual_seed(c["seed"])  # the networks' initial weights
+    torch.manual_seed(c["seed"])  # the networks' initial weights, alike on every rank
     return (dev, ckpt_path, np.random.default_rng(c["seed"]),
-            torch.Generator().manual_seed(c["seed"]))
+            torch.Generator().manual_seed(c["seed"] + (distributed.rank() if rank_seeded
+                                                       else 0)))
 
 
 def save_checkpoint(path, state: dict, rng: np.random.Generator, gen: torch.Generator):
-    """Write ``state`` plus the three random states (numpy generator, torch generator,
-    torch global) to ``path`` (temporary name, then renamed)."""
-    state = {**state, "numpy_rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
-             "torch_rng": torch.get_rng_state()}
+    """Write ``state`` plus the random states (numpy generator, torch global, and every
+    rank's torch generator) to ``path`` (temporary name, then renamed; rank 0 writes, every
+    rank must call it)."""
+    from gencorres import distributed
+
+    gens = distributed.gather_objects(gen.get_state())
+    if not distributed.is_main():
+        return
+    state = {**state, "numpy_rng": rng.bit_generator.state, "torch_gen": gens[0],
+             "torch_rng": torch.get_rng_state(), "world_size": len(gens)}
+    if len(gens) > 1:
+        state["torch_gen_ranks"] = gens
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
@@ -63,14 +76,26 @@ def load_checkpoint(path, dev, rng: np.random.Generator, gen: torch.Generator) -
     except Exception as exc:  # noqa: BLE001 - a truncated or foreign file
         raise GencorresError(f"{path}: unreadable checkpoint ({type(exc).__name__}); start "
                              "the stage over with --force")
+    from gencorres import distributed
+
+    n = state.get("world_size", 1)
+    if n != distributed.world_size():
+        raise GencorresError(f"{path} was written by {n} process(es), this launch has "
+                             f"{distributed.world_size()}: relaunch with "
+                             f"--nproc-per-node/--nnodes making {n}, or --force to start "
+                             "the stage over")
     rng.bit_generator.state = state["numpy_rng"]
-    gen.set_state(state["torch_gen"])
+    gen.set_state(state["torch_gen_ranks"][distributed.rank()] if n > 1 else state["torch_gen"])
     torch.set_rng_state(state["torch_rng"])
     return state
 
 
 def write_log(path, rows: list[dict], fields: list[str]):
-    """The per-epoch loss log as CSV."""
+    """The per-epoch loss log as CSV (rank 0 writes)."""
+    from gencorres import distributed
+
+    if not distributed.is_main():
+        return
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
@@ -118,5 +143,14 @@ class StopOnSignal:
 
 
 def stop_requested() -> bool:
-    """Whether a stop was asked for in the active :class:`StopOnSignal` (False if none)."""
+    """Whether a stop was asked for in this process's :class:`StopOnSignal` (False if
+    none)."""
     return StopOnSignal._active is not None and StopOnSignal._active.requested
+
+
+def stop_everywhere(device="cpu") -> bool:
+    """:func:`stop_requested` on any rank, the same answer on every rank (a collective:
+    every rank calls it at the same step, so that all stop together)."""
+    from gencorres import distributed
+
+    return distributed.any_rank(stop_requested(), device)

@@ -92,11 +92,14 @@ class ImplicitVAE(nn.Module):
         self.encoder = PointNetEncoder(latent, encoder_width)
         self.decoder = ImplicitDecoder(latent, width, layers)
 
-    def encode(self, P: torch.Tensor, sample: bool = True):
-        """P (B, P, 3) -> z (B, d), mu (B, d), logvar (B, d)."""
+    def encode(self, P: torch.Tensor, sample: bool = True, noise: torch.Tensor | None = None):
+        """P (B, P, 3) -> z (B, d), mu (B, d), logvar (B, d). ``noise`` (B, d): the standard
+        normal draw of the reparametrization (default: drawn here)."""
         mu, logvar = self.encoder(P)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
-        return z, mu, logvar
+        if not sample:
+            return mu, mu, logvar
+        eps = torch.randn_like(mu) if noise is None else noise
+        return mu + eps * torch.exp(0.5 * logvar), mu, logvar
 
 
 def sald_loss(decoder: ImplicitDecoder, z: torch.Tensor, query: torch.Tensor,

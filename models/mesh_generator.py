@@ -256,15 +256,19 @@ def quadratic_form(X: torch.Tensor, L) -> torch.Tensor:
 
 def r_d(generator: MeshGenerator, z: torch.Tensor, Y: torch.Tensor, L_acap: list,
         n_dirs: int = 2, h: float = 1e-2, norm: str = "trace",
-        generator_rng: torch.Generator | None = None) -> torch.Tensor:
+        generator_rng: torch.Generator | None = None,
+        directions: torch.Tensor | None = None) -> torch.Tensor:
     """r_d (``Eq:Explicit:Regu``) at latents z (B, d) whose meshes are Y (B, n, 3), with the
     ACAP Hessians L_acap (B scipy sparse (3n, 3n), of the meshes m(z), held fixed).
+    ``directions`` (n_dirs, B, d): the random latent directions (default: drawn here from
+    ``generator_rng``), normalized here.
 
     ``trace``: mean over v of v^T J^T L J v (E over the unit sphere of directions: Tr / d).
     ``nuclear``: the same with each direction's energy square-rooted (sum sqrt eig when the
     directions are the eigenvectors; a cheap surrogate otherwise)."""
     B, d = z.shape
-    v = torch.randn(n_dirs, B, d, generator=generator_rng).to(device=z.device, dtype=z.dtype)
+    v = torch.randn(n_dirs, B, d, generator=generator_rng) if directions is None else directions
+    v = v.to(device=z.device, dtype=z.dtype)
     v = v / v.norm(dim=-1, keepdim=True)  # (n_dirs, B, d)
     Yp = generator((z[None] + h * v).reshape(-1, d)).reshape(n_dirs, B, -1, 3)
     Jv = ((Yp - Y[None]) / h).reshape(n_dirs, B, -1)  # (n_dirs, B, 3n)
