@@ -19,6 +19,7 @@ are imported inside them so that a process imports only what its method needs.
 from __future__ import annotations
 
 import numpy as np
+
 from gencorres.geometry.nearest import nearest
 
 UP_AXIS = 2  # z is up in our data

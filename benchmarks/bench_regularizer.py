@@ -46,6 +46,7 @@ def mesh_with(n: int):
 def one(method: str, mesh_file: str, latent: int) -> dict:
     import numpy as np
     import torch
+
     from gencorres.models.implicit import ImplicitDecoder
     from gencorres.models.regularizers import (
         InducedSystem,

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def line_energies(run_dir: Path, pairs: list, steps: int, grid: int) -> dict:
     import torch
+
     from gencorres.geometry.mesh import largest_component, surface_area, unique_edges
     from gencorres.models.meshing import extract_surface, simplify
     from gencorres.models.regularizers import (

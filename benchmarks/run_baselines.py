@@ -39,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.baselines import IMPORTS, METHODS  # noqa: E402
 from gencorres.dataset import (  # noqa: E402
     gt_names,
     load_gt,
@@ -59,8 +60,6 @@ from gencorres.eval.report import curve_png  # noqa: E402
 from gencorres.fsutil import atomic_path, write_json, write_text  # noqa: E402
 from gencorres.geometry.geodesic import METHODS as GEODESICS  # noqa: E402
 from gencorres.io import write_map  # noqa: E402
-
-from benchmarks.baselines import IMPORTS, METHODS  # noqa: E402
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 THRESHOLD = 10.0  # x100 units: the "% points > 10" column

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
+
 from gencorres.geometry.geodesic import geodesic_rows
 from gencorres.geometry.mesh import surface_area
 

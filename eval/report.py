@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 
 import numpy as np
+
 from gencorres.eval.protocol import cumulative_curve
 
 

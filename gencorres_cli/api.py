@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from gencorres import config as config_mod
 from gencorres import distributed, pipeline, progress
 from gencorres.errors import GencorresError
@@ -196,6 +197,7 @@ def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None 
     [(t, V (n, 3), F (m, 3))], the steps with no surface left out. With ``out``, also
     writes OUT/interp_KK.ply and OUT/strip.png."""
     import torch
+
     from gencorres import stage1
     from gencorres.io import write_ply
     from gencorres.models.meshing import extract_surface

@@ -15,6 +15,7 @@ import traceback
 from pathlib import Path
 
 import click
+
 from gencorres import __version__, progress
 from gencorres.errors import GencorresError
 
@@ -538,6 +539,7 @@ def match(a, b, out, run_dir, device, refine):
              f"moved {info['moved']:.3f}")
     if out.suffix.lower() == ".npy":
         import numpy as np
+
         from gencorres.fsutil import atomic_path
 
         with atomic_path(out) as tmp:

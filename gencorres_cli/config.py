@@ -8,6 +8,7 @@ import copy
 from pathlib import Path
 
 import tomllib
+
 from gencorres.errors import GencorresError
 
 _STAGE1_QUICK = {

@@ -23,6 +23,7 @@ import datetime
 import os
 
 import torch
+
 from gencorres.errors import GencorresError
 
 TIMEOUT = datetime.timedelta(minutes=30)  # a collective waits this long for a lost rank

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from gencorres.errors import GencorresError, ShapeError
 from gencorres.fsutil import atomic_path, write_text
 from gencorres.geometry.mesh import remove_degenerate_faces, surface_area, weld

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from gencorres import progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json
@@ -245,6 +246,7 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     regress that fit and then by Chamfer to the shape.
     -> (generated vertices (n, 3), template faces (m, 3))"""
     import torch
+
     from gencorres import config as config_mod
     from gencorres import stage2, stage3
     from gencorres.stage1 import encode_points, load_model

@@ -107,6 +107,7 @@ def error_colors(V: np.ndarray, sample_vertices: np.ndarray, err: np.ndarray,
     ground-truth sample (samples at vertices ``sample_vertices`` (K,), errors (K,)), on the
     'inferno' scale from 0 to ``vmax``."""
     import matplotlib
+
     from gencorres.geometry.nearest import Nearest
 
     idx, _ = Nearest(V[sample_vertices])(V)

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import torch
+
 from gencorres import distributed, progress
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.nearest import chamfer

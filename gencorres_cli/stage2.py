@@ -18,6 +18,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
 
 import numpy as np
+
 from gencorres import distributed, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
@@ -35,6 +36,7 @@ def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
     """The surface f(x, z) = 0 as (points (p,3), normals (p,3)) in the normalized frame, or
     None when the latent has no surface."""
     import torch
+
     from gencorres.models.meshing import extract_surface
     from gencorres.models.regularizers import decoder_as_numpy
 
@@ -149,6 +151,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     nearest the medoid of the latent codes (its mesh, or the generator's surface at a fine
     grid when it is a point cloud). Written to stage2/template.npz and template.ply."""
     import torch
+
     from gencorres.models.meshing import simplify
     from gencorres.stage1 import encode_points, load_model
 

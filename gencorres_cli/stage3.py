@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import torch
+
 from gencorres import distributed, progress, training
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from gencorres import __version__
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json

@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 import torch
+
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_text
 

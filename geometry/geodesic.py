@@ -21,8 +21,9 @@ counts as a large but finite error.
 from __future__ import annotations
 
 import numpy as np
-from gencorres.geometry.mesh import components, edge_graph
 from scipy.sparse.csgraph import dijkstra
+
+from gencorres.geometry.mesh import components, edge_graph
 
 METHODS = ("heat", "exact", "dijkstra")
 

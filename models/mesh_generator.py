@@ -31,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import torch
-from gencorres.geometry.mesh import adjacency, barycentric_matrix
 from torch import nn
+
+from gencorres.geometry.mesh import adjacency, barycentric_matrix
 
 LEVELS = 4  # coarser levels below the template (the paper: 4)
 CHEB_K = 6  # Chebyshev polynomials (the paper: 6)

@@ -12,6 +12,7 @@ evaluating f at the points far from the surface, which are most of the dense gri
 from __future__ import annotations
 
 import numpy as np
+
 from gencorres.geometry.mesh import largest_component
 
 _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8, 3)

@@ -33,6 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
+
 from gencorres.geometry.mesh import directed_edges, graph_laplacian
 
 ALPHA = 10.0

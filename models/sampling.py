@@ -9,6 +9,7 @@ use the nearest input point (Open3D KNN search). Numpy in, numpy (float32) out.
 from __future__ import annotations
 
 import numpy as np
+
 from gencorres.geometry.mesh import closest_points, face_areas
 from gencorres.geometry.nearest import Nearest
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
 from gencorres.geometry.mesh import (
     directed_edges,
     graph_laplacian,

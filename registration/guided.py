@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from gencorres.registration.arap import ArapResult, arap_icp
 from scipy.sparse.csgraph import dijkstra
+
+from gencorres.registration.arap import ArapResult, arap_icp
 
 # lighter registrations between consecutive (close) intermediate shapes
 STEP_SCHEDULE = (10.0, 3.0, 1.0)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+
 from gencorres.geometry.mesh import surface_area
 from gencorres.geometry.nearest import nearest
 

@@ -31,6 +31,7 @@ Conventions: a map A -> B is an (n_A,) integer array, vertex a of A to vertex T[
 from __future__ import annotations
 
 import numpy as np
+
 from gencorres.geometry.nearest import nearest
 
 

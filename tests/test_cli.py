@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 from conftest import sphere
+
 from gencorres.io import write_off
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import sphere
+
 from gencorres.models.implicit import ImplicitVAE, sald_loss
 from gencorres.models.mesh_generator import MeshGenerator, build_hierarchy, pca_init, r_d
 from gencorres.models.regularizers import acap_hessian, induced_losses

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import sphere
+
 from gencorres.io import write_off
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available(),

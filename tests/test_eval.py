@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from conftest import grid, sphere
+
 from gencorres.eval.protocol import (
     FAUST_TEST,
     cumulative_curve,
@@ -105,6 +106,7 @@ def test_cumulative_curve_is_monotone_to_one():
 def test_eval_faust_command_on_a_tiny_set(tmp_path):
     """Two shapes in the FAUST_r layout: perfect maps score 0, the report files exist."""
     from click.testing import CliRunner
+
     from gencorres.cli import cli
     from gencorres.io import write_map, write_off, write_vts
 

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 from conftest import sphere
+
 from gencorres.io import read_map, read_shape, write_off
 
 
@@ -132,6 +133,7 @@ def test_a_failing_disk_stops_cleanly_and_the_run_resumes(scans, tmp_path, monke
     import errno
 
     from click.testing import CliRunner
+
     from gencorres import fsutil
     from gencorres.cli import cli, main
 

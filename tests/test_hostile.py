@@ -7,10 +7,11 @@ import struct
 
 import numpy as np
 from conftest import sphere
-from gencorres.errors import ShapeError
-from gencorres.io import read_shape, write_off, write_ply
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from gencorres.errors import ShapeError
+from gencorres.io import read_shape, write_off, write_ply
 
 SETTINGS = settings(max_examples=40, deadline=2000, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture,

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from conftest import sphere
+
 from gencorres.errors import GencorresError, ShapeError
 from gencorres.io import (
     Normalization,

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gencorres.geometry.mesh import components, unique_edges
 from gencorres.models.meshing import extract_surface, refine_cells, sampled_volume, surface_cells
 

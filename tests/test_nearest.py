@@ -3,6 +3,7 @@ force, and known answers."""
 
 import numpy as np
 import pytest
+
 from gencorres.geometry.nearest import Nearest, chamfer, chamfer_pairs, nearest
 
 

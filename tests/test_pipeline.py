@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
+
 from gencorres.cli import cli
 from gencorres.io import read_map, read_shape, write_off
 
@@ -100,10 +101,9 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
 
 
 def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
+    from benchmarks.baselines import rigid_icp
     from gencorres.dataset import load_gt
     from gencorres.eval.protocol import make_pairs, score_pairs, summarize
-
-    from benchmarks.baselines import rigid_icp
 
     run = tmp_path / "run"
     shutil.copytree(fitted, run)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from conftest import sphere
+
 from gencorres.geometry.mesh import vertex_normals
 from gencorres.registration.arap import arap_icp, procrustes_rotations
 from gencorres.registration.guided import guided_fit, knn_graph, path_to, shortest_path_parents
@@ -37,6 +38,7 @@ def _body_pair(kind_b, n_src=2500, n_tgt=4000, steps=0, seed=3):
     pytest.importorskip("anny")
     import fast_simplification as fs
     import open3d as o3d
+
     from gencorres.synth import BodyModel, sample_pose
 
     body = BodyModel(n_samples=10)

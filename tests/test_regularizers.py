@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import sphere
+
 from gencorres.models.regularizers import (
     InducedSystem,
     acap_hessian,

@@ -4,6 +4,7 @@ import io
 
 import numpy as np
 from conftest import sphere
+
 from gencorres.render import mesh_strip_png, view_axes
 
 

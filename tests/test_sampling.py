@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 from conftest import sphere
+from scipy.spatial import cKDTree
+
 from gencorres.models.sampling import (
     local_sigmas,
     mesh_distance,
@@ -10,7 +12,6 @@ from gencorres.models.sampling import (
     sald_samples,
     sample_mesh_surface,
 )
-from scipy.spatial import cKDTree
 
 R = 0.5
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from conftest import sphere
+
 from gencorres.registration import spectral
 
 

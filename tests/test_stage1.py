@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import sphere
+
 from gencorres.cli import cli
 from gencorres.io import write_off
 
@@ -54,6 +55,7 @@ def test_resume_gives_the_uninterrupted_result(ellipsoids, tmp_path, monkeypatch
     import shutil
 
     import torch
+
     from gencorres import stage1
 
     saved = []

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import sphere
+
 from gencorres import config
 from gencorres.cli import cli
 from gencorres.io import read_map, read_shape, write_off

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import grid, sphere
+
 from gencorres.geometry.mesh import barycentric_matrix, closest_barycentric, unique_edges
 from gencorres.geometry.nearest import Nearest
 from gencorres.models.mesh_generator import (
@@ -118,6 +119,7 @@ def test_r_d_vanishes_on_similarities_and_not_on_stretches():
 
 def test_quadratic_form_gradient_matches_finite_differences():
     import scipy.sparse as sp
+
     from gencorres.models.mesh_generator import quadratic_form
 
     A = sp.random(30, 30, 0.2, random_state=0)

@@ -2,6 +2,7 @@
 
 import numpy as np
 from conftest import sphere
+
 from gencorres.registration.synchronize import compose, invert, synchronize
 
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from gencorres.dataset import gt_names, load_gt
 from gencorres.eval.protocol import ground_truth_map, make_pairs, score_pairs, summarize
 from gencorres.io import read_shape, read_vts
