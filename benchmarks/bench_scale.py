@@ -4,9 +4,10 @@
 
 For each collection size S (synthetic humans, `gencorres synth --n S`, made once in OUT) and
 each process count P: stage I with the tiny profile for 2 epochs (seconds per epoch from
-loss.csv, the regularizers on at every step), then, up to --stage2-upto shapes, stage II on
-that run (seconds per shape, wall clock over all shapes), and the peak resident memory of
-all its processes together. Prints a
+loss.csv, the regularizers on at every step: P processes evaluate P latents per step), then,
+up to --stage2-upto shapes, stage II on a copy of the one-process stage I run, so that
+every P fits the same shapes the same way (seconds per shape, wall clock over all shapes,
+torchrun's start included), and the peak resident memory of all processes together. Prints a
 Markdown table and a projection to 1000 shapes (stage I time per epoch and stage II time
 grow linearly in S; P processes divide both), and writes OUT/scale.json.
 """
@@ -17,6 +18,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -83,17 +85,25 @@ def main():
                             "tiny", "--epochs", "2", "--force"], P)
             log = list(csv.DictReader(open(runs / "stage1" / "loss.csv")))
             per_epoch = float(log[-1]["seconds"]) - float(log[-2]["seconds"])
-            wall2, peak2 = (run(["register", str(runs), "--workers", "1"], P)
-                            if S <= args.stage2_upto else (float("nan"), 0.0))
-            rows.append({"shapes": S, "processes": P, "stage1_s_per_epoch": per_epoch,
-                         "stage2_s_per_shape": wall2 / S, "peak_mb": max(peak1, peak2)})
+            wall2, peak2 = float("nan"), 0.0
+            if S <= args.stage2_upto:  # the same stage I (one process's) for every P
+                reg = args.out / f"register_{S}_{P}"
+                shutil.rmtree(reg, ignore_errors=True)
+                shutil.copytree(args.out / f"run_{S}_{procs[0]}", reg,
+                                ignore=shutil.ignore_patterns("stage2", ".lock"))
+                wall2, peak2 = run(["register", str(reg), "--workers", "1"], P)
+            rows.append({"shapes": S, "processes": P, "reg_latents_per_step": P,
+                         "stage1_s_per_epoch": per_epoch, "stage2_s_per_shape": wall2 / S,
+                         "peak_mb": max(peak1, peak2)})
             print(json.dumps(rows[-1]), flush=True)
     (args.out / "scale.json").write_text(json.dumps(rows, indent=1))
-    print("\n| shapes | processes | stage I s/epoch | stage II s/shape | peak MB (all processes) |")
-    print("|---|---|---|---|---|")
+    print("\n| shapes | processes | regularizer latents per step | stage I s/epoch | "
+          "stage II s/shape | peak MB (all processes) |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['shapes']} | {r['processes']} | {r['stage1_s_per_epoch']:.2f} | "
-              f"{r['stage2_s_per_shape']:.2f} | {r['peak_mb']:.0f} |")
+        print(f"| {r['shapes']} | {r['processes']} | {r['reg_latents_per_step']} | "
+              f"{r['stage1_s_per_epoch']:.2f} | {r['stage2_s_per_shape']:.2f} | "
+              f"{r['peak_mb']:.0f} |")
     big = max(sizes)
     s2 = max(S for S in sizes if S <= args.stage2_upto)
     print(f"\nprojected to 1000 shapes (linear in S: stage I from {big}, stage II from {s2}):")

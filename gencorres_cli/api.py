@@ -27,7 +27,7 @@ from gencorres import distributed, pipeline, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json, write_text
 from gencorres.run import Run
-from gencorres.training import Interrupted, StopOnSignal
+from gencorres.training import Interrupted, StopOnSignal, pick_device
 
 log = logging.getLogger("gencorres")
 
@@ -70,6 +70,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
     from gencorres import stage1, stage2, stage3
     from gencorres.io import require_folder
 
+    pick_device(device)  # --device cuda without CUDA: one line, before any work
     distributed.setup(device)
     out = Path(out)
     over = _stage1_overrides(geo, cycle, arap_only, epochs)
@@ -133,6 +134,7 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
     from gencorres import stage1
     from gencorres.io import require_folder
 
+    pick_device(device)  # --device cuda without CUDA: one line, before any work
     distributed.setup(device)
     over = _stage1_overrides(geo, cycle, arap_only, epochs)
     cfg = config_mod.resolve(profile, config, {"stage1": over})
@@ -159,6 +161,7 @@ def register(run, *, template=None, workers: int | None = None, steps: int | Non
     lines, with the kNN-graph fallback. Returns the stage report."""
     from gencorres import stage2
 
+    pick_device(device)  # --device cuda without CUDA: one line, before any work
     distributed.setup(device)
     run = open_run(run)
     run.inputs()
@@ -176,6 +179,7 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
     (``already_done`` set when a finished stage was kept)."""
     from gencorres import stage3
 
+    pick_device(device)  # --device cuda without CUDA: one line, before any work
     distributed.setup(device)
     run = open_run(run)
     run.inputs()
@@ -251,6 +255,7 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     to the run first (encoded, the template carried to them, the mesh generator's latent
     fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. With
     ``return_info``, returns (map, dict of what the refinement did)."""
+    pick_device(device)
     run = open_run(run)
     pipeline.require_finished(run)
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]

@@ -25,7 +25,17 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 RESUMABLE = ("fit", "implicit", "refine", "register")
 
 
-@click.group(context_settings=CONTEXT)
+class _Ordered(click.Group):
+    """Commands listed in the order of a session (inspect, fit, match, ...), not A-Z."""
+
+    ORDER = ("inspect", "fit", "match", "eval", "show", "synth", "implicit", "register",
+             "refine", "interpolate")
+
+    def list_commands(self, ctx):
+        return sorted(self.commands, key=lambda n: (self.ORDER + (n,)).index(n))
+
+
+@click.group(cls=_Ordered, context_settings=CONTEXT)
 @click.version_option(__version__, "--version", prog_name="gencorres")
 @click.option("-v", "--verbose", count=True, help="More log output (-vv for debug level).")
 @click.option("-q", "--quiet", is_flag=True,

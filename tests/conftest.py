@@ -37,3 +37,16 @@ def synth_set(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth6")
     synthesize(out, 6, seed=0)
     return out
+
+
+@pytest.fixture(scope="session")
+def ellipsoid_scans(tmp_path_factory):
+    """Four ellipsoids of different proportions sharing the sphere's vertex order (so
+    vertex i of each truly corresponds to vertex i of the others), as OFF files."""
+    from gencorres.io import write_off
+
+    d = tmp_path_factory.mktemp("ellipsoid_scans")
+    V, F = sphere(resolution=16)
+    for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
+        write_off(d / f"e{k}.off", V * np.array(axes) * 30.0, F)
+    return d

@@ -73,3 +73,21 @@ def test_cuda_without_a_gpu_is_one_clear_error():
     with pytest.raises(GencorresError, match="no CUDA device"):
         pick_device("cuda")
     assert pick_device("auto").type == "cpu"
+
+
+def test_fit_with_cuda_and_no_gpu_fails_in_one_line_before_any_work(tmp_path):
+    import subprocess
+    import sys
+
+    from gencorres.io import write_off
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    V, F = sphere(1.0, 12)
+    write_off(tmp_path / "scans" / "a.off", V, F)
+    r = subprocess.run([sys.executable, "-m", "gencorres", "fit", str(tmp_path / "scans"),
+                        "--out", str(tmp_path / "run"), "--device", "cuda"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        "gencorres: error: --device cuda: no CUDA device is available here"], r.stderr
+    assert not (tmp_path / "run").exists()

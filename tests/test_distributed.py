@@ -11,9 +11,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import sphere
-
-from gencorres.io import write_off
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available(),
                                 reason="torch.distributed is not available")
@@ -42,12 +39,8 @@ def _assert_close(a: dict, b: dict, what: str):
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ddp_scans")
-    V, F = sphere(resolution=16)
-    for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
-        write_off(d / f"e{k}.off", V * np.array(axes) * 30.0, F)
-    return d
+def scans(ellipsoid_scans):
+    return ellipsoid_scans
 
 
 def test_two_ranks_compute_what_one_process_computes(scans, tmp_path):
@@ -100,3 +93,34 @@ def test_two_ranks_compute_what_one_process_computes(scans, tmp_path):
                   check=False)
     assert r.returncode == 1, r.stderr
     assert "written by 2 process(es)" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_stopped_two_rank_run_resumes_to_the_uninterrupted_weights(scans, tmp_path):
+    import signal
+    import time
+
+    args = ["implicit", scans, "--profile", "tiny", "--epochs", "120"]
+    ref = tmp_path / "ref"
+    gencorres(*args, "--out", ref, ranks=2)
+    run = tmp_path / "run"
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                "--nproc-per-node", "2", "-m", "gencorres", "-q"]
+    p = subprocess.Popen([*launcher, *map(str, args), "--out", str(run)], env=ENV,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples = run / "stage1" / "samples"
+    t0 = time.time()
+    while p.poll() is None and time.time() - t0 < 300 and not (
+            samples.is_dir() and len(list(samples.glob("*.npz"))) == 4):
+        time.sleep(0.05)
+    time.sleep(2.0)  # into the training loop
+    assert p.poll() is None, "the run ended before it could be stopped"
+    p.send_signal(signal.SIGTERM)  # torchrun passes it on to both ranks
+    _, err = p.communicate(timeout=120)
+    assert p.returncode != 0
+    assert "stage I stopped after epoch" in err, err[-2000:]
+    state = torch.load(run / "stage1" / "checkpoint.pt", weights_only=False)
+    assert 0 < state["epoch"] < 120 and state["world_size"] == 2
+    gencorres(*args, "--out", run, "--resume", ranks=2)
+    a = _weights(ref / "stage1" / "checkpoint.pt", "model")
+    b = _weights(run / "stage1" / "checkpoint.pt", "model")
+    assert all(torch.equal(a[k], b[k]) for k in a), "the resumed 2-rank run is another run"

@@ -11,9 +11,8 @@ import time
 
 import numpy as np
 import pytest
-from conftest import sphere
 
-from gencorres.io import read_map, read_shape, write_off
+from gencorres.io import read_map, read_shape
 
 
 def _fit(scans, run, timeout=None):
@@ -58,12 +57,8 @@ def _stage_of(run):
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fault_scans")
-    V, F = sphere(resolution=16)
-    for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
-        write_off(d / f"e{k}.off", V * np.array(axes) * 30.0, F)
-    return d
+def scans(ellipsoid_scans):
+    return ellipsoid_scans
 
 
 STAGES = ["start", "I", "II", "III", "outputs"]

@@ -98,6 +98,11 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
     assert err["run"] < 0.3 * err["wrong"], err
     res = CliRunner().invoke(cli, ["match", "nobody", b, str(out), "--model", str(fitted)])
     assert res.exit_code != 0 and "neither a shape of" in str(res.exception)
+    # a mistyped B is refused before the new file A is fitted (minutes of work)
+    res = CliRunner().invoke(cli, ["match", str(tmp_path / "new_a.off"), "anny_03", str(out),
+                                   "--model", str(fitted)])
+    assert res.exit_code != 0 and "B = anny_03: neither a shape of" in str(res.exception)
+    assert "encoding" not in res.output
 
 
 def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
