@@ -290,6 +290,7 @@ def score(data, mapdir, pair_list: list, geodesics: str = "heat", out=None,
                    seconds=round(time.perf_counter() - t0, 2), **(extra or {}))
     if out is not None:
         out = Path(out)
+        summary["out"] = str(out)
         write_json(out / "report.json", summary)
         write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
         all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100

@@ -245,7 +245,7 @@ def eval_group():
     folder holds report.json, pairs.csv, curve.png and worst_pairs.png."""
 
 
-def _print_score(summary: dict, out: Path):
+def _print_score(summary: dict):
     line = (f"mean {summary['mean_x100']:.2f}  median {summary['median_x100']:.2f}  "
             f"share > 10: {100 * summary['share_above_10']:.1f}%")
     if "mean_cm" in summary:
@@ -256,8 +256,8 @@ def _print_score(summary: dict, out: Path):
         echo(f"  ZoomOut refinement kept for {ref['zoomout_kept']} of {ref['pairs']} pairs"
              + (f"; consensus of {ref['consensus_paths']} paths per pair, "
                 f"{ref['consensus_moved']:.0%} of the vertices moved"
-                if "consensus_paths" in ref else "") + f" (per pair: {out}/refine.csv)")
-    echo(f"  report: {out}/report.json, pairs.csv, curve.png, worst_pairs.png")
+                if "consensus_paths" in ref else "") + f" (per pair: {summary['out']}/refine.csv)")
+    echo(f"  report: {summary['out']}/report.json, pairs.csv, curve.png, worst_pairs.png")
 
 
 @eval_group.command("faust")
@@ -302,7 +302,7 @@ def eval_faust(data, mapdir, run_dir, shapes, pairs, geodesics, refine, out):
     shown = summary["shapes"]
     echo(f"pairs: {summary['pairs']} ({kind}) over {len(shown)} shapes ({shown[0]} .. "
          f"{shown[-1]}); geodesics: {geodesics}")
-    _print_score(summary, out or (run_dir / "eval" / "faust" if run_dir else mapdir / "eval"))
+    _print_score(summary)
 
 
 @eval_group.command(_EvalGroup.RUN_COMMAND, hidden=True)
@@ -331,10 +331,9 @@ def eval_run(run_dir, data, geodesics, refine, pairs, seed, out):
                                pairs=pairs, seed=seed)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--pairs")
-    base = out or run_dir / "eval"
     for group, summary in results.items():
         echo(f"{group} ({summary['pairs']} pairs):")
-        _print_score(summary, base / group)
+        _print_score(summary)
 
 
 # ----------------------------------------------------------------------------- stages
