@@ -458,8 +458,10 @@ def refinement_summary(done: list[dict]) -> dict:
 
 def show(run, names=(), out=None, max_shapes: int = 6, up: str = "auto") -> bytes:
     """Picture of a fitted run: the template and the input shapes ``names`` (default: up to
-    ``max_shapes`` spread over the run) side by side, front and back, the template's smooth
-    colours carried onto each input through its map. ``up``: the vertical axis, x, y, z
+    ``max_shapes`` spread over the run) side by side, front and back (seen along the
+    template's shortest horizontal extent), the template's smooth
+    colours carried onto each input through its map (a point cloud: onto its own points,
+    so that a wrong map shows there too). ``up``: the vertical axis, x, y, z
     or auto (the collection's longest extent). Returns the PNG bytes (and writes them to
     ``out``)."""
     from gencorres.io import read_map, read_shape
@@ -482,15 +484,10 @@ def show(run, names=(), out=None, max_shapes: int = 6, up: str = "auto") -> byte
     for n in names:
         shape = read_shape(entries[n]["source"], n)
         m = read_map(run.path / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
-        if shape.F is None:  # a point cloud: show its generated mesh, coloured as the template
-            gen = read_shape(run.path / "shapes" / f"{n}.ply")
-            meshes.append((gen.V, gen.F))
-            cols.append(colors)
-        else:
-            meshes.append((shape.V, shape.F))
-            cols.append(colors[m])
+        meshes.append((shape.V, shape.F))  # a point cloud: its own points (F None)
+        cols.append(colors[m])
         titles.append(n)
-    png = mesh_strip_png(meshes, titles, colors=cols, up=parse_up(up))
+    png = mesh_strip_png(meshes, titles, colors=cols, up=parse_up(up), axes_from=0)
     if out is not None:
         with atomic_path(Path(out)) as tmp:
             tmp.write_bytes(png)

@@ -26,7 +26,8 @@ def view_axes(meshes: list, up: int | None = None) -> tuple[int, int]:
     """(up axis, depth axis) of a collection in data coordinates: the up axis is the one
     with the longest median extent (a standing body is taller than wide) unless given; the
     depth axis, along which the camera looks, the shorter of the other two (a body is
-    wider than deep)."""
+    wider than deep). Pass the collection's most typical shape alone (a template) where
+    there are few, unusual poses: a lunge is deeper than wide."""
     ext = np.median(np.stack([np.ptp(V, axis=0) for V, _ in meshes]), axis=0)  # (3,)
     up = int(np.argmax(ext)) if up is None else up
     others = [a for a in range(3) if a != up]
@@ -35,21 +36,22 @@ def view_axes(meshes: list, up: int | None = None) -> tuple[int, int]:
 
 def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int | None = None,
                    colors: list | None = None, size: float = 2.2,
-                   views: tuple = ("front", "back")) -> bytes:
+                   views: tuple = ("front", "back"), axes_from: int | None = None) -> bytes:
     """Shaded meshes side by side, one row per view (front: the camera on the negative side
     of the depth axis; back: the positive side), as PNG bytes.
 
-    meshes: [(V (n,3), F (m,3))]; up: the vertical data axis (None: inferred, see
+    meshes: [(V (n,3), F (m,3) or None for a point cloud, drawn as its points)]; up: the
+    vertical data axis (None: inferred, see
     :func:`view_axes`); colors: optional per-vertex RGB (n,3) in [0,1] for each mesh (else
-    grey); every face is Lambert-shaded by a light from the camera's side."""
+    grey); every face is Lambert-shaded by a light from the camera's side. ``axes_from``:
+    the index of the shape whose extents choose the view (default: all of them)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     k, rows = len(meshes), len(views)
-    up, depth = view_axes(meshes, up)
+    up, depth = view_axes(meshes if axes_from is None else [meshes[axes_from]], up)
     order = _DISPLAY_ORDER[up]
     d = order.index(depth)  # the depth axis among the display's x (0) and y (1)
     fig = plt.figure(figsize=(size * k, size * 1.5 * rows), dpi=110)
@@ -66,16 +68,13 @@ def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int | None
         for i, (V, F) in enumerate(meshes):
             ax = fig.add_subplot(rows, k, r * k + i + 1, projection="3d")
             W = V[:, order]
-            tri = W[F]  # (m, 3, 3)
-            nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-            shade = 0.35 + 0.65 * np.abs(nrm @ light)  # two-sided: open scans look right
-            if colors is not None and colors[i] is not None:
-                base = colors[i][F].mean(axis=1)  # (m, 3)
+            if F is None:  # a point cloud: its own points, in their own colours
+                pc = colors[i] if colors is not None and colors[i] is not None else \
+                    np.full((len(W), 3), 0.5)
+                ax.scatter(W[:, 0], W[:, 1], W[:, 2], c=np.clip(pc, 0, 1), s=3.0,
+                           marker="o", linewidths=0, depthshade=False)
             else:
-                base = np.full((len(F), 3), 0.8)
-            ax.add_collection3d(Poly3DCollection(tri, facecolors=base * shade[:, None],
-                                                 edgecolor="none"))
+                _draw_mesh(ax, W, F, None if colors is None else colors[i], light)
             c = W.mean(axis=0)
             ax.set_xlim(c[0] - radius, c[0] + radius)
             ax.set_ylim(c[1] - radius, c[1] + radius)
@@ -90,6 +89,20 @@ def mesh_strip_png(meshes: list, titles: list[str] | None = None, up: int | None
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+def _draw_mesh(ax, W: np.ndarray, F: np.ndarray, colors, light: np.ndarray):
+    """Lambert-shaded faces (two-sided: open scans look right), coloured by the mean of
+    their vertices' colours (n, 3) or grey."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    tri = W[F]  # (m, 3, 3)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+    shade = 0.35 + 0.65 * np.abs(nrm @ light)  # (m,)
+    base = colors[F].mean(axis=1) if colors is not None else np.full((len(F), 3), 0.8)
+    ax.add_collection3d(Poly3DCollection(tri, facecolors=base * shade[:, None],
+                                         edgecolor="none"))
 
 
 def template_colors(V: np.ndarray, bands: float = 1.5) -> np.ndarray:

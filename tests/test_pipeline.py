@@ -172,25 +172,25 @@ def test_eval_faust_on_a_run_scores_the_protocol_pairs_with_the_consensus(fitted
     assert [r.split(",")[col] for r in rows[1:]] == ["2"] * 6  # 2 paths besides each map
 
 
-def _panel_chroma_spread(png: bytes, row: int, col: int, rows: int, cols: int) -> float:
-    """How much the colour (not the shading) varies over the drawn pixels of one panel."""
+def _panel_hue_spread(png: bytes, row: int, col: int, rows: int, cols: int) -> float:
+    """How much the hue varies over the drawn pixels of one panel (circular spread, in
+    radians). Shading and the blending of edges with the white background keep a
+    pixel's hue, so one colour everywhere gives about 0."""
     import io
 
+    import matplotlib.colors
     import matplotlib.image
 
     img = matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3]  # (H, W, 3)
     H, W = img.shape[:2]
     top = int(0.05 * H) + 12  # below the titles
     panel = img[top + row * (H - top) // rows:top + (row + 1) * (H - top) // rows - 12,
-                col * W // cols:(col + 1) * W // cols]  # (h, w, 3)
-    mask = (panel.min(axis=2) < 0.9) & (panel.sum(axis=2) > 0.3)  # not background
-    inner = mask.copy()  # drop the outline, where the colour blends with the background
-    for shift in ((1, 0), (-1, 0), (0, 1), (0, -1), (2, 0), (-2, 0), (0, 2), (0, -2)):
-        inner &= np.roll(mask, shift, axis=(0, 1))
-    drawn = panel[inner]
+                col * W // cols:(col + 1) * W // cols].reshape(-1, 3)
+    hsv = matplotlib.colors.rgb_to_hsv(np.clip(panel, 0, 1))
+    drawn = hsv[(hsv[:, 1] > 0.15) & (hsv[:, 2] > 0.2)]  # coloured, not background or text
     assert len(drawn) > 500, "the panel is empty"
-    chroma = drawn / drawn.sum(axis=1, keepdims=True)
-    return float(chroma.std(axis=0).sum())
+    R = np.abs(np.exp(2j * np.pi * drawn[:, 0]).mean())
+    return float(np.sqrt(-2 * np.log(max(R, 1e-12))))
 
 
 def test_show_carries_the_template_colours_through_each_map(fitted, tmp_path):
@@ -210,12 +210,34 @@ def test_show_carries_the_template_colours_through_each_map(fitted, tmp_path):
     (run / "maps" / "anny_000.txt").write_text("0\n" * n)
     collapsed = gencorres.show(run, ["anny_000", "anny_002"])
     for row in (0, 1):
-        real = _panel_chroma_spread(png, row, 1, 2, 3)
-        one = _panel_chroma_spread(collapsed, row, 1, 2, 3)
+        real = _panel_hue_spread(png, row, 1, 2, 3)
+        one = _panel_hue_spread(collapsed, row, 1, 2, 3)
         assert one < 0.25 * real, (row, one, real)
         # the other shape's panel is unchanged
-        assert np.isclose(_panel_chroma_spread(collapsed, row, 2, 2, 3),
-                          _panel_chroma_spread(png, row, 2, 2, 3))
+        assert np.isclose(_panel_hue_spread(collapsed, row, 2, 2, 3),
+                          _panel_hue_spread(png, row, 2, 2, 3))
+
+
+def test_show_colours_a_point_cloud_input_through_its_own_map(fitted, tmp_path):
+    """A point-cloud input is drawn as its own points in the colours its map gives them
+    (not as its generated mesh, which looks right whatever the map)."""
+    import gencorres
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    inputs = json.loads((run / "inputs.json").read_text())
+    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
+    np.save(tmp_path / "anny_000.npy", read_shape(entry["source"]).V)  # the same vertices
+    entry["source"] = str(tmp_path / "anny_000.npy")
+    (run / "inputs.json").write_text(json.dumps(inputs))
+    real = gencorres.show(run, ["anny_000"])
+    n = len(read_map(run / "maps" / "anny_000.txt"))
+    (run / "maps" / "anny_000.txt").write_text("0\n" * n)
+    one = gencorres.show(run, ["anny_000"])
+    for row in (0, 1):
+        spread_real = _panel_hue_spread(real, row, 1, 2, 2)
+        spread_one = _panel_hue_spread(one, row, 1, 2, 2)
+        assert spread_one < 0.25 * spread_real, (row, spread_one, spread_real)
 
 
 def test_fit_refuses_bad_files_before_any_work(synth_set, tmp_path):
