@@ -257,7 +257,7 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     ``return_info``, returns (map, dict of what the refinement did)."""
     pick_device(device)
     run = open_run(run)
-    pipeline.require_finished(run)
+    run.require_finished()
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
     src, dst = (pipeline.shape_for_match(run, s, device) for s in specs)
@@ -323,7 +323,7 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
     pair). All groups are computed together, so that each pair is computed once and the
     consensus sees every pair. Returns {OUT: (OUT/maps, [refinement info per pair])}."""
     run = open_run(run)
-    pipeline.require_finished(run)
+    run.require_finished()
     names = set(run.names())
     every = [p for pairs in groups.values() for p in pairs]
     missing = sorted({n for p in every for n in p} - names)
@@ -357,7 +357,7 @@ def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
     from gencorres.eval.protocol import make_pairs
 
     run = open_run(run)
-    pipeline.require_finished(run)
+    run.require_finished()
     gt = Path(gt)
     have = set(gt_names(gt))
     names = [n for n in run.names() if n in have]
@@ -468,7 +468,7 @@ def show(run, names=(), out=None, max_shapes: int = 6, up: str = "auto") -> byte
     from gencorres.render import mesh_strip_png, parse_up, template_colors
 
     run = open_run(run)
-    pipeline.require_finished(run)
+    run.require_finished()
     all_names = run.names()
     unknown = [n for n in names if n not in all_names]
     if unknown:

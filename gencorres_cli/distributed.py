@@ -56,9 +56,9 @@ def setup(device: str = "auto") -> int:
         return world_size()
     import torch.distributed as dist
 
-    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
-    if device == "cuda" and not torch.cuda.is_available():
-        raise GencorresError("--device cuda: no CUDA device is available here")
+    from gencorres.training import pick_device
+
+    use_cuda = pick_device(device).type == "cuda"  # refuses cuda without CUDA
     if use_cuda:
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     try:
@@ -78,9 +78,11 @@ def barrier():
         dist.barrier()
 
 
-def local_positions(n: int) -> list[int]:
-    """The positions of an n-item batch that this rank computes: r, r + N, ..."""
-    return list(range(rank(), n, world_size()))
+def batch_share(n: int) -> tuple[list[int], float]:
+    """This rank's part of an n-item batch: (its positions r, r + N, ..., its share of the
+    batch, the weight of its mean loss). One process: every position, weight 1."""
+    positions = list(range(rank(), n, world_size()))
+    return positions, len(positions) / n
 
 
 def shard(items: list) -> list:
@@ -114,6 +116,11 @@ def sum_values(values: list[float], device="cpu") -> list[float]:
     t = torch.tensor(values, dtype=torch.float64, device=device)
     dist.all_reduce(t)
     return t.tolist()
+
+
+def sum_dict(values: dict, device="cpu") -> dict:
+    """A dict of floats summed over the ranks, key by key (as it is without a group)."""
+    return dict(zip(values, sum_values(list(values.values()), device), strict=True))
 
 
 def any_rank(flag: bool, device="cpu") -> bool:

@@ -52,7 +52,7 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
                 shutil.copyfile(f, tmp)
     names = run.names()
     report = {"outputs_from": f"stage{stage}", "shapes": len(names),
-              "template": json.loads((run.stage(2) / "template.json").read_text())["source"],
+              "template": run.template_name(),
               "seconds": timings}
     s1 = run.stage(1) / "report.json"
     if s1.is_file():
@@ -92,16 +92,10 @@ class Located:
 def generated(run: Run, name: str):
     """(input vertices, generated vertices, template faces, input faces or None) of a run's
     shape, in the input frame."""
-    p = run.path / "shapes" / f"{name}.ply"
-    if not p.is_file():
-        raise GencorresError(f"{run.path}: no generated shape for {name!r} (is the fit "
-                             "finished? `gencorres fit` writes RUN/shapes/)")
-    entry = next((e for e in run.inputs()["shapes"] if e["name"] == name), None)
-    if entry is None:
-        raise GencorresError(f"{name!r} is not a shape of {run.path}")
-    gen = read_shape(p)
+    Y, F = run.generated(name)
+    entry = next(e for e in run.inputs()["shapes"] if e["name"] == name)
     source = read_shape(entry["source"], name)
-    return source.V, gen.V, gen.F, source.F
+    return source.V, Y, F, source.F
 
 
 class Refiner:
@@ -338,11 +332,3 @@ def shape_for_match(run: Run, spec: Spec, device: str):
     log.info("%s fitted in %.1f s", spec.key, time.perf_counter() - t0)
     return shape.V, Y, F, shape.F
 
-
-def require_finished(run: Run):
-    """Refuse a run whose fit has not published its outputs, with what to do."""
-    run.inputs()
-    if not (run.path / "report.json").is_file() or not (run.path / "shapes").is_dir():
-        raise GencorresError(f"{run.path}: the fit is not finished (no RUN/report.json yet); "
-                             f"continue it with `gencorres fit SCANS --out {run.path} "
-                             "--resume`")

@@ -66,12 +66,23 @@ class Run:
             return json.loads(p.read_text())
         return None
 
+    def _continue_hint(self) -> str:
+        return f"continue the fit with `gencorres fit SCANS --out {self.path} --resume`"
+
     def require_stage(self, k: int):
         """Refuse to go on before stage k is finished, saying how to finish it."""
+        from gencorres.progress import ROMAN
+
         if self.stage_report(k) is None:
-            raise GencorresError(f"{self.path}: stage {'I' * k if k < 4 else k} is not "
-                                 "finished; continue the fit with `gencorres fit SCANS "
-                                 f"--out {self.path} --resume`")
+            raise GencorresError(f"{self.path}: stage {ROMAN.get(k, k)} is not finished; "
+                                 f"{self._continue_hint()}")
+
+    def require_finished(self):
+        """Refuse a run whose fit has not published its outputs, saying what to do."""
+        self.inputs()
+        if not (self.path / "report.json").is_file() or not (self.path / "shapes").is_dir():
+            raise GencorresError(f"{self.path}: the fit is not finished (no RUN/report.json "
+                                 f"yet); {self._continue_hint()}")
 
     def __repr__(self) -> str:
         return f"Run({str(self.path)!r})"
@@ -88,8 +99,7 @@ class Run:
         p = self.stage(2) / "template.json"
         if not p.is_file():
             raise GencorresError(f"{self.path}: no template chosen yet (stage II not run); "
-                                 f"continue with `gencorres fit SCANS --out {self.path} "
-                                 "--resume`")
+                                 f"{self._continue_hint()}")
         return json.loads(p.read_text())["source"]
 
     def generated(self, name: str):

@@ -136,9 +136,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             ps = torch.as_tensor(rng.integers(0, Ns, n_surf_q), device=dev)
             # this rank's part of the batch, its loss weighted by its share (one process:
             # the whole batch, weight 1)
-            pos = distributed.local_positions(len(idx))
+            pos, w = distributed.batch_share(len(idx))
             mine = idx[pos]
-            w = len(pos) / len(idx)
             loss = torch.zeros((), device=dev)
             if len(pos):
                 z, mu, logvar = model.encode(surf[mine][:, pe], noise=eps[pos])
@@ -189,11 +188,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             n_steps += 1
             acc["loss"] += float(loss.detach())
         if world > 1:  # the epoch's sums over the ranks
-            keys = list(acc)
-            total = distributed.sum_values([acc[k] for k in keys] + [reg_evals, reg_skipped],
-                                           dev)
-            acc = dict(zip(keys, total[:len(keys)], strict=True))
-            reg_evals, reg_skipped = int(total[-2]), int(total[-1])
+            acc = distributed.sum_dict({**acc, "evals": reg_evals, "skipped": reg_skipped}, dev)
+            reg_evals, reg_skipped = int(acc.pop("evals")), int(acc.pop("skipped"))
         row = {"epoch": epoch + 1, "step": step, "reg_evals": reg_evals,
                "reg_skipped": reg_skipped, "seconds": round(time.perf_counter() - t0, 2)}
         for k in ("loss", "sald_value", "sald_grad", "latent"):

@@ -206,7 +206,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     distributed.barrier()
     with np.load(st / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
-    tmpl_name = json.loads((st / "template.json").read_text())["source"]
+    tmpl_name = run.template_name()
     _, names, mu, _, _ = load_model(run, device)
     quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"])
     edge = mean_edge_length(V, F)

@@ -135,9 +135,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             dirs = (torch.randn(c["n_dirs"], len(idx), c["latent"], generator=tgen)
                     if phase == "refine" else None)
             # this rank's part of the batch; each term is its share of the batch mean
-            pos = distributed.local_positions(len(idx))
+            pos, w = distributed.batch_share(len(idx))
             mine = idx[pos]
-            w = len(pos) / len(idx)
             fit = reg = loss = torch.zeros((), device=dev)
             if len(pos):
                 Y = gen(Z[mine])  # (b, n, 3)
@@ -166,7 +165,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             for k, v in (("loss", loss), ("fit", fit), ("r_d", reg)):
                 acc[k] += float(v.detach())
         if distributed.world_size() > 1:  # the epoch's sums over the ranks
-            acc = dict(zip(acc, distributed.sum_values(list(acc.values()), dev), strict=True))
+            acc = distributed.sum_dict(acc, dev)
         row = {"epoch": epoch + 1, "phase": phase, "seconds": round(time.perf_counter() - t0, 2)}
         row.update({k: round(v / steps, 8) for k, v in acc.items()})
         rows.append(row)

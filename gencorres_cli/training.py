@@ -13,6 +13,7 @@ import threading
 import numpy as np
 import torch
 
+from gencorres import progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_text
 
@@ -43,7 +44,7 @@ def begin(run, k: int, c: dict, resume: bool, device: str, rank_seeded: bool = F
     ckpt_path = run.stage(k) / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
         raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
-                             f"start stage {'I' * k} over")
+                             f"start stage {progress.ROMAN.get(k, k)} over")
     if c.get("threads"):
         torch.set_num_threads(c["threads"])
     torch.manual_seed(c["seed"])  # the networks' initial weights, alike on every rank
