@@ -254,14 +254,20 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     files, or arrays: V (n, 3) for a point cloud, or (V, F) for a mesh. New shapes are fitted
     to the run first (encoded, the template carried to them, the mesh generator's latent
     fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. With
-    ``return_info``, returns (map, dict of what the refinement did)."""
+    ``return_info``, returns (map, dict of what the refinement did; its "failed" holds
+    {"A"/"B": what that shape's fit failed} for a shape whose template fit failed, whose
+    map is not to be trusted)."""
     pick_device(device)
     run = open_run(run)
     run.require_finished()
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
-    src, dst = (pipeline.shape_for_match(run, s, device) for s in specs)
+    (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
     T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst))
+    info["failed"] = {k: v for k, v in (("A", bad_A), ("B", bad_B)) if v}
+    for k, v in info["failed"].items():
+        log.warning("%s (%s): its template fit failed (%s); this map is not to be trusted",
+                    k, specs[0 if k == "A" else 1].key, "; ".join(v))
     T = np.asarray(T, dtype=np.int64)
     return (T, info) if return_info else T
 
@@ -269,10 +275,12 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
 # ----------------------------------------------------------------------------- evaluation
 
 def score(data, mapdir, pair_list: list, geodesics: str = "heat", out=None,
-          label: str = "maps", extra: dict | None = None) -> dict:
+          label: str = "maps", extra: dict | None = None, failed=()) -> dict:
     """Geodesic errors of the map files ``mapdir/Y__X.txt`` for ``pair_list`` against the
     ground truth in ``data`` (FAUST_r layout). With ``out``, writes report.json, pairs.csv,
-    curve.png and worst_pairs.png there. Returns the summary (mean_x100, median_x100, ...)."""
+    curve.png and worst_pairs.png there. Returns the summary (mean_x100, median_x100, ...);
+    where ``failed`` names shapes of the pairs (fits that failed), also the same numbers
+    over the pairs without them (summary["without_failed"])."""
     from gencorres.dataset import load_gt, load_maps, read_meta, unit_to_cm
     from gencorres.eval.protocol import score_pairs, summarize
     from gencorres.eval.report import curve_png, pairs_csv
@@ -285,7 +293,13 @@ def score(data, mapdir, pair_list: list, geodesics: str = "heat", out=None,
     targets = sorted({X for _, X in pair_list})
     with progress.bar(len(targets), "geodesics", unit="shape") as bar:
         errors = score_pairs(meshes, gt, maps, geodesics, progress=lambda _: bar.update(1))
-    summary = summarize(errors, pair_list, unit_to_cm(read_meta(data)))
+    to_cm = unit_to_cm(read_meta(data))
+    summary = summarize(errors, pair_list, to_cm)
+    bad = sorted(set(failed) & set(needed))
+    if bad:
+        rest = [p for p in pair_list if not set(p) & set(bad)]
+        summary["failed_shapes"] = bad
+        summary["without_failed"] = summarize(errors, rest, to_cm) if rest else {"pairs": 0}
     summary.update(geodesics=geodesics, shapes=needed, data=str(data), maps=str(mapdir),
                    seconds=round(time.perf_counter() - t0, 2), **(extra or {}))
     if out is not None:
@@ -319,9 +333,11 @@ def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt
 
 def run_maps(run, groups: dict, refine: str | None = None) -> dict:
     """Map files of a fitted run: for each folder OUT of ``groups`` (OUT -> [(Y, X)]),
-    OUT/maps/Y__X.txt and OUT/refine.csv (what the refinement and the consensus did per
-    pair). All groups are computed together, so that each pair is computed once and the
-    consensus sees every pair. Returns {OUT: (OUT/maps, [refinement info per pair])}."""
+    OUT/maps/Y__X.txt (the final maps), OUT/generator/maps/Y__X.txt (the generator's own
+    maps, before refinement; only when there is a refinement) and OUT/refine.csv (what the
+    refinement and the consensus did per pair). All groups are computed together, so that
+    each pair is computed once and the consensus sees every pair. Returns {OUT: (OUT/maps,
+    [refinement info per pair], OUT/generator/maps or None)}."""
     run = open_run(run)
     run.require_finished()
     names = set(run.names())
@@ -331,16 +347,35 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
         raise GencorresError(f"{run.path} has no shape {', '.join(missing[:5])}: fit the "
                              "ground truth's meshes to evaluate them")
     refiner = _refiner(run, refine)
-    maps, infos = pipeline.pair_maps(run, every, refiner)
+    maps, infos, raw = pipeline.pair_maps(run, every, refiner)
     result = {}
     for out, pairs in groups.items():
         out = Path(out)
         pipeline.write_maps(maps, pairs, out / "maps")
         done = [infos[p] for p in pairs]
+        raw_dir = None
         if refiner.on:
             write_text(out / "refine.csv", pipeline.refine_csv(done))
-        result[out] = (out / "maps", done if refiner.on else [])
+            raw_dir = out / "generator" / "maps"
+            pipeline.write_maps(raw, pairs, raw_dir)
+        result[out] = (out / "maps", done if refiner.on else [], raw_dir)
     return result
+
+
+def _score_run_maps(run: Run, gt, made: tuple, pair_list: list, geodesics: str, out: Path,
+                    extra: dict) -> dict:
+    """Score a group of ``run_maps``: the final maps in ``out``, the generator's own maps
+    beside them (summary["generator"], files in out/generator), each also without the
+    pairs that touch a shape whose fit failed (summary["without_failed"])."""
+    mapdir, done, raw_dir = made
+    failed = set(run.failed())
+    summary = score(gt, mapdir, pair_list, geodesics, out, run.path.name,
+                    {"refinement": refinement_summary(done), **extra}, failed=failed)
+    if raw_dir is not None:
+        summary["generator"] = score(gt, raw_dir, pair_list, geodesics, out / "generator",
+                                     f"{run.path.name} (generator)", failed=failed)
+        write_json(out / "report.json", summary)
+    return summary
 
 
 def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
@@ -394,15 +429,28 @@ def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
         progress.message(f"{group.name}: {len(pairs)} pairs over {len(names)} shapes; "
                          f"geodesics: {geodesics}")
     made = run_maps(run, groups, refine)
-    results = {}
-    for group, pair_list in groups.items():
-        mapdir, done = made[group]
-        results[group.name] = score(gt, mapdir, pair_list, geodesics, group, run.path.name,
-                                    {"refinement": refinement_summary(done)})
-    write_json(out / "report.json", {k: {m: v[m] for m in ("mean_x100", "median_x100",
-                                                           "share_above_10")}
-                                     for k, v in results.items()})
+    results = {group.name: _score_run_maps(run, gt, made[group], pair_list, geodesics, group,
+                                           {})
+               for group, pair_list in groups.items()}
+    write_json(out / "report.json", {k: _headline(v) for k, v in results.items()})
     return results
+
+
+def _headline(summary: dict) -> dict:
+    """The numbers of a group's summary that RUN/eval/report.json keeps: mean, median and
+    share above 10 of the final maps, of the generator's, and both without failed fits."""
+    keys = ("pairs", "mean_x100", "median_x100", "share_above_10")
+    out = {m: summary[m] for m in keys}
+    for part in ("generator", "without_failed"):
+        if part in summary:
+            out[part] = {m: summary[part][m] for m in keys if m in summary[part]}
+    if "without_failed" in summary.get("generator", {}):
+        out["generator"]["without_failed"] = {
+            m: summary["generator"]["without_failed"][m]
+            for m in keys if m in summary["generator"]["without_failed"]}
+    if "failed_shapes" in summary:
+        out["failed_shapes"] = summary["failed_shapes"]
+    return out
 
 
 def evaluate_protocol(data, *, maps=None, model=None, shapes: str | None = None,
@@ -432,14 +480,11 @@ def evaluate_protocol(data, *, maps=None, model=None, shapes: str | None = None,
     if model is not None:
         run = open_run(model)
         out = Path(out) if out is not None else run.path / "eval" / "faust"
-        mapdir, done = run_maps(run, {out: pair_list}, refine)[out]
-        extra["refinement"] = refinement_summary(done)
-        label = run.path.name
-    else:
-        mapdir = Path(maps)
-        out = Path(out) if out is not None else mapdir / "eval"
-        label = mapdir.name
-    return score(data, mapdir, pair_list, geodesics, out, label, extra)
+        made = run_maps(run, {out: pair_list}, refine)[out]
+        return _score_run_maps(run, data, made, pair_list, geodesics, out, extra)
+    mapdir = Path(maps)
+    out = Path(out) if out is not None else mapdir / "eval"
+    return score(data, mapdir, pair_list, geodesics, out, mapdir.name, extra)
 
 
 def refinement_summary(done: list[dict]) -> dict:

@@ -172,8 +172,12 @@ def inspect(scans):
               help="Gaussian noise in metres [default: 0.003 with --points, else 0].")
 @click.option("--vertices", type=click.IntRange(500), default=5000, show_default=True,
               help="Approximate vertex count of each re-meshed body.")
+@click.option("--poses", type=click.Choice(["mild", "hard"]), default="mild", show_default=True,
+              help="mild: standing bodies in everyday poses, facing about the same way. "
+                   "hard: kneel, lunge, bend over, sit, lie, kick, arms crossed; builds from "
+                   "slim to heavy; any heading (the benchmark that real scans call for).")
 @click.option("--force", is_flag=True, help="Replace an earlier, different synthetic set.")
-def synth(out, n, seed, points, noise, vertices, force):
+def synth(out, n, seed, points, noise, vertices, poses, force):
     """Make a deformable-human collection with ground truth, offline, from `anny`.
 
     Writes the FAUST_r layout: OUT/off/NAME.off, OUT/corres/NAME.vts (1-based vertex per
@@ -185,6 +189,7 @@ def synth(out, n, seed, points, noise, vertices, force):
     from gencorres.synth import prepare_dir, synthesize
 
     resolved = {"n": n, "seed": seed, "points": points, "target_vertices": vertices,
+                "poses": poses,
                 "noise_m": noise if noise is not None else (0.003 if points else 0.0)}
     if prepare_dir(out, force, resolved) == "same":
         echo(f"{out} already holds this synthetic set ({plural(n, 'shape')}, seed {seed}); "
@@ -199,7 +204,7 @@ def synth(out, n, seed, points, noise, vertices, force):
 
     try:
         meta = synthesize(out, n, seed, points=points, noise=noise, target_vertices=vertices,
-                          progress=step)
+                          progress=step, poses=poses)
     finally:
         for b in bars:
             b.close()
@@ -245,12 +250,29 @@ def eval_group():
     folder holds report.json, pairs.csv, curve.png and worst_pairs.png."""
 
 
+def _score_line(s: dict) -> str:
+    line = (f"mean {s['mean_x100']:.2f}  median {s['median_x100']:.2f}  "
+            f"share > 10: {100 * s['share_above_10']:.1f}%")
+    return line + (f"  (mean {s['mean_cm']:.2f} cm)" if "mean_cm" in s else "")
+
+
 def _print_score(summary: dict):
-    line = (f"mean {summary['mean_x100']:.2f}  median {summary['median_x100']:.2f}  "
-            f"share > 10: {100 * summary['share_above_10']:.1f}%")
-    if "mean_cm" in summary:
-        line += f"  (mean {summary['mean_cm']:.2f} cm)"
-    echo(line)
+    gen = summary.get("generator")
+    echo(("  final maps:       " if gen else "") + _score_line(summary))
+    if gen:
+        echo("  generator's maps: " + _score_line(gen) + f"  ({summary['out']}/generator)")
+    if summary.get("failed_shapes"):
+        bad = summary["failed_shapes"]
+        rest = summary["without_failed"]
+        head = (f"  without the {plural(len(bad), 'shape')} whose fit failed "
+                f"({', '.join(bad[:6])}{' ...' if len(bad) > 6 else ''}): ")
+        if not rest.get("pairs"):
+            echo(head + "no pair left")
+        else:
+            gen_rest = (gen or {}).get("without_failed", {})
+            echo(head + f"{rest['pairs']} pairs, final mean {rest['mean_x100']:.2f}"
+                 + (f", generator's {gen_rest['mean_x100']:.2f}" if gen_rest.get("pairs")
+                    else ""))
     ref = summary.get("refinement") or {}
     if ref:
         echo(f"  ZoomOut refinement kept for {ref['zoomout_kept']} of {ref['pairs']} pairs"
@@ -510,7 +532,19 @@ def _fit_summary(out: Path, report: dict):
         if key in report:
             echo(f"  {label}: Chamfer {report[key]:.3f}% of height")
     echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
+    _warn_failed(report.get("failed") or {}, out)
     echo(f"  next: gencorres match A B a2b.txt --model {out}")
+
+
+def _warn_failed(failed: dict, out: Path):
+    """Name every shape whose fit failed, with why, on stderr."""
+    if not failed:
+        return
+    click.secho(f"warning: the template fit of {plural(len(failed), 'shape')} failed; their "
+                "maps are published but not to be trusted (details: "
+                f"{out}/stage2/report.json):", fg="yellow", err=True)
+    for name, why in failed.items():
+        click.secho(f"  {name}: {'; '.join(why)}", fg="yellow", err=True)
 
 
 # ----------------------------------------------------------------------------- match

@@ -62,9 +62,17 @@ _STAGE2 = {
     "template_faces": 12000,  # the template is simplified to this many faces
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     "max_residual": 0.5,  # quality test: mean distance to the input, in mean edge lengths
-    "min_coverage": 0.9,  # quality test: share of template vertices with a kept pair
-    "max_distortion": 0.12,  # quality test: mean |log edge-length ratio| from the template
+    "min_coverage": 0.6,  # quality test: share of template vertices with a kept pair
+    "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template
+    # quality test: geodesic distortion of the fit's map template -> input (sees a part of
+    # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
+    "max_geodesic": 0.06,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
+    # rigid restarts (the template turned about its axes): "doubt" where the best fit's
+    # geodesic distortion is above `doubt`, "always", or "off"
+    "hypotheses": "doubt",
+    "doubt": 0.05,
+    "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }
 

@@ -28,7 +28,7 @@ import numpy as np
 from gencorres import progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json
-from gencorres.geometry.mesh import closest_barycentric
+from gencorres.geometry.mesh import closest_barycentric, mean_edge_length
 from gencorres.io import read_shape, write_map
 from gencorres.run import Run
 
@@ -53,6 +53,8 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
     names = run.names()
     report = {"outputs_from": f"stage{stage}", "shapes": len(names),
               "template": run.template_name(),
+              # shapes whose template fit failed: their maps are not to be trusted
+              "failed": run.failed(),
               "seconds": timings}
     s1 = run.stage(1) / "report.json"
     if s1.is_file():
@@ -192,11 +194,12 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
     each replaced by the consensus of the paths through the other shapes
     (registration/synchronize.py).
 
-    Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done})."""
+    Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
+    generator's own map (n_Y,), before any refinement})."""
     from gencorres.geometry.nearest import Nearest
 
     pairs = list(dict.fromkeys(pairs))
-    cache, where, near, maps, infos = {}, {}, {}, {}, {}
+    cache, where, near, maps, infos, raw = {}, {}, {}, {}, {}, {}
     with progress.bar(len(pairs), "maps", unit="pair") as bar:
         for Y, X in pairs:
             for n in (Y, X):
@@ -206,23 +209,24 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
                 where[Y] = Located(*cache[Y][:3])
             if X not in near:
                 near[X] = Nearest(cache[X][0])
-            T, info = refiner(Y, cache[Y], X, cache[X],
-                              map_between(cache[Y], cache[X], where[Y], near[X]))
+            raw[(Y, X)] = map_between(cache[Y], cache[X], where[Y], near[X])
+            T, info = refiner(Y, cache[Y], X, cache[X], raw[(Y, X)])
             maps[(Y, X)] = T
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
     if not refiner.sync:
-        return maps, infos
+        return maps, infos, raw
     from gencorres.registration.synchronize import synchronize
 
     # the returned map's distortion (best = 0, T0, where no candidate was kept)
     cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
-    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost)
+    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost,
+                        avoid=set(run.failed()))
     for p, r in fixed.items():
         maps[p] = r["T"]
         infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
                                            "consistency_after")})
-    return maps, infos
+    return maps, infos, raw
 
 
 def write_maps(maps: dict, pairs: list, out: Path):
@@ -236,13 +240,15 @@ def write_maps(maps: dict, pairs: list, out: Path):
 def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     """A shape that is not an input of the run, in template topology (input frame):
     encoded by the implicit generator, the template carried to it along the latent line
-    (stage II), then, where stage III exists, the mesh generator's latent optimized to
-    regress that fit and then by Chamfer to the shape.
-    -> (generated vertices (n, 3), template faces (m, 3))"""
+    (stage II, with its hypotheses), then, where stage III exists, the mesh generator's
+    latent optimized to regress that fit and then by Chamfer to the shape.
+    -> (generated vertices (n, 3), template faces (m, 3), what the stage II fit failed of
+    the run's quality test, in words ([] when it passed))"""
     import torch
 
     from gencorres import config as config_mod
     from gencorres import stage2, stage3
+    from gencorres.registration.guided import Quality
     from gencorres.stage1 import encode_points, load_model
 
     norm = run.normalization()
@@ -253,10 +259,14 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
         V, F, z_t = t["V"], t["F"], t["z"]
     P, N = stage2.target_of(shape, norm)
     z = encode_points(model, P, c1["enc_points"], dev)
-    res, _ = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg["stage2"])
+    c2 = cfg["stage2"]
+    res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F)
     X = res.V
+    failures = Quality(c2["max_residual"], c2["min_coverage"], c2["max_distortion"],
+                       c2["max_geodesic"]).failures(res, mean_edge_length(V, F),
+                                                    info["geodesic"])
     if stage3.stage_done(run) is None:
-        return norm.to_input(X), F
+        return norm.to_input(X), F, failures
     from gencorres.geometry.nearest import Nearest
     from gencorres.models.mesh_generator import chamfer, generate_all
 
@@ -277,7 +287,7 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
             loss.backward()
             opt.step()
             bar.update(1)
-    return norm.to_input(generate_all(gen, zc.detach())[0]), F
+    return norm.to_input(generate_all(gen, zc.detach())[0]), F, failures
 
 
 @dataclass
@@ -322,13 +332,14 @@ def resolve_spec(run: Run, spec, label: str = "shape") -> Spec:
 
 
 def shape_for_match(run: Run, spec: Spec, device: str):
-    """A resolved shape: -> (input vertices, generated vertices, template faces, input
-    faces or None); a new shape is fitted to the run first."""
+    """A resolved shape: -> ((input vertices, generated vertices, template faces, input
+    faces or None), what its fit failed in words ([] if nothing)); a new shape is fitted to
+    the run first, a run shape's failures come from stage II's report."""
     if spec.name is not None:
-        return generated(run, spec.name)
+        return generated(run, spec.name), run.failed().get(spec.name, [])
     shape = spec.shape
     t0 = time.perf_counter()
-    Y, F = fit_new(run, shape, device, label=spec.key)
+    Y, F, failures = fit_new(run, shape, device, label=spec.key)
     log.info("%s fitted in %.1f s", spec.key, time.perf_counter() - t0)
-    return shape.V, Y, F, shape.F
+    return (shape.V, Y, F, shape.F), failures
 

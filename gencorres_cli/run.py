@@ -66,6 +66,16 @@ class Run:
             return json.loads(p.read_text())
         return None
 
+    def failed(self) -> dict:
+        """{name: [what its stage II fit failed, in words]} for the shapes whose template fit
+        failed the quality test even after every hypothesis: their maps are not to be
+        trusted. Empty before stage II has finished."""
+        r = self.stage_report(2) or {}
+        if "failed" in r:
+            return dict(r["failed"])
+        return {n: s.get("failures") or ["failed the quality test"]
+                for n, s in r.get("shapes", {}).items() if not s.get("passed", True)}
+
     def _continue_hint(self) -> str:
         return f"continue the fit with `gencorres fit SCANS --out {self.path} --resume`"
 

@@ -58,27 +58,73 @@ def target_of(shape, norm):
     return P, N
 
 
-def carry(model, dev, V, F, start, z0, z1, target, cfg: dict):
+def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
-    along the cfg["steps"] shapes decoded on the line z0 -> z1, onto ``target`` (points,
-    normals). Returns (ArapResult, number of undecodable path shapes)."""
-    from gencorres.registration.guided import guided_fit
+    onto ``target`` (points, normals; its faces ``target_faces``, None for a point cloud),
+    trying several hypotheses and keeping the one with the lowest ``hypothesis_score``:
+
+        path      the cfg["steps"] shapes decoded on the latent line z0 -> z1, one after
+                  the other (the paper's interpolation-guided fit)
+        direct    straight from the start (cfg["direct"])
+        turn1..   where the better of those is in doubt (its geodesic distortion above
+                  cfg["doubt"]; cfg["hypotheses"] = "always" tries them for every shape,
+                  "off" never): the template turned about its principal axes and moved
+                  onto the target rigidly (registration/guided.rigid_starts), then fitted
+
+    Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
+    score and geodesic distortion of each one tried, and the fits themselves under
+    "fits")."""
+    from gencorres.registration.arap import arap_icp
+    from gencorres.registration.guided import FINAL_SCHEDULE, guided_fit, rigid_starts
 
     T = cfg["steps"]
     path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
                           cfg["path_faces"], dev) for j in range(1, T + 1)]
     res, missing = guided_fit(V, F, start, path, target)
-    if cfg.get("direct", True):  # also straight from the start; keep the better fit
-        from gencorres.registration.arap import arap_icp
-        from gencorres.registration.guided import FINAL_SCHEDULE, fit_score
+    fits = {"path": res}
+    if cfg.get("direct", True):
+        fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
+    scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
+    best = min(scores, key=scores.get)
+    mode = cfg.get("hypotheses", "doubt")
+    if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.06)):
+        for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1):
+            fits[f"turn{k}"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
+                                        rigid=False)
+        scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
+        best = min(scores, key=scores.get)
+    if best != "path":
+        missing = 0
+    info = {"hypothesis": best, "geodesic": round(float(geo[best]), 5),
+            "scores": {k: round(float(v), 5) for k, v in scores.items()},
+            "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits}
+    if best != "path":
+        log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
+                 scores["path"])
+    return fits[best], missing, info
 
-        direct = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
-        edge = mean_edge_length(V, F)
-        s_direct, s_path = fit_score(direct, edge), fit_score(res, edge)
-        if s_direct < s_path:
-            log.info("the direct fit beats the path-guided one (%.3f < %.3f)", s_direct, s_path)
-            return direct, 0
-    return res, missing
+
+def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict):
+    """Lower is better, no ground truth: registration/guided.fit_score (how closely the
+    fit lies on the target, how much it stretched) plus cfg["geodesic_weight"] times the
+    geodesic distortion of the map template -> target that the fit gives
+    (geometry/geodesic.isometry_distortion: high where a part of the template landed on
+    the wrong part of the target). -> ({label: score}, {label: geodesic distortion})."""
+    from gencorres.geometry.geodesic import isometry_distortion
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.guided import fit_score
+
+    P = target[0]
+    edge = mean_edge_length(V, F)
+    labels = list(fits)
+    near = Nearest(P)
+    maps = [near(fits[k].V)[0] for k in labels]  # (n,) template vertex -> target vertex
+    area = None if target_faces is not None else surface_area(fits[labels[0]].V, F)
+    geo, _, _ = isometry_distortion(V, F, P, target_faces, maps, area_B=area)
+    w = cfg.get("geodesic_weight", 5.0)
+    scores = {k: fit_score(fits[k], edge) + w * g for k, g in zip(labels, geo, strict=True)}
+    return scores, dict(zip(labels, geo, strict=True))
 
 
 # ----------------------------------------------------------------------------- workers
@@ -137,11 +183,12 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     z1 = mu[names.index(name)]
     entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
     shape = read_shape(entry["source"], name)
-    res, missing = carry(W["model"], W["dev"], V, F, start, z0, z1,
-                         target_of(shape, W["norm"]), cfg)
+    res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
+                               target_of(shape, W["norm"]), cfg, shape.F)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
-            "seconds": time.perf_counter() - t0}
+            "hypothesis": info["hypothesis"], "geodesic": info["geodesic"],
+            "scores": info["scores"], "seconds": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -208,7 +255,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         V, F, z_t = t["V"], t["F"], t["z"]
     tmpl_name = run.template_name()
     _, names, mu, _, _ = load_model(run, device)
-    quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"])
+    quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
+                      cfg["max_geodesic"])
     edge = mean_edge_length(V, F)
     fits = st / "fits"
     t0 = time.perf_counter()
@@ -216,8 +264,13 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     def done(name):
         return (fits / f"{name}.npz").is_file()
 
-    def save(r: dict, route: str):  # a path with undecodable shapes fails too
-        r["passed"] = bool(quality.passes(_as_result(r), edge) and r["missing"] == 0)
+    def failures(r: dict) -> list[str]:  # a path with undecodable shapes fails too
+        out = quality.failures(_as_result(r), edge, r["geodesic"])
+        return out + ([f"{r['missing']} path shape(s) undecodable"] if r["missing"] else [])
+
+    def save(r: dict, route: str):
+        r["failures"] = failures(r)
+        r["passed"] = not r["failures"]
         stats = {k: v for k, v in r.items() if k != "X"} | {"route": route}
         write_npz(fits / f"{r['name']}.npz", X=r["X"], stats=json.dumps(stats))
 
@@ -261,7 +314,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     # the template fits itself
     if tmpl_name in names and not done(tmpl_name) and distributed.is_main():
         save({"name": tmpl_name, "parent": None, "X": V, "residual": 0.0, "coverage": 1.0,
-              "distortion": 0.0, "missing": 0, "seconds": 0.0}, "template")
+              "distortion": 0.0, "missing": 0, "hypothesis": "template", "geodesic": 0.0,
+              "scores": {}, "seconds": 0.0}, "template")
     distributed.barrier()
     # direct, interpolation-guided paths (several processes: each fits its share)
     jobs = distributed.shard([(n, None) for n in names if not done(n)])
@@ -288,8 +342,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                 jobs.append((n, names[path[-2] - 1]))
         for r in run_jobs(distributed.shard(jobs), "fallback paths"):
             old = stats[r["name"]]
-            r_ok = quality.passes(_as_result(r), edge) and r["missing"] == 0
-            if r_ok or r["residual"] < old["residual"] or old["missing"] > 0:
+            old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
+            if not failures(r) or r["scores"][r["hypothesis"]] < old_score or old["missing"]:
                 save(r, f"graph via {r['parent']}")
         distributed.barrier()
         stats = {n: _stats(fits / f"{n}.npz") for n in names}
@@ -335,7 +389,11 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
         idx, _ = Nearest(X)(norm.to_unit(shape.V))
         write_map(st / "maps" / f"{n}.txt", idx)
         s = stats[n]
-        per[n] = {k: s[k] for k in ("residual", "coverage", "distortion", "missing", "seconds",
-                                    "route", "passed")}
+        per[n] = {k: s.get(k) for k in ("residual", "coverage", "distortion", "geodesic",
+                                        "missing", "seconds", "route", "hypothesis", "scores",
+                                        "passed", "failures")}
+    hyp = [s["hypothesis"] for s in per.values() if s["hypothesis"]]
     return {"shapes": per, "passed": sum(s["passed"] for s in per.values()),
-            "total": len(per)}
+            "total": len(per), "failed": {n: s["failures"] for n, s in per.items()
+                                          if not s["passed"]},
+            "hypotheses_kept": {h: hyp.count(h) for h in sorted(set(hyp))}}

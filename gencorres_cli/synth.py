@@ -2,7 +2,9 @@
 
 Each shape: a random adult body (gender, age, muscle, weight, height, proportions) in a
 random plausible pose (limbs, spine and neck within joint limits; some large poses: arms
-up, squats, steps, reaches, twists), re-meshed on its own by quadric decimation to about
+up, squats, steps, reaches, twists; with ``poses="hard"``, what real users bring: kneeling,
+lunging, bending over, sitting, lying, kicking, arms crossed, builds from slim to heavy and
+any heading), re-meshed on its own by quadric decimation to about
 5k vertices (a random target per shape, vertex order shuffled), so no two shapes share
 connectivity or vertex positions. Ground truth comes from the decimation's own collapse
 record: every anny vertex knows the decimated vertex it collapsed into, and its ground-truth
@@ -46,6 +48,12 @@ from gencorres.io import write_off, write_ply, write_vts
 N_TEMPLATE_SAMPLES = 5000
 POSE_KINDS = ("relaxed", "arms_up", "squat", "step", "reach", "twist")
 POSE_PROBS = (0.30, 0.15, 0.15, 0.15, 0.15, 0.10)
+# `--poses hard`: what real users bring (kneeling, lunging, bending over, sitting, lying,
+# kicking, arms crossed against the chest), each body turned to any heading
+HARD_KINDS = ("kneel", "lunge", "bend", "sit", "lie", "kick", "arms_crossed", "arms_up",
+              "squat", "twist")
+HARD_PROBS = (0.12, 0.12, 0.12, 0.12, 0.10, 0.10, 0.10, 0.08, 0.07, 0.07)
+POSE_SETS = {"mild": (POSE_KINDS, POSE_PROBS), "hard": (HARD_KINDS, HARD_PROBS)}
 
 # phenotype ranges (anny's units: age 0.667 is 25 years, 1.0 is 90; adults from ~0.55)
 PHENOTYPE_RANGES = {
@@ -55,6 +63,15 @@ PHENOTYPE_RANGES = {
     "weight": (0.1, 0.9),
     "height": (0.1, 0.9),
     "proportions": (0.2, 0.8),
+}
+# `--poses hard` also spans builds from slim to heavy, short to tall
+HARD_PHENOTYPE_RANGES = {
+    "gender": (0.0, 1.0),
+    "age": (0.55, 1.0),
+    "muscle": (0.0, 1.0),
+    "weight": (0.0, 1.0),
+    "height": (0.0, 1.0),
+    "proportions": (0.0, 1.0),
 }
 
 
@@ -129,8 +146,33 @@ def _side(bone: str, side: str, rx: float, ry: float, rz: float) -> tuple[str, l
     return f"{bone}.R", [rx, -ry, -rz]
 
 
+def _hard_leg(rng, kind: str, lead: bool) -> tuple:
+    """(hip flexion, knee flexion, abduction, ankle) in degrees of one leg in a hard pose."""
+    abd, ankle = _u(rng, -4, 18), _u(rng, -15, 15)
+    if kind == "kneel":  # on both knees, or on one with the other foot forward
+        if lead and rng.random() < 0.5:
+            return _u(rng, 70, 95), _u(rng, 80, 100), abd, ankle
+        return _u(rng, -10, 15), _u(rng, 95, 125), abd, _u(rng, 20, 45)
+    if kind == "lunge":
+        if lead:
+            return _u(rng, 65, 95), _u(rng, 75, 110), abd, ankle
+        return _u(rng, -35, -15), _u(rng, 10, 60), abd, ankle
+    if kind == "sit":
+        return _u(rng, 75, 100), _u(rng, 75, 105), _u(rng, 0, 25), ankle
+    if kind == "kick":
+        if not lead:
+            return _u(rng, -10, 10), _u(rng, 0, 20), abd, ankle
+        if rng.random() < 0.5:  # forward
+            return _u(rng, 60, 100), _u(rng, 0, 35), _u(rng, -5, 15), ankle
+        return _u(rng, 0, 30), _u(rng, 0, 30), _u(rng, 45, 75), ankle  # sideways
+    if kind == "bend":
+        return _u(rng, 40, 75), _u(rng, 0, 25), abd, ankle
+    return _u(rng, -12, 30), _u(rng, 0, 35), abd, ankle  # lie, arms_crossed
+
+
 def sample_pose(rng: np.random.Generator, kind: str) -> dict:
-    """Joint angles {bone: rotation vector (degrees)} of one pose of the given kind."""
+    """Joint angles {bone: rotation vector (degrees)} of one pose of the given kind (one of
+    POSE_KINDS or HARD_KINDS)."""
     a: dict[str, list] = {}
     # arms: abduction raises the arm sideways (about -y for the left arm), flexion raises it
     # forward (about -x); elbows flex forward (about -x).
@@ -139,16 +181,33 @@ def sample_pose(rng: np.random.Generator, kind: str) -> dict:
             abd, flex = _u(rng, 95, 140), _u(rng, -10, 25)
         elif kind == "reach" and (side == "L") == (rng.random() < 0.6):
             abd, flex = _u(rng, -10, 30), _u(rng, 60, 110)
+        elif kind == "arms_crossed":
+            abd, flex = _u(rng, -10, 10), _u(rng, 60, 85)
+        elif kind in ("bend", "kick"):
+            abd, flex = _u(rng, -10, 50), _u(rng, 20, 100)
         else:
             abd, flex = _u(rng, -28, 35), _u(rng, -30, 45)
-        elbow = _u(rng, 0, 100) if kind != "arms_up" else _u(rng, 0, 40)
-        k, v = _side("upperarm01", side, -flex, -abd, _u(rng, -15, 15))
+        if kind == "arms_up":
+            elbow = _u(rng, 0, 40)
+        elif kind == "arms_crossed":
+            elbow = _u(rng, 100, 135)
+        else:
+            elbow = _u(rng, 0, 100)
+        if kind == "arms_crossed":  # raised forward, then swung in across the chest
+            from scipy.spatial.transform import Rotation
+
+            swing = _u(rng, 50, 80)
+            rv = (Rotation.from_euler("z", -swing, degrees=True)
+                  * Rotation.from_rotvec(np.radians([-flex, -abd, 0.0]))).as_rotvec()
+            k, v = _side("upperarm01", side, *np.degrees(rv))
+        else:
+            k, v = _side("upperarm01", side, -flex, -abd, _u(rng, -15, 15))
         a[k] = v
         k, v = _side("lowerarm01", side, -elbow, 0.0, 0.0)
         a[k] = v
     # legs: hip flexion forward is about -x, abduction outward about -y (left); knee about +x
     lead = "L" if rng.random() < 0.5 else "R"
-    for side in ("L", "R"):
+    for side in ("L", "R"):  # (the mild kinds draw in the order they always did)
         if kind == "squat":
             hip, abd, knee = _u(rng, 70, 105), _u(rng, 8, 25), _u(rng, 90, 125)
             ankle = _u(rng, -25, -10)
@@ -158,6 +217,8 @@ def sample_pose(rng: np.random.Generator, kind: str) -> dict:
             else:
                 hip, knee = _u(rng, -25, -8), _u(rng, 0, 30)
             abd, ankle = _u(rng, -3, 10), _u(rng, -15, 15)
+        elif kind in HARD_KINDS and kind not in POSE_KINDS:
+            hip, knee, abd, ankle = _hard_leg(rng, kind, side == lead)
         else:
             hip, abd, knee = _u(rng, -12, 30), _u(rng, -4, 18), _u(rng, 0, 35)
             ankle = _u(rng, -15, 15)
@@ -169,7 +230,12 @@ def sample_pose(rng: np.random.Generator, kind: str) -> dict:
         a[k] = v
     # spine (split over two joints): forward bend about +x, side bend about y, twist about z
     twist = _u(rng, -40, 40) if kind == "twist" else _u(rng, -15, 15)
-    bend = _u(rng, 10, 40) if kind in ("squat", "reach") else _u(rng, -10, 25)
+    if kind == "bend":
+        bend = _u(rng, 45, 80)
+    elif kind in ("squat", "reach", "sit", "kneel"):
+        bend = _u(rng, 10, 40)
+    else:
+        bend = _u(rng, -10, 25)
     side_bend = _u(rng, -15, 15)
     for bone in ("spine02", "spine04"):
         a[bone] = [bend / 2, side_bend / 2, twist / 2]
@@ -177,26 +243,57 @@ def sample_pose(rng: np.random.Generator, kind: str) -> dict:
     return a
 
 
+def body_rotation(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, dict]:
+    """The whole body's rotation (3, 3) in a hard set, and its parameters: any heading (yaw
+    about z); a lying body is also turned onto its back, front or side (90 degrees about x
+    or y), the others are tilted by up to 15 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    yaw = _u(rng, -180, 180)
+    if kind == "lie":
+        tilt = [0.0, 0.0]
+        tilt[int(rng.integers(2))] = float(rng.choice([-90.0, 90.0]))
+    else:
+        tilt = [_u(rng, -15, 15), _u(rng, -15, 15)]
+    R = (Rotation.from_euler("z", yaw, degrees=True)
+         * Rotation.from_euler("xy", tilt, degrees=True)).as_matrix()
+    return R, {"yaw_deg": round(yaw, 4), "tilt_xy_deg": [round(t, 4) for t in tilt]}
+
+
 # ----------------------------------------------------------------------------- one shape
 
 def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 5000,
-               points: bool = False, noise: float = 0.0) -> dict:
-    """One random body: returns arrays and the parameters that made it."""
+               points: bool = False, noise: float = 0.0, poses: str = "mild") -> dict:
+    """One random body: returns arrays and the parameters that made it. ``poses``: "mild"
+    (POSE_KINDS, headings within 20 degrees) or "hard" (HARD_KINDS, builds from slim to
+    heavy, any heading)."""
     import fast_simplification
 
+    if poses not in POSE_SETS:
+        raise GencorresError(f"--poses {poses!r}: choose from {', '.join(POSE_SETS)}")
     rng = np.random.default_rng([seed, index])
-    phenotype = {k: _u(rng, lo, hi) for k, (lo, hi) in PHENOTYPE_RANGES.items()}
-    kind = str(rng.choice(POSE_KINDS, p=POSE_PROBS))
+    ranges = PHENOTYPE_RANGES if poses == "mild" else HARD_PHENOTYPE_RANGES
+    phenotype = {k: _u(rng, lo, hi) for k, (lo, hi) in ranges.items()}
+    kinds, probs = POSE_SETS[poses]
+    kind = str(rng.choice(kinds, p=probs))
     angles = sample_pose(rng, kind)
-    yaw = _u(rng, -20, 20)
+    if poses == "mild":  # the mild sets as they always were (same seeds, same bodies)
+        yaw = _u(rng, -20, 20)
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        turn = {"yaw_deg": round(yaw, 4)}
+    else:
+        R, turn = body_rotation(rng, kind)
     shift = rng.uniform(-0.05, 0.05, size=3)
 
     V_rest = body.body_vertices(phenotype, None)
     height = float(np.ptp(V_rest[:, 2]))
     V = body.body_vertices(phenotype, angles)  # (nb, 3)
-    c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    V = V @ R.T + shift
+    if poses == "mild":
+        V = V @ R.T + shift
+    else:  # about the body's centre, so that a lying body stays near the origin
+        centre = V.mean(0)
+        V = (V - centre) @ R.T + centre + shift
 
     n_target = int(round(target_vertices * rng.uniform(0.92, 1.08)))
     P, Fd, collapses = fast_simplification.simplify(
@@ -226,7 +323,7 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
         "params": {"phenotype": {k: round(v, 6) for k, v in phenotype.items()},
                    "pose_kind": kind,
                    "joint_angles_deg": {k: [round(x, 4) for x in v] for k, v in angles.items()},
-                   "yaw_deg": round(yaw, 4), "translation_m": [round(float(t), 6) for t in shift],
+                   **turn, "translation_m": [round(float(t), 6) for t in shift],
                    "rest_height_m": round(height, 6), "vertices": int(len(P_new)),
                    "faces": int(len(F_new))},
     }
@@ -239,10 +336,12 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
 
 def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
                noise: float | None = None, target_vertices: int = 5000,
-               progress=None) -> dict:
+               progress=None, poses: str = "mild") -> dict:
     """Write a collection of ``n`` bodies to ``out_dir``; returns the meta dictionary."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
+    if poses not in POSE_SETS:
+        raise GencorresError(f"--poses {poses!r}: choose from {', '.join(POSE_SETS)}")
     if noise is None:
         noise = 0.003 if points else 0.0
     if noise < 0:
@@ -254,7 +353,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     meta = {
         "generator": f"gencorres {__version__} synth",
         "body_model": f"anny {body.anny_version}",
-        "units": "metres", "up_axis": "z", "seed": seed, "n": n,
+        "units": "metres", "up_axis": "z", "seed": seed, "n": n, "poses": poses,
         "inputs": "points/" if points else "off/",
         "points": points, "noise_m": noise, "target_vertices": target_vertices,
         "template_samples": int(len(body.samples)),
@@ -264,7 +363,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     t1 = time.perf_counter()
     for i in range(n):
         name = f"anny_{i:03d}"
-        shape = make_shape(body, seed, i, target_vertices, points, noise)
+        shape = make_shape(body, seed, i, target_vertices, points, noise, poses)
         write_off(out / "off" / f"{name}.off", shape["V"], shape["F"])
         if points:
             write_ply(out / "points" / f"{name}.ply", shape["points"], None, shape["normals"])
@@ -280,7 +379,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
 
 def prepare_dir(out, force: bool, options: dict) -> str:
     """Get ``out`` ready for a synthetic set made with ``options`` (n, seed, points,
-    noise_m, target_vertices): "new" (empty or missing), "replaced" (an earlier set removed,
+    noise_m, target_vertices, poses): "new" (empty or missing), "replaced" (an earlier set removed,
     with ``force``), or "same" (a finished set with these very options is already there and
     is kept). Any other content is refused, never deleted."""
     import json
@@ -304,6 +403,7 @@ def prepare_dir(out, force: bool, options: dict) -> str:
     if not (isinstance(old, dict) and "synth" in old.get("generator", "")):
         raise GencorresError(f"{out} is not empty and holds no synthetic set; choose another "
                              "folder")
+    old.setdefault("poses", "mild")  # sets made before --poses existed
     if all(old.get(k) == v for k, v in options.items()) and not force:
         return "same"
     if not force:

@@ -63,3 +63,49 @@ def geodesic_rows(V: np.ndarray, F: np.ndarray, sources: np.ndarray,
         finite_max = np.where(np.isfinite(D), D, -np.inf).max(axis=1, keepdims=True)
         D = np.where(np.isfinite(D), D, finite_max)
     return D
+
+
+def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10) -> np.ndarray:
+    """Geodesic distances on a point cloud: shortest paths on its symmetric k-nearest-
+    neighbour graph. V (n, 3), sources (s,) -> (s, n), unreachable points as in
+    ``geodesic_rows`` (the row's largest finite distance)."""
+    import scipy.sparse as sp
+
+    from gencorres.geometry.nearest import Nearest
+
+    n = len(V)
+    idx, dist = Nearest(V).knn(V, k + 1)  # (n, k + 1), itself first
+    G = sp.coo_matrix((dist[:, 1:].ravel(), (np.repeat(np.arange(n), k), idx[:, 1:].ravel())),
+                      shape=(n, n)).tocsr()
+    D = dijkstra(G.maximum(G.T), directed=False, indices=np.asarray(sources, dtype=np.int64))
+    if np.isinf(D).any():
+        finite_max = np.where(np.isfinite(D), D, -np.inf).max(axis=1, keepdims=True)
+        D = np.where(np.isfinite(D), D, finite_max)
+    return D
+
+
+def isometry_distortion(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray | None,
+                        maps: list, n_sources: int = 24, area_B: float | None = None):
+    """How far vertex maps A -> B are from isometries, from geodesics alone (no ground
+    truth). From ``n_sources`` farthest-point vertices s of A, for each map T (n_A,):
+
+        distortion(T) = mean over s, x of | d_A(s, x) / sqrt(area_A)
+                                           - d_B(T s, T x) / sqrt(area_B) |
+
+    A map that puts a part of A in the wrong place on B (an arm on the torso, the legs
+    crossed) tears points that are close on A far apart on B, however well the surfaces
+    overlap in space. B may be a point cloud (``FB`` None: geodesics on its kNN graph, and
+    ``area_B`` must be given, e.g. the area of a mesh fitted to it).
+    -> (distortion (c,), D_B (c, s, n_B): the rows d_B(T s, .) / sqrt(area_B),
+    s (s,): the source vertices of A)."""
+    from gencorres.geometry.mesh import farthest_points, surface_area
+
+    s = farthest_points(VA, n_sources)  # (s,)
+    a_A = np.sqrt(surface_area(VA, FA))
+    a_B = np.sqrt(area_B if area_B is not None else surface_area(VB, FB))
+    D_A = geodesic_rows(VA, FA, s) / a_A  # (s, n_A)
+    rows = np.concatenate([T[s] for T in maps])
+    D_B = (geodesic_rows(VB, FB, rows) if FB is not None else point_cloud_rows(VB, rows)) / a_B
+    D_B = D_B.reshape(len(maps), len(s), -1)  # (c, s, n_B)
+    dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])  # (c,)
+    return dist, D_B, s

@@ -26,16 +26,28 @@ FINAL_SCHEDULE = (50.0, 20.0, 8.0, 3.0, 1.0)
 @dataclass
 class Quality:
     """The test a fitted template must pass: residual (mean distance to the target, in units
-    of the template's mean edge length), coverage (share of vertices with a kept pair) and
-    distortion (mean |log edge-length ratio| from the template)."""
+    of the template's mean edge length), coverage (share of vertices with a kept pair),
+    distortion (mean |log edge-length ratio| from the template) and geodesic distortion of
+    the map template -> target that the fit gives (geometry/geodesic.isometry_distortion,
+    the one of the four that sees a part of the template on the wrong part of the target)."""
 
     max_residual: float = 0.5
-    min_coverage: float = 0.9
+    min_coverage: float = 0.6
     max_distortion: float = 0.25
+    max_geodesic: float = 0.06
 
-    def passes(self, r: ArapResult, edge: float) -> bool:
-        return (r.residual / edge <= self.max_residual and r.coverage >= self.min_coverage
-                and r.distortion <= self.max_distortion)
+    def failures(self, r: ArapResult, edge: float, geodesic: float) -> list[str]:
+        """What the fit fails, in words ([] when it passes)."""
+        out = []
+        if r.residual / edge > self.max_residual:
+            out.append(f"residual {r.residual / edge:.2f} > {self.max_residual} edge lengths")
+        if r.coverage < self.min_coverage:
+            out.append(f"coverage {r.coverage:.2f} < {self.min_coverage}")
+        if r.distortion > self.max_distortion:
+            out.append(f"stretch {r.distortion:.3f} > {self.max_distortion}")
+        if geodesic > self.max_geodesic:
+            out.append(f"geodesic distortion {geodesic:.3f} > {self.max_geodesic}")
+        return out
 
 
 def fit_score(r: ArapResult, edge: float) -> float:
@@ -43,6 +55,61 @@ def fit_score(r: ArapResult, edge: float) -> float:
     target, plus distortion. Used to choose between two fits of the same template to the
     same target."""
     return r.residual / edge + (1.0 - r.coverage) + r.distortion
+
+
+def box_rotations() -> np.ndarray:
+    """The 24 rotations of a box onto itself (signed permutation matrices of determinant
+    +1), identity first: (24, 3, 3)."""
+    from itertools import permutations, product
+
+    out = [np.eye(3)]
+    for perm in permutations(range(3)):
+        for signs in product((1.0, -1.0), repeat=3):
+            G = np.zeros((3, 3))
+            G[np.arange(3), perm] = signs
+            if np.linalg.det(G) > 0 and not np.allclose(G, np.eye(3)):
+                out.append(G)
+    return np.stack(out)
+
+
+def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2,
+                 min_angle: float = 30.0) -> list[np.ndarray]:
+    """Other rigid placements of the template, now at X (n, 3), on the target (points
+    (p, 3), normals (p, 3) or None): the template turned about its own principal axes by
+    each of the 24 rotations of a box (a body upside down, facing backwards, lying on its
+    side), each moved onto the target by rigid ICP; the ``keep`` best by a two-sided mean
+    distance, whose rotations differ from each other and from X's own by more than
+    ``min_angle`` degrees. For the cases where the fit from X itself may have fallen into
+    the wrong minimum. -> a list of (n, 3) starts, best first."""
+    from scipy.spatial.transform import Rotation
+
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.arap import kabsch, rigid_align
+
+    P, N = target
+    c = X.mean(0)
+    _, E = np.linalg.eigh(np.cov((X - c).T))  # (3, 3) principal axes, columns
+    E[:, 2] *= np.sign(np.linalg.det(E))
+    to_target, scale = Nearest(P), float(np.linalg.norm(np.ptp(P, axis=0)))
+    cap = 0.1 * scale  # distances beyond a tenth of the target's size all count the same
+    found = []  # (score, moved X, rotation from X)
+    for G in box_rotations()[1:]:
+        R = E @ G @ E.T
+        Xk = (X - c) @ R.T + P.mean(0)
+        Xk = rigid_align(Xk, to_target, 0.3 * scale, N)
+        d_xp = np.minimum(to_target(Xk)[1], cap).mean()
+        d_px = np.minimum(Nearest(Xk)(P)[1], cap).mean()
+        Rk, _ = kabsch(X, Xk)
+        found.append((d_xp + d_px, Xk, Rk))
+    found.sort(key=lambda f: f[0])
+    chosen, rots = [], [np.eye(3)]
+    for _, Xk, Rk in found:
+        if all(np.degrees(Rotation.from_matrix(Rk @ Q.T).magnitude()) > min_angle for Q in rots):
+            chosen.append(Xk)
+            rots.append(Rk)
+        if len(chosen) == keep:
+            break
+    return chosen
 
 
 def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,

@@ -29,7 +29,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from gencorres.geometry.mesh import surface_area
 from gencorres.geometry.nearest import nearest
 
 
@@ -148,8 +147,7 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     (each (n_A,)), from geodesics only (no ground truth). From ``n_sources`` farthest-point
     vertices s of A,
 
-        distortion(T) = mean over s, x of | d_A(s, x) / sqrt(area_A)
-                                           - d_B(T s, T x) / sqrt(area_B) |
+        distortion(T) = geodesic.isometry_distortion (how far T is from an isometry)
         moved(T)      = median over s of d_B(T0 s, T s) / sqrt(area_B)
 
     A candidate is out if it mirrors the shape where T0 does not: the left-right flip of a
@@ -167,16 +165,10 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     catches (docs/benchmarks.md).
 
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
-    from gencorres.geometry.geodesic import geodesic_rows
-    from gencorres.geometry.mesh import farthest_points
+    from gencorres.geometry.geodesic import isometry_distortion
 
-    s = farthest_points(VA, n_sources)  # (s,)
-    a_A, a_B = np.sqrt(surface_area(VA, FA)), np.sqrt(surface_area(VB, FB))
-    D_A = geodesic_rows(VA, FA, s) / a_A  # (s, n_A)
     maps = [T0, *candidates]
-    D_B = geodesic_rows(VB, FB, np.concatenate([T[s] for T in maps])) / a_B  # (c s, n_B)
-    D_B = D_B.reshape(len(maps), len(s), -1)  # (c, s, n_B)
-    dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])  # (c,)
+    dist, D_B, s = isometry_distortion(VA, FA, VB, FB, maps, n_sources)  # (c,), (c, s, n_B)
     moved = np.array([np.median(D_B[0][np.arange(len(s)), T[s]]) for T in maps])  # (c,)
     orient = np.array([orientation(FA, VB, FB, T) for T in maps])  # (c,)
     score = dist + moved

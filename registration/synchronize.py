@@ -85,12 +85,14 @@ def disagreement(X: np.ndarray, P: np.ndarray, diag: float) -> float:
 
 
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
-                min_via: int = 2) -> dict:
+                min_via: int = 2, avoid=()) -> dict:
     """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
     Intermediates C are the other names with both legs A - C and C - B among the maps
     (either direction), at most ``max_via`` of them (evenly spread over the sorted names);
-    with fewer than ``min_via`` the direct map is kept. Every composition uses the maps as
-    given, so the result does not depend on the order of the pairs.
+    with fewer than ``min_via`` the direct map is kept. Names in ``avoid`` (shapes whose
+    fit failed) are never intermediates: every path through one shares its wrong legs.
+    Every composition uses the maps as given, so the result does not depend on the order
+    of the pairs.
 
     ``cost``: (A, B) -> how unreliable each map is (its isometric distortion, from
     ``spectral.choose``). A path's cost is the sum of its legs' (a leg inverted from B -> A
@@ -112,7 +114,8 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     out = {}
     for A, B in maps:
         T_AB = maps[(A, B)]
-        via = [C for C in names if C not in (A, B) and legs.has(A, C) and legs.has(C, B)]
+        via = [C for C in names if C not in (A, B) and C not in avoid and legs.has(A, C)
+               and legs.has(C, B)]
         if len(via) > max_via:
             via = [via[i] for i in np.linspace(0, len(via) - 1, max_via).round().astype(int)]
         if len(via) < min_via:

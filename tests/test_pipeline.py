@@ -127,15 +127,29 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     # generator's, and the refined ones are at least as good on these shapes
     rows = (run / "eval" / "all_pairs" / "refine.csv").read_text().splitlines()
     assert rows[0].startswith("source,target,kept") and len(rows) == 16
-    # each map is the consensus of itself and the paths through the 4 other shapes
+    # each map is the consensus of itself and the paths through the other 4 shapes, except
+    # the shapes whose fit failed (every path through one shares its wrong legs)
+    from gencorres.run import Run
+
+    failed = set(Run(run).failed())
+    assert set(ours.get("failed_shapes", [])) == failed
     col = rows[0].split(",").index("via")
-    via = [r.split(",")[col] for r in rows[1:]]
-    assert set(via) == {"4"}, via
+    src, dst = rows[0].split(",").index("source"), rows[0].split(",").index("target")
+    for r in rows[1:]:
+        f = r.split(",")
+        assert int(f[col]) == len(set(ours["shapes"]) - {f[src], f[dst]} - failed), r
+    if failed:  # the errors are also given without the pairs that touch them
+        assert ours["without_failed"]["pairs"] == sum(
+            not set(p) & failed for p in make_pairs(sorted(ours["shapes"]), "190"))
+    # the generator's own maps are scored beside the refined ones
+    gen = ours["generator"]
+    assert gen["pairs"] == 15 and (run / "eval" / "all_pairs" / "generator" / "maps").is_dir()
     res = invoke("-q", "eval", run, "--gt", synth_set, "--refine", "none",
                  "--out", run / "eval_raw")
     assert res.exit_code == 0, res.output
     raw = json.loads((run / "eval_raw" / "all_pairs" / "report.json").read_text())
     assert not (run / "eval_raw" / "all_pairs" / "refine.csv").exists()
+    assert abs(raw["mean_x100"] - gen["mean_x100"]) < 1e-9  # the same maps
     print("all pairs, refined vs generator's maps:", ours["mean_x100"], raw["mean_x100"])
     assert ours["mean_x100"] <= raw["mean_x100"] * 1.02, (ours["mean_x100"], raw["mean_x100"])
 

@@ -104,3 +104,63 @@ def test_fallback_graph_goes_around_failed_nodes():
     assert path_to(pred, 1) == [0, 1]
     assert 2 not in path_to(pred, 3)[:-1]  # never through the failed node
     assert path_to(pred, 2)[-1] == 2  # the failed node itself is still reached
+
+
+def test_box_rotations_are_the_24_proper_ones():
+    from gencorres.registration.guided import box_rotations
+
+    G = box_rotations()
+    assert G.shape == (24, 3, 3) and np.allclose(G[0], np.eye(3))
+    assert np.allclose(np.einsum("kij,kil->kjl", G, G), np.eye(3)[None])  # orthogonal
+    assert np.allclose(np.linalg.det(G), 1.0)
+    assert len({tuple(g.ravel()) for g in G.round().astype(int)}) == 24
+
+
+def test_a_rigid_restart_finds_a_body_turned_around():
+    """The template facing the other way, lying on its side: ICP from where it stands does
+    not get there; one of the rigid restarts does (the same mesh, so the answer is known)."""
+    pytest.importorskip("anny")
+    import fast_simplification as fs
+    from scipy.spatial.transform import Rotation
+
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.arap import rigid_align
+    from gencorres.registration.guided import rigid_starts
+    from gencorres.synth import BodyModel
+
+    body = BodyModel(n_samples=10)
+    V, F = fs.simplify(body.V_rest.astype(np.float32), body.F.astype(np.int32),
+                       target_count=3000)
+    V, F = V.astype(np.float64), F.astype(np.int64)
+    R = Rotation.from_euler("zx", [180, 90], degrees=True).as_matrix()
+    T = (V - V.mean(0)) @ R.T + [0.1, 0.2, 0.0]
+    target = (T, vertex_normals(T, F))
+    height = np.ptp(V[:, 2])
+    stay = rigid_align(V.copy(), Nearest(T), 0.3 * height, target[1])
+    assert np.linalg.norm(stay - T, axis=1).mean() > 0.1 * height  # the wrong minimum
+    starts = rigid_starts(V, target)
+    err = [np.linalg.norm(X - T, axis=1).mean() / height for X in starts]
+    print("rigid restarts, mean vertex error / height:", np.round(err, 4))
+    assert len(starts) == 2 and min(err) < 0.01
+
+
+def test_isometry_distortion_is_zero_for_isometries_and_sees_a_torn_map():
+    pytest.importorskip("potpourri3d")
+    from gencorres.geometry.geodesic import isometry_distortion
+    from gencorres.geometry.mesh import surface_area
+
+    V, F = sphere(resolution=24)
+    V = V * np.array([1.0, 0.7, 1.6])
+    moved = V @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).T + 3.0
+    ident = np.arange(len(V))
+    # the upper half mirrored, the lower half in place: the map tears at the equator
+    from gencorres.geometry.nearest import nearest
+
+    torn = np.where(V[:, 2] > 0, nearest(V * [-1, -1, 1], V), ident)
+    d, D_B, s = isometry_distortion(V, F, moved, F, [ident, torn])
+    assert d[0] < 1e-9 and d[1] > 0.05, d
+    assert D_B.shape == (2, len(s), len(V))
+    # a point cloud (no faces): geodesics on its kNN graph, area given
+    d_pc, _, _ = isometry_distortion(V, F, moved, None, [ident, torn],
+                                     area_B=surface_area(V, F))
+    assert d_pc[0] < 0.03 and d_pc[1] > 3 * d_pc[0], d_pc

@@ -75,7 +75,8 @@ def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
     from gencorres.run import Run
 
     run = _copy_run(trained, tmp_path)
-    cfg = dict(config.resolve("quick")["stage2"], steps=2)
+    # the path alone: another hypothesis that fits well would make the fallback needless
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off")
     stage2.choose_template(Run(run), cfg)
     template = json.loads((run / "stage2" / "template.json").read_text())["source"]
     victim = next(f"e{k}" for k in range(4) if f"e{k}" != template)
@@ -93,3 +94,33 @@ def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
     assert report["fallback_tried"] >= 1
     assert report["shapes"][victim]["route"].startswith("graph via ")
     assert report["shapes"][victim]["missing"] == 0
+
+
+def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp_path):
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    run = _copy_run(trained, tmp_path)
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, hypotheses="always")
+    report = stage2.register(Run(run), cfg, workers=1)
+    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    for name, s in report["shapes"].items():
+        if name == template:
+            assert s["hypothesis"] == "template" and s["passed"]
+            continue
+        # the path, the direct fit and two rigid restarts were all tried and scored
+        assert set(s["scores"]) == {"path", "direct", "turn1", "turn2"}, s["scores"]
+        assert s["hypothesis"] == min(s["scores"], key=s["scores"].get)
+        assert s["geodesic"] >= 0 and s["passed"] == (not s["failures"])
+    assert sum(report["hypotheses_kept"].values()) == 4
+    assert set(report["failed"]) == {n for n, s in report["shapes"].items() if not s["passed"]}
+    # a stricter test fails every fit but the template's, and says why in words
+    strict = dict(cfg, max_geodesic=1e-9)
+    import shutil
+
+    shutil.rmtree(run / "stage2" / "fits")
+    (run / "stage2" / "report.json").unlink()
+    report = stage2.register(Run(run), dict(strict, hypotheses="off"), workers=1)
+    assert set(report["failed"]) == set(report["shapes"]) - {template}
+    assert all("geodesic distortion" in " ".join(w) for w in report["failed"].values())
+    assert Run(run).failed() == report["failed"]

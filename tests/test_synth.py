@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 
 from gencorres.dataset import gt_names, load_gt
+from gencorres.errors import GencorresError
 from gencorres.eval.protocol import ground_truth_map, make_pairs, score_pairs, summarize
 from gencorres.io import read_shape, read_vts
+from gencorres.synth import synthesize
 
 pytest.importorskip("anny")
 
 
 def test_same_seed_same_files(synth_set, tmp_path):
-    from gencorres.synth import synthesize
 
     synthesize(tmp_path / "again", 6, seed=0)
     cmp = filecmp.dircmp(synth_set, tmp_path / "again")
@@ -61,9 +62,7 @@ def test_ground_truth_floor_and_flipped_maps(synth_set):
 
 
 def test_synth_keeps_a_finished_set_and_never_deletes_foreign_files(tmp_path):
-    import json
 
-    from gencorres.errors import GencorresError
     from gencorres.synth import prepare_dir
 
     opts = {"n": 3, "seed": 0, "points": False, "noise_m": 0.0, "target_vertices": 5000}
@@ -84,3 +83,30 @@ def test_synth_keeps_a_finished_set_and_never_deletes_foreign_files(tmp_path):
     with pytest.raises(GencorresError, match="holds no synthetic set"):
         prepare_dir(out, True, opts)
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_hard_poses_are_hard_and_old_sets_read_as_mild(tmp_path):
+    """--poses hard: its own pose kinds, builds and headings, the truth still exact; a set
+    made before --poses existed counts as mild (kept, not remade)."""
+
+    from gencorres.synth import HARD_KINDS, POSE_KINDS, prepare_dir
+
+    meta = synthesize(tmp_path / "hard", 8, seed=5, poses="hard", target_vertices=2000)
+    kinds = {s["pose_kind"] for s in meta["shapes"].values()}
+    assert kinds <= set(HARD_KINDS) and kinds - set(POSE_KINDS), kinds
+    yaws = [abs(s["yaw_deg"]) for s in meta["shapes"].values()]
+    assert max(yaws) > 45  # any heading, not the mild +-20 degrees
+    for name in meta["shapes"]:
+        V = read_shape(tmp_path / "hard" / "off" / f"{name}.off").V
+        vts = read_vts(tmp_path / "hard" / "corres" / f"{name}.vts", len(V))
+        assert len(vts) == meta["template_samples"]
+    with pytest.raises(GencorresError, match="--poses"):
+        synthesize(tmp_path / "x", 1, poses="wild")
+    old = json.loads((tmp_path / "hard" / "meta.json").read_text())
+    old.pop("poses")
+    old["poses_was"] = "removed"
+    (tmp_path / "hard" / "meta.json").write_text(json.dumps(old))
+    opts = {"n": 8, "seed": 5, "points": False, "target_vertices": 2000, "noise_m": 0.0}
+    assert prepare_dir(tmp_path / "hard", False, dict(opts, poses="mild")) == "same"
+    with pytest.raises(GencorresError, match="another synthetic set"):
+        prepare_dir(tmp_path / "hard", False, dict(opts, poses="hard"))
