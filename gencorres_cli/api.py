@@ -263,7 +263,8 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
-    T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst))
+    T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst),
+                      doubt=bool(bad_A or bad_B))
     info["failed"] = {k: v for k, v in (("A", bad_A), ("B", bad_B)) if v}
     for k, v in info["failed"].items():
         log.warning("%s (%s): its template fit failed (%s); this map is not to be trusted",

@@ -66,7 +66,7 @@ _STAGE2 = {
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template
     # quality test: geodesic distortion of the fit's map template -> input (sees a part of
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
-    "max_geodesic": 0.06,
+    "max_geodesic": 0.10,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
     # rigid restarts (the template turned about its axes): "doubt" where the best fit's
     # geodesic distortion is above `doubt`, "always", or "off"
@@ -107,6 +107,13 @@ _MAPS = {
     "k_final": 100,  # the last basis size
     "step": 5,
     "check": True,  # choose between the candidates and the generator's map by geodesics
+    # a map from scratch (WKS functional map + ZoomOut; registration/spectral.from_scratch)
+    # where ours is in doubt ("doubt": its geodesic distortion above scratch_doubt, or a
+    # shape of the pair failed its fit), for every pair ("always"), or never ("off"); it
+    # replaces ours where it keeps orientation and is under scratch_ratio x as distorted
+    "scratch": "doubt",
+    "scratch_doubt": 0.05,
+    "scratch_ratio": 1.0,
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,

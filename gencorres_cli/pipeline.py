@@ -123,6 +123,14 @@ class Refiner:
                                             cfg_maps["step"]) for k in starts]
         self.k_max = int(cfg_maps["k_final"])
         self.check = bool(cfg_maps["check"])
+        self.scratch = cfg_maps.get("scratch", "doubt")
+        if self.scratch not in ("doubt", "always", "off"):
+            raise GencorresError(f"[maps] scratch = {self.scratch!r}: choose 'doubt', "
+                                 "'always' or 'off'")
+        self.scratch_doubt = float(cfg_maps.get("scratch_doubt", 0.05))
+        self.scratch_ratio = float(cfg_maps.get("scratch_ratio", 1.0))
+        k0 = min(20, self.k_max)  # the map from scratch: fitted at 20, then ZoomOut
+        self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
         self.max_vertices = int(cfg_maps["max_vertices"])
         self.bases: dict = {}
@@ -134,8 +142,10 @@ class Refiner:
             self.bases[key] = spectral.basis(V, F, k=self.k_max)
         return self.bases[key]
 
-    def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray):
-        """-> (the map to keep (n_A,), a dict saying what was done)."""
+    def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray,
+                 doubt: bool = False):
+        """-> (the map to keep (n_A,), a dict saying what was done). ``doubt``: a shape of
+        the pair failed its fit (a map from scratch is tried whatever the distortion)."""
         from gencorres.registration import spectral
 
         if not self.on:
@@ -154,7 +164,18 @@ class Refiner:
                 else "point cloud: first candidate, unchecked"}
         candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
         i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
-        return (candidates[i] if i >= 0 else T0), info
+        T = candidates[i] if i >= 0 else T0
+        info["scratch"] = False
+        if self.scratch == "always" or (self.scratch == "doubt" and (
+                doubt or info["distortion_after"] > self.scratch_doubt)):
+            T_new = spectral.from_scratch(VA, FA, A, VB, FB, B, self.scratch_ks)
+            keep, why = spectral.prefer(VA, FA, VB, FB, T, T_new, self.scratch_ratio)
+            info.update(scratch=keep, scratch_distortion=why["distortion"],
+                        scratch_orientation=why["orientation"])
+            if keep:
+                info.update(kept=True, distortion_after=why["distortion"])
+                T = T_new
+        return T, info
 
 
 def map_between(src: tuple, dst: tuple, located: Located | None = None,
@@ -176,6 +197,7 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
 
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
+                 "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after", "why")
 
 
@@ -199,6 +221,7 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
     from gencorres.geometry.nearest import Nearest
 
     pairs = list(dict.fromkeys(pairs))
+    failed = set(run.failed())
     cache, where, near, maps, infos, raw = {}, {}, {}, {}, {}, {}
     with progress.bar(len(pairs), "maps", unit="pair") as bar:
         for Y, X in pairs:
@@ -210,7 +233,8 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
             if X not in near:
                 near[X] = Nearest(cache[X][0])
             raw[(Y, X)] = map_between(cache[Y], cache[X], where[Y], near[X])
-            T, info = refiner(Y, cache[Y], X, cache[X], raw[(Y, X)])
+            T, info = refiner(Y, cache[Y], X, cache[X], raw[(Y, X)],
+                              doubt=Y in failed or X in failed)
             maps[(Y, X)] = T
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
@@ -220,8 +244,7 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
 
     # the returned map's distortion (best = 0, T0, where no candidate was kept)
     cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
-    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost,
-                        avoid=set(run.failed()))
+    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost, avoid=failed)
     for p, r in fixed.items():
         maps[p] = r["T"]
         infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",

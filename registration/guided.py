@@ -34,7 +34,7 @@ class Quality:
     max_residual: float = 0.5
     min_coverage: float = 0.6
     max_distortion: float = 0.25
-    max_geodesic: float = 0.06
+    max_geodesic: float = 0.10
 
     def failures(self, r: ArapResult, edge: float, geodesic: float) -> list[str]:
         """What the fit fails, in words ([] when it passes)."""
@@ -72,40 +72,54 @@ def box_rotations() -> np.ndarray:
     return np.stack(out)
 
 
-def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2,
-                 min_angle: float = 30.0) -> list[np.ndarray]:
+def rotation_samples() -> np.ndarray:
+    """Rotations spread over all of SO(3): those of a box (24) and of an icosahedron (60),
+    the ones they share once; every rotation lies within 45 degrees of one of them.
+    Identity first: (r, 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    out = list(box_rotations())
+    for R in Rotation.create_group("I").as_matrix():
+        if min(np.abs(R - Q).max() for Q in out) > 1e-6:
+            out.append(R)
+    return np.stack(out)
+
+
+def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float = 30.0,
+                 screen_points: int = 1500) -> list[np.ndarray]:
     """Other rigid placements of the template, now at X (n, 3), on the target (points
-    (p, 3), normals (p, 3) or None): the template turned about its own principal axes by
-    each of the 24 rotations of a box (a body upside down, facing backwards, lying on its
-    side), each moved onto the target by rigid ICP; the ``keep`` best by a two-sided mean
+    (p, 3), normals (p, 3) or None): the template turned about its centre by each of the
+    84 ``rotation_samples`` (a body facing another way, upside down, lying on its side),
+    each moved onto the target by rigid ICP (on ``screen_points`` farthest points of X,
+    then refined on all of them for the ones kept); the ``keep`` best by a two-sided mean
     distance, whose rotations differ from each other and from X's own by more than
     ``min_angle`` degrees. For the cases where the fit from X itself may have fallen into
     the wrong minimum. -> a list of (n, 3) starts, best first."""
     from scipy.spatial.transform import Rotation
 
+    from gencorres.geometry.mesh import farthest_points
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
 
     P, N = target
     c = X.mean(0)
-    _, E = np.linalg.eigh(np.cov((X - c).T))  # (3, 3) principal axes, columns
-    E[:, 2] *= np.sign(np.linalg.det(E))
+    sub = farthest_points(X, min(screen_points, len(X)))  # (q,)
     to_target, scale = Nearest(P), float(np.linalg.norm(np.ptp(P, axis=0)))
     cap = 0.1 * scale  # distances beyond a tenth of the target's size all count the same
-    found = []  # (score, moved X, rotation from X)
-    for G in box_rotations()[1:]:
-        R = E @ G @ E.T
-        Xk = (X - c) @ R.T + P.mean(0)
+    P_sub = P[farthest_points(P, min(screen_points, len(P)))]
+    found = []  # (score, rotation about c, translation)
+    for R in rotation_samples()[1:]:
+        Xk = (X[sub] - c) @ R.T + P.mean(0)
         Xk = rigid_align(Xk, to_target, 0.3 * scale, N)
         d_xp = np.minimum(to_target(Xk)[1], cap).mean()
-        d_px = np.minimum(Nearest(Xk)(P)[1], cap).mean()
-        Rk, _ = kabsch(X, Xk)
-        found.append((d_xp + d_px, Xk, Rk))
+        d_px = np.minimum(Nearest(Xk)(P_sub)[1], cap).mean()
+        Rk, tk = kabsch(X[sub], Xk)
+        found.append((d_xp + d_px, Rk, tk))
     found.sort(key=lambda f: f[0])
     chosen, rots = [], [np.eye(3)]
-    for _, Xk, Rk in found:
+    for _, Rk, tk in found:
         if all(np.degrees(Rotation.from_matrix(Rk @ Q.T).magnitude()) > min_angle for Q in rots):
-            chosen.append(Xk)
+            chosen.append(rigid_align(X @ Rk.T + tk, to_target, 0.3 * scale, N))
             rots.append(Rk)
         if len(chosen) == keep:
             break

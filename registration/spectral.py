@@ -125,6 +125,113 @@ def zoomout(A: Basis, B: Basis, Pi, ks: list | None = None) -> np.ndarray:
     return T
 
 
+# ----------------------------------------------------------------------------- maps from scratch
+
+def wks(b: Basis, n_energies: int = 100, sigma_steps: float = 7.0) -> np.ndarray:
+    """Wave-kernel signatures (Aubry et al. 2011) of a shape from its basis: at log-energies
+    e spread over [log lambda_1, log lambda_k],
+        WKS(x, e) = sum_i phi_i(x)^2 exp(-(e - log lambda_i)^2 / 2 sigma^2) / sum_i (same)
+    with sigma = sigma_steps energy steps, each column scaled to unit M-norm.
+    -> (n, n_energies)."""
+    lam = np.maximum(b.evals[1:], 1e-12)  # (k-1,) the constant eigenvector carries nothing
+    Phi = b.Phi[:, 1:]
+    log_l = np.log(lam)
+    e = np.linspace(log_l[0], log_l[-1], n_energies)  # (q,)
+    sigma = sigma_steps * (e[1] - e[0])
+    G = np.exp(-(e[None, :] - log_l[:, None]) ** 2 / (2 * sigma ** 2))  # (k-1, q)
+    D = (Phi ** 2) @ G / G.sum(0)[None]  # (n, q)
+    return D / np.sqrt((b.M[:, None] * D ** 2).sum(0))[None]
+
+
+def face_gradients(V: np.ndarray, F: np.ndarray, U: np.ndarray):
+    """Per-face gradients of piecewise-linear functions U (n, k) on the mesh (V, F):
+    grad u = (1 / 2A) N x sum_i u_i e_i over each face's vertices i, e_i its opposite edge.
+    -> (gradients (m, 3, k), unit face normals (m, 3), face areas (m,))."""
+    P = V[F]  # (m, 3, 3)
+    E = np.stack([P[:, 2] - P[:, 1], P[:, 0] - P[:, 2], P[:, 1] - P[:, 0]], axis=1)  # (m,3,3)
+    Nf = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])  # (m, 3)
+    dbl = np.maximum(np.linalg.norm(Nf, axis=1), 1e-30)  # 2A
+    Nf = Nf / dbl[:, None]
+    NxE = np.cross(Nf[:, None, :], E)  # (m, 3, 3)
+    grad = np.einsum("mic,mik->mck", NxE, U[F]) / dbl[:, None, None]  # (m, 3, k)
+    return grad, Nf, dbl / 2
+
+
+def orientation_operators(V: np.ndarray, F: np.ndarray, b: Basis, D: np.ndarray, k: int):
+    """For each descriptor d (column of D (n, q)), the operator g -> <N x grad d, grad g>
+    in the first k basis functions (Ren et al. 2018): an orientation-preserving map C
+    commutes with it (C O_B = O_A C), a mirror map anticommutes. -> (q, k, k)."""
+    Phi = b.Phi[:, :k]
+    gPhi, Nf, area = face_gradients(V, F, Phi)  # (m, 3, k)
+    gD, _, _ = face_gradients(V, F, D)  # (m, 3, q)
+    rot = np.cross(Nf[:, :, None], gD, axis=1)  # (m, 3, q) N x grad d
+    w = area / area.sum()  # (m,) the unit-area shape's face weights
+    Phi_f = Phi[F].mean(1) * w[:, None]  # (m, k)
+    h = np.einsum("mcq,mck->qmk", rot, gPhi)  # (q, m, k)
+    return np.einsum("mi,qmj->qij", Phi_f, h)  # (q, k, k)
+
+
+def resolvent_mask(lam_A: np.ndarray, lam_B: np.ndarray, gamma: float = 0.5) -> np.ndarray:
+    """The Laplacian-commutativity weights of C (k_A, k_B) in the resolvent form of Ren et
+    al. (2019): |R(lam_A_i) - R(lam_B_j)|^2 with R(x) = 1 / (x^gamma - i) on spectra divided
+    by their common largest value; bounded, unlike (lam_A_i - lam_B_j)^2, and zero on the
+    same pairs. -> (k_A, k_B)."""
+    scale = max(np.abs(lam_A).max(), np.abs(lam_B).max(), 1e-12)
+    ga, gb = (np.abs(lam_A) / scale) ** gamma, (np.abs(lam_B) / scale) ** gamma
+    re_a, im_a = ga / (ga ** 2 + 1), 1 / (ga ** 2 + 1)
+    re_b, im_b = gb / (gb ** 2 + 1), 1 / (gb ** 2 + 1)
+    return (re_a[:, None] - re_b[None]) ** 2 + (im_a[:, None] - im_b[None]) ** 2
+
+
+def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int = 50,
+                   w_descr: float = 1.0, w_lap: float = 0.1, w_dcomm: float = 0.3,
+                   w_orient: float = 3.0) -> np.ndarray:
+    """A functional map C (k, k) B -> A from nothing but the two shapes: WKS descriptors
+    preserved (C b = a), commuting with the Laplacians (C Lambda_B = Lambda_A C, in the
+    resolvent form), with the descriptors' multiplication operators and with their
+    orientation operators (so that the map is not the left-right mirror image that
+    intrinsic descriptors alone cannot tell from the right one). All four terms are
+    quadratic in C: one least-squares solve over its k^2 entries, each term scaled to the
+    same mean curvature before its weight is applied. The recipe is pyFM's; the weights were
+    chosen on 15 pairs of a hard synthetic set (docs/benchmarks.md, "Maps from scratch").
+
+    (n_A, 3), (m_A, 3), Basis, ... -> C (k, k)."""
+    k = min(k, A.Phi.shape[1], B.Phi.shape[1])
+    DA = wks(A, 2 * n_descr)[:, ::2]  # (n_A, q)
+    DB = wks(B, 2 * n_descr)[:, ::2]
+    a = A.project(DA)[:k]  # (k, q)
+    bb = B.project(DB)[:k]
+    Id = np.eye(k)
+
+    def normalized(H):  # (k^2, k^2) -> unit mean diagonal
+        return H / max(np.trace(H) / len(H), 1e-30)
+
+    # c = C.ravel(); C X -> kron(I, X^T) c; X C -> kron(X, Id) c
+    K = np.kron(Id, bb.T)  # (k q, k^2)
+    H_d = K.T @ K
+    s_d = max(np.trace(H_d) / len(H_d), 1e-30)
+    H = w_descr * H_d / s_d
+    rhs = w_descr * K.T @ a.ravel() / s_d
+    H += w_lap * normalized(np.diag(resolvent_mask(A.evals[:k], B.evals[:k]).ravel()))
+    PA, PB = A.Phi[:, :k], B.Phi[:, :k]
+    H_c = np.zeros_like(H)
+    for d_A, d_B in zip(DA.T, DB.T, strict=True):  # multiplication operators
+        X_A = PA.T @ ((A.M * d_A)[:, None] * PA)
+        X_B = PB.T @ ((B.M * d_B)[:, None] * PB)
+        R = np.kron(Id, X_B.T) - np.kron(X_A, Id)
+        H_c += R.T @ R
+    H += w_dcomm * normalized(H_c)
+    if w_orient > 0:
+        H_o = np.zeros_like(H)
+        O_A = orientation_operators(VA, FA, A, DA, k)
+        O_B = orientation_operators(VB, FB, B, DB, k)
+        for oa, ob in zip(O_A, O_B, strict=True):
+            R = np.kron(Id, ob.T) - np.kron(oa, Id)
+            H_o += R.T @ R
+        H += w_orient * normalized(H_o)
+    return np.linalg.solve(H + 1e-9 * np.eye(k * k), rhs).reshape(k, k)
+
+
 def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -> float:
     """How much a vertex map A -> B keeps the orientation of A's triangles: the mean sign of
     <(B[T b] - B[T a]) x (B[T c] - B[T a]), normals of B at T a, T b, T c> over the faces
@@ -183,3 +290,30 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
             "orientation_before": float(orient[0]), "orientation_after": float(orient[best]),
             "candidate": best - 1}
     return (best - 1 if kept else -1), info
+
+
+def from_scratch(VA, FA, A: Basis, VB, FB, B: Basis, ks: list | None = None) -> np.ndarray:
+    """A vertex map A -> B that owes nothing to a generator: ``descriptor_map`` at the
+    first basis size of ``ks`` (default ``schedule(20, 20)``), then ZoomOut along ``ks``.
+    The map a user could make without us; ``prefer`` decides when it replaces ours.
+    -> (n_A,) int64."""
+    ks = ks or schedule(20, 20)
+    C = descriptor_map(VA, FA, A, VB, FB, B, k=ks[0])
+    return zoomout(A, B, pointwise(A, B, C), ks)
+
+
+def prefer(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray,
+           T_new: np.ndarray, ratio: float = 1.0, n_sources: int = 24) -> tuple[bool, dict]:
+    """Whether ``T_new`` (a map from scratch) should replace ``T`` (the generator's map or
+    its refinement): it must keep orientation (``orientation`` at least 0.2: intrinsic
+    descriptors cannot tell a body from its mirror image) and be less distorted than
+    ``ratio`` times T's distortion (geodesic.isometry_distortion); no ground truth.
+    -> (replace?, {"distortion": T_new's, "orientation": T_new's})."""
+    from gencorres.geometry.geodesic import isometry_distortion
+
+    dist, _, _ = isometry_distortion(VA, FA, VB, FB, [T, T_new], n_sources)
+    orient = orientation(FA, VB, FB, T_new)
+    keep = bool(orient >= 0.2 and dist[1] < ratio * dist[0])
+    return keep, {"distortion": float(dist[1]), "orientation": float(orient),
+                  "distortion_kept": float(dist[0])}
+

@@ -146,3 +146,44 @@ def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
     monkeypatch.undo()
     T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0)
     assert info["kept"] and (T == perm).mean() > max(0.95, (T0 == perm).mean())
+
+
+def test_a_map_from_scratch_finds_the_isometry_and_not_its_mirror():
+    """No generator, no start: WKS descriptors, the Laplacian, and the orientation term
+    recover the map between a mirror-symmetric body and its moved, renumbered copy, where
+    descriptors alone could as well give the left-right mirror map."""
+    pytest.importorskip("anny")
+    import fast_simplification as fs
+
+    from gencorres.synth import BodyModel
+
+    body = BodyModel(n_samples=10)
+    V, F = fs.simplify(body.V_rest.astype(np.float32), body.F.astype(np.int32),
+                       target_count=4000)
+    V, F = V.astype(np.float64), F.astype(np.int64)
+    V_B, F_B, perm = moved_copy(V, F, seed=3)
+    A, B = spectral.basis(V, F, 60), spectral.basis(V_B, F_B, 60)
+    T = spectral.from_scratch(V, F, A, V_B, F_B, B, spectral.schedule(20, 20, 60, 5))
+    height = np.ptp(V[:, 2])
+    err = np.linalg.norm(V_B[T] - V_B[perm], axis=1) / height  # (n,)
+    mirror = np.argmin(np.linalg.norm(V[:, None] * [-1, 1, 1] - V[None], axis=2), axis=1)
+    err_mirror = np.linalg.norm(V_B[T] - V_B[perm[mirror]], axis=1) / height
+    print(f"from scratch: mean error {err.mean():.4f} of the height, "
+          f"against the mirror map {err_mirror.mean():.4f}")
+    assert err.mean() < 0.02 and err_mirror.mean() > 0.05
+    assert spectral.orientation(F, V_B, F_B, T) > 0.5
+    # it replaces a map with a torn part, and not the right map
+    torn = perm.copy()
+    torn[V[:, 2] > np.median(V[:, 2])] = perm[mirror][V[:, 2] > np.median(V[:, 2])]
+    assert spectral.prefer(V, F, V_B, F_B, torn, T)[0]
+    assert not spectral.prefer(V, F, V_B, F_B, perm, perm[mirror])[0]  # the mirror is out
+
+
+def test_wks_is_an_intrinsic_unit_norm_signature():
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    A, B = spectral.basis(V, F, 30), spectral.basis(V_B, F_B, 30)
+    DA, DB = spectral.wks(A, 20), spectral.wks(B, 20)
+    assert DA.shape == (len(V), 20)
+    assert np.allclose((A.M[:, None] * DA ** 2).sum(0), 1.0)
+    assert np.abs(DA - DB[perm]).max() < 1e-6 * np.abs(DA).max()  # the same at each point
