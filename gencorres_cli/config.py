@@ -72,6 +72,8 @@ _STAGE2 = {
     # geodesic distortion is above `doubt`, "always", or "off"
     "hypotheses": "doubt",
     "doubt": 0.05,
+    # in doubt, also start from a map from scratch (WKS functional map; meshes only)
+    "spectral": True,
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }

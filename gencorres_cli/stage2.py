@@ -68,8 +68,12 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
         direct    straight from the start (cfg["direct"])
         turn1..   where the better of those is in doubt (its geodesic distortion above
                   cfg["doubt"]; cfg["hypotheses"] = "always" tries them for every shape,
-                  "off" never): the template turned about its principal axes and moved
-                  onto the target rigidly (registration/guided.rigid_starts), then fitted
+                  "off" never): the template turned about its centre and moved onto the
+                  target rigidly (registration/guided.rigid_starts), then fitted
+        spectral  in doubt too, where the target is a mesh: each template vertex placed
+                  where a map from scratch sends it (registration/spectral.from_scratch:
+                  intrinsic, so it knows which limb is which whatever the pose), then
+                  fitted (skipped where that map reverses orientation)
 
     Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
     score and geodesic distortion of each one tried, and the fits themselves under
@@ -91,6 +95,11 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
         for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1):
             fits[f"turn{k}"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                         rigid=False)
+        X0 = spectral_start(V, F, target[0], target_faces) if cfg.get("spectral", True) \
+            else None
+        if X0 is not None:
+            fits["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
+                                        rigid=False)
         scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
         best = min(scores, key=scores.get)
     if best != "path":
@@ -102,6 +111,32 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
         log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
                  scores["path"])
     return fits[best], missing, info
+
+
+_BASES: dict = {}  # the template's Laplacian basis, computed once per process
+
+
+def spectral_start(V, F, P, PF, k: int = 100):
+    """The template's vertices V (n, 3) placed on the target mesh (P, PF) where a map from
+    scratch sends them (registration/spectral.from_scratch), or None where the target is a
+    point cloud, the eigensolver fails, or the map reverses orientation. -> (n, 3) or None."""
+    from gencorres.registration import spectral
+
+    if PF is None:
+        return None
+    try:
+        key = (V.shape, float(V.sum()), float(V[:, 0] @ V[:, 1]))
+        if key not in _BASES:
+            _BASES.clear()
+            _BASES[key] = spectral.basis(V, F, k)
+        A, B = _BASES[key], spectral.basis(P, PF, k)
+    except spectral.SpectralError as exc:
+        log.info("no spectral start (%s)", exc)
+        return None
+    T = spectral.from_scratch(V, F, A, P, PF, B, spectral.schedule(20, 20, k, 5))
+    if spectral.orientation(F, P, PF, T) < 0.2:
+        return None
+    return P[T]
 
 
 def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict):

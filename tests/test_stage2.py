@@ -108,9 +108,11 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
         if name == template:
             assert s["hypothesis"] == "template" and s["passed"]
             continue
-        # the path, the direct fit and two rigid restarts were all tried and scored
-        assert set(s["scores"]) == {"path", "direct", "turn1", "turn2"}, s["scores"]
-        assert s["hypothesis"] == min(s["scores"], key=s["scores"].get)
+        # the path, the direct fit, two rigid restarts and (where the map from scratch keeps
+        # orientation) the spectral start were all tried and scored
+        tried = {"path", "direct", "turn1", "turn2"}
+        assert tried <= set(s["scores"]) <= tried | {"spectral"}, s["scores"]
+        assert s["scores"][s["hypothesis"]] == min(s["scores"].values())
         assert s["geodesic"] >= 0 and s["passed"] == (not s["failures"])
     assert sum(report["hypotheses_kept"].values()) == 4
     assert set(report["failed"]) == {n for n, s in report["shapes"].items() if not s["passed"]}
