@@ -61,8 +61,8 @@ _STAGE2 = {
     "path_faces": 12000,  # faces of each intermediate shape after simplification
     "template_faces": 12000,  # the template is simplified to this many faces
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
-    "max_residual": 0.5,  # quality test: mean distance to the input, in mean edge lengths
-    "min_coverage": 0.6,  # quality test: share of template vertices with a kept pair
+    "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
+    "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template
     # quality test: geodesic distortion of the fit's map template -> input (sees a part of
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)

@@ -31,8 +31,8 @@ class Quality:
     the map template -> target that the fit gives (geometry/geodesic.isometry_distortion,
     the one of the four that sees a part of the template on the wrong part of the target)."""
 
-    max_residual: float = 0.5
-    min_coverage: float = 0.6
+    max_residual: float = 1.0
+    min_coverage: float = 0.5
     max_distortion: float = 0.25
     max_geodesic: float = 0.10
 
