@@ -531,6 +531,10 @@ def _fit_summary(out: Path, report: dict):
                        ("stage3_chamfer_pct_height", "stage III fit")):
         if key in report:
             echo(f"  {label}: Chamfer {report[key]:.3f}% of height")
+    hyp = report.get("stage2_hypotheses")
+    if hyp:
+        echo("  stage II fits kept: " + ", ".join(f"{k} {v}" for k, v in sorted(
+            hyp.items(), key=lambda kv: -kv[1])) + f" (per shape: {out}/stage2/report.json)")
     echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
     _warn_failed(report.get("failed") or {}, out)
     echo(f"  next: gencorres match A B a2b.txt --model {out}")

@@ -56,6 +56,9 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
               # shapes whose template fit failed: their maps are not to be trusted
               "failed": run.failed(),
               "seconds": timings}
+    r2 = run.stage_report(2) or {}
+    if r2.get("hypotheses_kept"):  # which stage II hypothesis won, how often
+        report["stage2_hypotheses"] = r2["hypotheses_kept"]
     s1 = run.stage(1) / "report.json"
     if s1.is_file():
         report["stage1_chamfer_pct_height"] = json.loads(s1.read_text())[

@@ -268,3 +268,33 @@ def test_fit_refuses_bad_files_before_any_work(synth_set, tmp_path):
     msg = str(res.exception)
     assert all(n in msg for n in ("cut.off", "empty.off", "nan.npy")), msg
     assert not (run / "stage1").exists()
+
+
+def test_a_failed_fit_is_named_by_fit_match_and_eval(fitted, synth_set, tmp_path):
+    """A shape whose stage II fit failed: `fit` names it with the reason, `match` says so
+    for a pair that has it, `eval` gives the errors with and without it."""
+    import gencorres
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    template = json.loads((run / "report.json").read_text())["template"]
+    victim = next(n for n in sorted(json.loads((run / "stage2" / "report.json").read_text())[
+        "shapes"]) if n != template)
+    why = ["geodesic distortion 0.300 > 0.1"]
+    for f in (run / "stage2" / "report.json", run / "report.json"):
+        r = json.loads(f.read_text())
+        r["failed"] = {victim: why}
+        f.write_text(json.dumps(r))
+    res = CliRunner().invoke(cli, ["fit", str(synth_set / "off"), "--out", str(run)])
+    assert res.exit_code == 0, res.output
+    assert "the template fit of 1 shape failed" in res.output
+    assert f"{victim}: geodesic distortion 0.300" in res.output
+    other = next(n for n in ("anny_000", "anny_001") if n != victim)
+    _, info = gencorres.match(run, victim, other, refine="none", return_info=True)
+    assert info["failed"] == {"A": why}
+    _, info = gencorres.match(run, other, template, refine="none", return_info=True)
+    assert info["failed"] == {}
+    t2a = gencorres.evaluate(run, synth_set, refine="none", pairs="template",
+                             out=tmp_path / "ev")["template_to_all"]
+    assert t2a["failed_shapes"] == [victim] and t2a["pairs"] == 5
+    assert t2a["without_failed"]["pairs"] == 4
