@@ -32,8 +32,8 @@ log = logging.getLogger("gencorres")
 
 # ----------------------------------------------------------------------------- helpers
 
-def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
-    """The surface f(x, z) = 0 as (points (p,3), normals (p,3)) in the normalized frame, or
+def decode_mesh(model, z: np.ndarray, grid: int, faces: int, dev):
+    """The surface f(x, z) = 0 as a mesh (V (p,3), F (m,3)) in the normalized frame, or
     None when the latent has no surface."""
     import torch
 
@@ -41,8 +41,14 @@ def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
     from gencorres.models.regularizers import decoder_as_numpy
 
     zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
-    mesh = extract_surface(decoder_as_numpy(model.decoder, zt), resolution=grid,
+    return extract_surface(decoder_as_numpy(model.decoder, zt), resolution=grid,
                            target_faces=faces)
+
+
+def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
+    """The surface f(x, z) = 0 as (points (p,3), normals (p,3)) in the normalized frame, or
+    None when the latent has no surface."""
+    mesh = decode_mesh(model, z, grid, faces, dev)
     if mesh is None:
         return None
     V, F = mesh
@@ -70,10 +76,11 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
                   cfg["doubt"]; cfg["hypotheses"] = "always" tries them for every shape,
                   "off" never): the template turned about its centre and moved onto the
                   target rigidly (registration/guided.rigid_starts), then fitted
-        spectral  in doubt too, where the target is a mesh: each template vertex placed
-                  where a map from scratch sends it (registration/spectral.from_scratch:
-                  intrinsic, so it knows which limb is which whatever the pose), then
-                  fitted (skipped where that map reverses orientation)
+        spectral  in doubt too: each template vertex placed where a map from scratch
+                  sends it (registration/spectral.from_scratch: intrinsic, so it knows
+                  which limb is which whatever the pose) on the target mesh, or, for a
+                  point cloud, on the generator's own surface at z1, then fitted to the
+                  target (skipped where that map reverses orientation)
 
     Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
     score and geodesic distortion of each one tried, and the fits themselves under
@@ -95,8 +102,11 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
         for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1):
             fits[f"turn{k}"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                         rigid=False)
-        X0 = spectral_start(V, F, target[0], target_faces) if cfg.get("spectral", True) \
-            else None
+        X0 = None
+        if cfg.get("spectral", True):
+            on = (target[0], target_faces) if target_faces is not None else decode_mesh(
+                model, z1, cfg["grid"], cfg["path_faces"], dev)  # the point cloud's surface
+            X0 = spectral_start(V, F, *on) if on is not None else None
         if X0 is not None:
             fits["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                         rigid=False)

@@ -126,3 +126,30 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
     assert set(report["failed"]) == set(report["shapes"]) - {template}
     assert all("geodesic distortion" in " ".join(w) for w in report["failed"].values())
     assert Run(run).failed() == report["failed"]
+
+
+def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
+    """A point-cloud target (no faces): geodesics on its kNN graph score the hypotheses,
+    and the spectral start goes through the generator's own surface at its latent."""
+    from gencorres import stage2
+    from gencorres.run import Run
+    from gencorres.stage1 import encode_points, load_model
+
+    run = _copy_run(trained, tmp_path)
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, hypotheses="always", grid=32,
+               path_faces=3000)
+    stage2.choose_template(Run(run), cfg)
+    model, names, mu, c1, dev = load_model(Run(run), "cpu")
+    with np.load(run / "stage2" / "template.npz") as t:
+        V, F, z_t = t["V"], t["F"], t["z"]
+    norm = Run(run).normalization()
+    P = norm.to_unit(read_shape(trained / "scans" / "e2.off").V)
+    from gencorres.io import estimate_normals
+
+    N = estimate_normals(P)
+    z = encode_points(model, P, c1["enc_points"], dev)
+    res, missing, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg, None)
+    assert {"path", "direct", "turn1", "turn2"} <= set(info["scores"])
+    assert info["scores"][info["hypothesis"]] == min(info["scores"].values())
+    assert res.V.shape == V.shape and np.isfinite(res.V).all()
+    assert all(np.isfinite(g) and g >= 0 for g in info["geodesics"].values())
