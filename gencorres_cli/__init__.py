@@ -11,7 +11,7 @@ Subpackages: ``gencorres.models`` (the generators, regularizers, meshing),
 nearest-neighbour helpers).
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 _API = ("fit", "match", "evaluate", "evaluate_protocol", "implicit", "register", "refine",
         "interpolate", "show", "open_run", "Run", "Interrupted")

@@ -98,7 +98,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
     best = min(scores, key=scores.get)
     mode = cfg.get("hypotheses", "doubt")
-    if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.06)):
+    if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1):
             fits[f"turn{k}"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                         rigid=False)
@@ -365,11 +365,12 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     # direct, interpolation-guided paths (several processes: each fits its share)
     jobs = distributed.shard([(n, None) for n in names if not done(n)])
     for r in run_jobs(jobs, "template fitting"):
-        save(r, "direct")
+        save(r, "from template")
     distributed.barrier()
     stats = {n: _stats(fits / f"{n}.npz") for n in names}
     # the fallback: through the kNN graph of the latents, for the shapes that failed
-    failed = [n for n in names if not stats[n]["passed"] and stats[n]["route"] == "direct"]
+    failed = [n for n in names if not stats[n]["passed"]  # ("direct": runs made before 0.3)
+              and stats[n]["route"] in ("from template", "direct")]
     if failed:
         Z = np.vstack([z_t[None], mu])  # node 0: the template
         W = knn_graph(Z, cfg["knn"]).tolil()
