@@ -69,12 +69,10 @@ class Run:
     def failed(self) -> dict:
         """{name: [what its stage II fit failed, in words]} for the shapes whose template fit
         failed the quality test even after every hypothesis: their maps are not to be
-        trusted. Empty before stage II has finished."""
+        trusted. Empty before stage II has finished, and for runs made before gencorres
+        0.3 (their quality test failed most good fits: its verdicts are not used)."""
         r = self.stage_report(2) or {}
-        if "failed" in r:
-            return dict(r["failed"])
-        return {n: s.get("failures") or ["failed the quality test"]
-                for n, s in r.get("shapes", {}).items() if not s.get("passed", True)}
+        return dict(r.get("failed", {}))
 
     def _continue_hint(self) -> str:
         return f"continue the fit with `gencorres fit SCANS --out {self.path} --resume`"
