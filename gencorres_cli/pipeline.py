@@ -171,7 +171,11 @@ class Refiner:
         info["scratch"] = False
         if self.scratch == "always" or (self.scratch == "doubt" and (
                 doubt or info["distortion_after"] > self.scratch_doubt)):
-            T_new = spectral.from_scratch(VA, FA, A, VB, FB, B, self.scratch_ks)
+            try:
+                T_new = spectral.from_scratch(VA, FA, A, VB, FB, B, self.scratch_ks)
+            except spectral.SpectralError as exc:
+                log.warning("%s -> %s: no map from scratch (%s)", key_A, key_B, exc)
+                return T, info
             keep, why = spectral.prefer(VA, FA, VB, FB, T, T_new, self.scratch_ratio)
             info.update(scratch=keep, scratch_distortion=why["distortion"],
                         scratch_orientation=why["orientation"])

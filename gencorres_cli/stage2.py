@@ -140,10 +140,10 @@ def spectral_start(V, F, P, PF, k: int = 100):
             _BASES.clear()
             _BASES[key] = spectral.basis(V, F, k)
         A, B = _BASES[key], spectral.basis(P, PF, k)
+        T = spectral.from_scratch(V, F, A, P, PF, B, spectral.schedule(20, 20, k, 5))
     except spectral.SpectralError as exc:
         log.info("no spectral start (%s)", exc)
         return None
-    T = spectral.from_scratch(V, F, A, P, PF, B, spectral.schedule(20, 20, k, 5))
     if spectral.orientation(F, P, PF, T) < 0.2:
         return None
     return P[T]

@@ -229,7 +229,13 @@ def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int
             R = np.kron(Id, ob.T) - np.kron(oa, Id)
             H_o += R.T @ R
         H += w_orient * normalized(H_o)
-    return np.linalg.solve(H + 1e-9 * np.eye(k * k), rhs).reshape(k, k)
+    try:
+        C = np.linalg.solve(H + 1e-9 * np.eye(k * k), rhs).reshape(k, k)
+    except np.linalg.LinAlgError as exc:
+        raise SpectralError(f"functional map from descriptors: {exc}") from exc
+    if not np.isfinite(C).all():  # degenerate triangles or a broken basis
+        raise SpectralError("functional map from descriptors: not finite")
+    return C
 
 
 def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -> float:
@@ -296,7 +302,7 @@ def from_scratch(VA, FA, A: Basis, VB, FB, B: Basis, ks: list | None = None) -> 
     """A vertex map A -> B that owes nothing to a generator: ``descriptor_map`` at the
     first basis size of ``ks`` (default ``schedule(20, 20)``), then ZoomOut along ``ks``.
     The map a user could make without us; ``prefer`` decides when it replaces ours.
-    -> (n_A,) int64."""
+    -> (n_A,) int64. Raises SpectralError where the shapes give no finite map."""
     ks = ks or schedule(20, 20)
     C = descriptor_map(VA, FA, A, VB, FB, B, k=ks[0])
     return zoomout(A, B, pointwise(A, B, C), ks)

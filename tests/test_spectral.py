@@ -187,3 +187,29 @@ def test_wks_is_an_intrinsic_unit_norm_signature():
     assert DA.shape == (len(V), 20)
     assert np.allclose((A.M[:, None] * DA ** 2).sum(0), 1.0)
     assert np.abs(DA - DB[perm]).max() < 1e-6 * np.abs(DA).max()  # the same at each point
+
+
+def test_the_refiner_tries_a_map_from_scratch_in_doubt_and_survives_its_failure(monkeypatch):
+    """A pair in doubt (here: said to touch a failed fit) gets a map from scratch, kept only
+    where it is less distorted; a map from scratch that cannot be made leaves the refined
+    map as it was, with a warning, never a crash."""
+    from gencorres.config import PROFILES
+    from gencorres.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    src, dst = (V, None, None, F), (V_B, None, None, F_B)
+    T0 = perm.copy()
+    T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0, doubt=True)
+    assert "scratch_distortion" in info and isinstance(info["scratch"], bool)  # tried
+    assert (T == perm).mean() > 0.95  # either way, the right map on an exact isometry
+
+    def broken(*args, **kwargs):
+        raise spectral.SpectralError("functional map from descriptors: not finite")
+
+    monkeypatch.setattr(spectral, "descriptor_map", broken)
+    T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0, doubt=True)
+    assert info["scratch"] is False and "scratch_distortion" not in info
+    assert (T == perm).mean() > 0.95
+    with pytest.raises(Exception, match="scratch = 'bogus'"):
+        Refiner({**PROFILES["tiny"]["maps"], "scratch": "bogus"})
