@@ -526,13 +526,14 @@ def show(run, names=(), out=None, max_shapes: int = 6, up: str = "auto") -> byte
     tmpl = read_shape(run.stage(2) / "template.ply")
     colors = template_colors(tmpl.V)
     meshes, cols, titles = [(tmpl.V, tmpl.F)], [colors], ["template"]
+    failed = run.failed()  # named on the picture too
     entries = {e["name"]: e for e in run.inputs()["shapes"]}
     for n in names:
         shape = read_shape(entries[n]["source"], n)
         m = read_map(run.path / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
         meshes.append((shape.V, shape.F))  # a point cloud: its own points (F None)
         cols.append(colors[m])
-        titles.append(n)
+        titles.append(f"{n} (fit failed)" if n in failed else n)
     png = mesh_strip_png(meshes, titles, colors=cols, up=parse_up(up), axes_from=0)
     if out is not None:
         with atomic_path(Path(out)) as tmp:
