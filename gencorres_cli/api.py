@@ -370,13 +370,11 @@ def _score_run_maps(run: Run, gt, made: tuple, pair_list: list, geodesics: str, 
     pairs that touch a shape whose fit failed (summary["without_failed"])."""
     mapdir, done, raw_dir = made
     failed = set(run.failed())
-    summary = score(gt, mapdir, pair_list, geodesics, out, run.path.name,
-                    {"refinement": refinement_summary(done), **extra}, failed=failed)
+    extra = {"refinement": refinement_summary(done), **extra}
     if raw_dir is not None:
-        summary["generator"] = score(gt, raw_dir, pair_list, geodesics, out / "generator",
-                                     f"{run.path.name} (generator)", failed=failed)
-        write_json(out / "report.json", summary)
-    return summary
+        extra["generator"] = score(gt, raw_dir, pair_list, geodesics, out / "generator",
+                                   f"{run.path.name} (generator)", failed=failed)
+    return score(gt, mapdir, pair_list, geodesics, out, run.path.name, extra, failed=failed)
 
 
 def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
@@ -437,19 +435,15 @@ def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
     return results
 
 
-def _headline(summary: dict) -> dict:
+def _headline(summary: dict, top: bool = True) -> dict:
     """The numbers of a group's summary that RUN/eval/report.json keeps: mean, median and
     share above 10 of the final maps, of the generator's, and both without failed fits."""
     keys = ("pairs", "mean_x100", "median_x100", "share_above_10")
-    out = {m: summary[m] for m in keys}
+    out = {m: summary[m] for m in keys if m in summary}
     for part in ("generator", "without_failed"):
         if part in summary:
-            out[part] = {m: summary[part][m] for m in keys if m in summary[part]}
-    if "without_failed" in summary.get("generator", {}):
-        out["generator"]["without_failed"] = {
-            m: summary["generator"]["without_failed"][m]
-            for m in keys if m in summary["generator"]["without_failed"]}
-    if "failed_shapes" in summary:
+            out[part] = _headline(summary[part], top=False)
+    if top and "failed_shapes" in summary:
         out["failed_shapes"] = summary["failed_shapes"]
     return out
 

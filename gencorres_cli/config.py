@@ -68,11 +68,12 @@ _STAGE2 = {
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
     "max_geodesic": 0.10,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
-    # rigid restarts (the template turned about its axes): "doubt" where the best fit's
-    # geodesic distortion is above `doubt`, "always", or "off"
+    # more hypotheses (rigid restarts of the template, the spectral start): "doubt" where the
+    # best fit's geodesic distortion is above `doubt`, "always", or "off"
     "hypotheses": "doubt",
     "doubt": 0.05,
-    # in doubt, also start from a map from scratch (WKS functional map; meshes only)
+    # among them, the start from a map from scratch (WKS functional map; a point cloud's
+    # goes through the generator's surface at its latent)
     "spectral": True,
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     "workers": 0,  # parallel shape fits; 0 = the number of cores

@@ -176,7 +176,8 @@ class Refiner:
             except spectral.SpectralError as exc:
                 log.warning("%s -> %s: no map from scratch (%s)", key_A, key_B, exc)
                 return T, info
-            keep, why = spectral.prefer(VA, FA, VB, FB, T, T_new, self.scratch_ratio)
+            keep, why = spectral.prefer(VA, FA, VB, FB, T, T_new, self.scratch_ratio,
+                                        distortion_T=info["distortion_after"])
             info.update(scratch=keep, scratch_distortion=why["distortion"],
                         scratch_orientation=why["orientation"])
             if keep:
@@ -292,9 +293,7 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     c2 = cfg["stage2"]
     res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F)
     X = res.V
-    failures = Quality(c2["max_residual"], c2["min_coverage"], c2["max_distortion"],
-                       c2["max_geodesic"]).failures(res, mean_edge_length(V, F),
-                                                    info["geodesic"])
+    failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"])
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F, failures
     from gencorres.geometry.nearest import Nearest

@@ -22,7 +22,7 @@ import numpy as np
 from gencorres import distributed, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
-from gencorres.geometry.mesh import mean_edge_length, vertex_normals
+from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
 from gencorres.io import estimate_normals, read_shape, write_map, write_ply
 from gencorres.run import Run
 from gencorres.training import Interrupted, stop_requested
@@ -95,29 +95,30 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
     fits = {"path": res}
     if cfg.get("direct", True):
         fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
-    scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
+    # a point cloud's geodesics are scaled by the area of the path-guided fit, for all
+    area = None if target_faces is not None else surface_area(res.V, F)
+    scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area)
     best = min(scores, key=scores.get)
     mode = cfg.get("hypotheses", "doubt")
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
-        for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1):
-            fits[f"turn{k}"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                        rigid=False)
-        X0 = None
+        more = {f"turn{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
+                                     rigid=False)
+                for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
             on = (target[0], target_faces) if target_faces is not None else decode_mesh(
                 model, z1, cfg["grid"], cfg["path_faces"], dev)  # the point cloud's surface
             X0 = spectral_start(V, F, *on) if on is not None else None
-        if X0 is not None:
-            fits["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                        rigid=False)
-        scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg)
+            if X0 is not None:
+                more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
+                                            rigid=False)
+        s_more, g_more = hypothesis_scores(V, F, more, target, target_faces, cfg, area)
+        fits, scores, geo = {**fits, **more}, {**scores, **s_more}, {**geo, **g_more}
         best = min(scores, key=scores.get)
-    if best != "path":
-        missing = 0
     info = {"hypothesis": best, "geodesic": round(float(geo[best]), 5),
             "scores": {k: round(float(v), 5) for k, v in scores.items()},
             "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits}
-    if best != "path":
+    if best != "path":  # the undecodable path shapes did not matter
+        missing = 0
         log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
                  scores["path"])
     return fits[best], missing, info
@@ -127,13 +128,11 @@ _BASES: dict = {}  # the template's Laplacian basis, computed once per process
 
 
 def spectral_start(V, F, P, PF, k: int = 100):
-    """The template's vertices V (n, 3) placed on the target mesh (P, PF) where a map from
-    scratch sends them (registration/spectral.from_scratch), or None where the target is a
-    point cloud, the eigensolver fails, or the map reverses orientation. -> (n, 3) or None."""
+    """The template's vertices V (n, 3) placed on the mesh (P, PF) where a map from
+    scratch sends them (registration/spectral.from_scratch), or None where the eigensolver
+    or that map fails, or the map reverses orientation. -> (n, 3) or None."""
     from gencorres.registration import spectral
 
-    if PF is None:
-        return None
     try:
         key = (V.shape, float(V.sum()), float(V[:, 0] @ V[:, 1]))
         if key not in _BASES:
@@ -149,14 +148,15 @@ def spectral_start(V, F, P, PF, k: int = 100):
     return P[T]
 
 
-def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict):
+def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict,
+                      area: float | None = None):
     """Lower is better, no ground truth: registration/guided.fit_score (how closely the
     fit lies on the target, how much it stretched) plus cfg["geodesic_weight"] times the
     geodesic distortion of the map template -> target that the fit gives
     (geometry/geodesic.isometry_distortion: high where a part of the template landed on
-    the wrong part of the target). -> ({label: score}, {label: geodesic distortion})."""
+    the wrong part of the target). ``area``: the target's, where it is a point cloud.
+    -> ({label: score}, {label: geodesic distortion})."""
     from gencorres.geometry.geodesic import isometry_distortion
-    from gencorres.geometry.mesh import surface_area
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.guided import fit_score
 
@@ -165,7 +165,6 @@ def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict):
     labels = list(fits)
     near = Nearest(P)
     maps = [near(fits[k].V)[0] for k in labels]  # (n,) template vertex -> target vertex
-    area = None if target_faces is not None else surface_area(fits[labels[0]].V, F)
     geo, _, _ = isometry_distortion(V, F, P, target_faces, maps, area_B=area)
     w = cfg.get("geodesic_weight", 5.0)
     scores = {k: fit_score(fits[k], edge) + w * g for k, g in zip(labels, geo, strict=True)}
@@ -300,8 +299,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         V, F, z_t = t["V"], t["F"], t["z"]
     tmpl_name = run.template_name()
     _, names, mu, _, _ = load_model(run, device)
-    quality = Quality(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
-                      cfg["max_geodesic"])
+    quality = Quality.from_config(cfg)
     edge = mean_edge_length(V, F)
     fits = st / "fits"
     t0 = time.perf_counter()

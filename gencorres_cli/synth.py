@@ -243,6 +243,14 @@ def sample_pose(rng: np.random.Generator, kind: str) -> dict:
     return a
 
 
+def pose_set(poses: str) -> tuple:
+    """(kinds, probabilities) of the pose set ``poses`` ("mild" or "hard"), or a clear
+    refusal."""
+    if poses not in POSE_SETS:
+        raise GencorresError(f"--poses {poses!r}: choose from {', '.join(POSE_SETS)}")
+    return POSE_SETS[poses]
+
+
 def body_rotation(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, dict]:
     """The whole body's rotation (3, 3) in a hard set, and its parameters: any heading (yaw
     about z); a lying body is also turned onto its back, front or side (90 degrees about x
@@ -269,12 +277,10 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
     heavy, any heading)."""
     import fast_simplification
 
-    if poses not in POSE_SETS:
-        raise GencorresError(f"--poses {poses!r}: choose from {', '.join(POSE_SETS)}")
+    kinds, probs = pose_set(poses)
     rng = np.random.default_rng([seed, index])
     ranges = PHENOTYPE_RANGES if poses == "mild" else HARD_PHENOTYPE_RANGES
     phenotype = {k: _u(rng, lo, hi) for k, (lo, hi) in ranges.items()}
-    kinds, probs = POSE_SETS[poses]
     kind = str(rng.choice(kinds, p=probs))
     angles = sample_pose(rng, kind)
     if poses == "mild":  # the mild sets as they always were (same seeds, same bodies)
@@ -289,11 +295,10 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
     V_rest = body.body_vertices(phenotype, None)
     height = float(np.ptp(V_rest[:, 2]))
     V = body.body_vertices(phenotype, angles)  # (nb, 3)
-    if poses == "mild":
-        V = V @ R.T + shift
-    else:  # about the body's centre, so that a lying body stays near the origin
-        centre = V.mean(0)
-        V = (V - centre) @ R.T + centre + shift
+    # a hard set turns each body about its centre, so that a lying body stays near the
+    # origin; the mild sets about the origin, as they always did
+    pivot = V.mean(0) if poses == "hard" else 0.0
+    V = (V - pivot) @ R.T + pivot + shift
 
     n_target = int(round(target_vertices * rng.uniform(0.92, 1.08)))
     P, Fd, collapses = fast_simplification.simplify(
@@ -340,8 +345,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     """Write a collection of ``n`` bodies to ``out_dir``; returns the meta dictionary."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
-    if poses not in POSE_SETS:
-        raise GencorresError(f"--poses {poses!r}: choose from {', '.join(POSE_SETS)}")
+    pose_set(poses)  # refused before the body model loads
     if noise is None:
         noise = 0.003 if points else 0.0
     if noise < 0:

@@ -59,6 +59,12 @@ def geodesic_rows(V: np.ndarray, F: np.ndarray, sources: np.ndarray,
     if labels.max() > 0:  # several components: across them the distance is infinite
         D[labels[sources][:, None] != labels[None, :]] = np.inf
     D[~np.isfinite(D) | (D > 1e30)] = np.inf
+    return _finite_rows(D)
+
+
+def _finite_rows(D: np.ndarray) -> np.ndarray:
+    """Distances (s, n) with every infinite entry (an unreachable point) replaced by its
+    row's largest finite distance."""
     if np.isinf(D).any():
         finite_max = np.where(np.isfinite(D), D, -np.inf).max(axis=1, keepdims=True)
         D = np.where(np.isfinite(D), D, finite_max)
@@ -78,10 +84,7 @@ def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10) -> np.ndar
     G = sp.coo_matrix((dist[:, 1:].ravel(), (np.repeat(np.arange(n), k), idx[:, 1:].ravel())),
                       shape=(n, n)).tocsr()
     D = dijkstra(G.maximum(G.T), directed=False, indices=np.asarray(sources, dtype=np.int64))
-    if np.isinf(D).any():
-        finite_max = np.where(np.isfinite(D), D, -np.inf).max(axis=1, keepdims=True)
-        D = np.where(np.isfinite(D), D, finite_max)
-    return D
+    return _finite_rows(D)
 
 
 def isometry_distortion(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray | None,

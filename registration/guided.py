@@ -36,6 +36,12 @@ class Quality:
     max_distortion: float = 0.25
     max_geodesic: float = 0.10
 
+    @classmethod
+    def from_config(cls, cfg: dict) -> "Quality":
+        """The test with the limits of a [stage2] configuration section."""
+        return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
+                   cfg["max_geodesic"])
+
     def failures(self, r: ArapResult, edge: float, geodesic: float) -> list[str]:
         """What the fit fails, in words ([] when it passes)."""
         out = []
@@ -89,7 +95,7 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
                  screen_points: int = 1500) -> list[np.ndarray]:
     """Other rigid placements of the template, now at X (n, 3), on the target (points
     (p, 3), normals (p, 3) or None): the template turned about its centre by each of the
-    84 ``rotation_samples`` (a body facing another way, upside down, lying on its side),
+    72 ``rotation_samples`` (a body facing another way, upside down, lying on its side),
     each moved onto the target by rigid ICP (on ``screen_points`` farthest points of X,
     then refined on all of them for the ones kept); the ``keep`` best by a two-sided mean
     distance, whose rotations differ from each other and from X's own by more than

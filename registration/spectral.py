@@ -309,15 +309,21 @@ def from_scratch(VA, FA, A: Basis, VB, FB, B: Basis, ks: list | None = None) -> 
 
 
 def prefer(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray,
-           T_new: np.ndarray, ratio: float = 1.0, n_sources: int = 24) -> tuple[bool, dict]:
+           T_new: np.ndarray, ratio: float = 1.0, n_sources: int = 24,
+           distortion_T: float | None = None) -> tuple[bool, dict]:
     """Whether ``T_new`` (a map from scratch) should replace ``T`` (the generator's map or
     its refinement): it must keep orientation (``orientation`` at least 0.2: intrinsic
     descriptors cannot tell a body from its mirror image) and be less distorted than
-    ``ratio`` times T's distortion (geodesic.isometry_distortion); no ground truth.
+    ``ratio`` times T's distortion (geodesic.isometry_distortion; ``distortion_T`` where
+    it is known already, from ``choose``); no ground truth.
     -> (replace?, {"distortion": T_new's, "orientation": T_new's})."""
     from gencorres.geometry.geodesic import isometry_distortion
 
-    dist, _, _ = isometry_distortion(VA, FA, VB, FB, [T, T_new], n_sources)
+    if distortion_T is None:
+        dist, _, _ = isometry_distortion(VA, FA, VB, FB, [T, T_new], n_sources)
+    else:
+        d_new, _, _ = isometry_distortion(VA, FA, VB, FB, [T_new], n_sources)
+        dist = np.array([distortion_T, d_new[0]])
     orient = orientation(FA, VB, FB, T_new)
     keep = bool(orient >= 0.2 and dist[1] < ratio * dist[0])
     return keep, {"distortion": float(dist[1]), "orientation": float(orient),
