@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gencorres import augment as augment_mod
 from gencorres import config as config_mod
 from gencorres import distributed, pipeline, progress
 from gencorres.errors import GencorresError
@@ -59,14 +60,17 @@ def _stage1_overrides(geo: bool, cycle: bool, arap_only: bool, epochs) -> dict:
 def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         resume: bool = False, force: bool = False, device: str = "auto",
         workers: int | None = None, epochs: int | None = None, geo: bool = True,
-        cycle: bool = True, arap_only: bool = False, implicit_only: bool = False) -> Run:
+        cycle: bool = True, arap_only: bool = False, implicit_only: bool = False,
+        augment: int | None = None, augment_from=None) -> Run:
     """Correspond every shape of ``scans`` (a folder or file of meshes / point clouds):
     stages I (implicit generator), II (template fitting along its latent lines) and III
     (mesh generator), skipping what is finished; ``resume`` continues a stage that was cut
     off. ``profile``: quick (this CPU, the default for a new run), paper, tiny; ``config``:
     a TOML file overriding any value. ``geo``/``cycle``/``arap_only``/``implicit_only``:
-    the ablations of the paper's Table 2. Returns the run; RUN/shapes, RUN/maps and
-    RUN/report.json hold the outputs."""
+    the ablations of the paper's Table 2. ``augment``: N synthetic bodies, ``augment_from``:
+    a folder of unlabelled shapes, both learnt from in stages I and II without outputs
+    (gencorres/augment.py). Returns the run; RUN/shapes, RUN/maps and RUN/report.json hold
+    the outputs."""
     from gencorres import stage1, stage2, stage3
     from gencorres.io import require_folder
 
@@ -89,6 +93,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         cfg = config_mod.resolve(profile or "quick", config, {"stage1": over})
     if workers:
         cfg["stage2"]["workers"] = workers
+    _set_augment(cfg, augment, augment_from)
     run.initialize(shapes, force=force)
     stages = [(1, "implicit generator", stage1,
                lambda: stage1.train(run, cfg, resume=resume, device=device)),
@@ -110,6 +115,8 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         distributed.barrier()  # every rank compared with the file before rank 0 writes it
         if distributed.is_main():
             write_text(stored, config_mod.to_toml(cfg))
+            augment_mod.ensure(run, cfg)
+        distributed.barrier()
         timings = {}
         for k, name, module, work in stages:
             if module.stage_done(run):
@@ -126,9 +133,18 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
     return run
 
 
+def _set_augment(cfg: dict, augment: int | None, augment_from):
+    """--augment N / --augment-from DIR into the [augment] section."""
+    if augment is not None:
+        cfg["augment"]["n"] = int(augment)
+    if augment_from is not None:
+        cfg["augment"]["dir"] = str(Path(augment_from).resolve())
+
+
 def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = False,
              force: bool = False, device: str = "auto", epochs: int | None = None,
-             geo: bool = True, cycle: bool = True, arap_only: bool = False) -> dict:
+             geo: bool = True, cycle: bool = True, arap_only: bool = False,
+             augment: int | None = None, augment_from=None) -> dict:
     """Stage I alone: the implicit generator of ``scans`` with r_geo and r_cyc. Returns the
     stage report (``already_done`` is set when a finished stage was found and kept)."""
     from gencorres import stage1
@@ -138,6 +154,7 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
     distributed.setup(device)
     over = _stage1_overrides(geo, cycle, arap_only, epochs)
     cfg = config_mod.resolve(profile, config, {"stage1": over})
+    _set_augment(cfg, augment, augment_from)
     shapes = require_folder(scans, load_normals=False)
     run = Run(out)
     run.initialize(shapes, force=force)
@@ -151,6 +168,7 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
                           "loss.csv"):
                     (run.stage(1) / p).unlink(missing_ok=True)
             write_text(run.path / "config.toml", config_mod.to_toml(cfg))
+            augment_mod.ensure(run, cfg)
         distributed.barrier()
         return stage1.train(run, cfg, resume=resume, device=device)
 

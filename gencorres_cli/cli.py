@@ -115,6 +115,19 @@ def _ablation_options(f):
     return f
 
 
+def _augment_options(f):
+    f = click.option("--augment-from", "augment_from", type=click.Path(
+        exists=True, file_okay=False, path_type=Path), default=None,
+        help="A folder of your own unlabelled shapes of the category (same frame and units "
+             "as SCANS) that stages I and II also learn from; they get no outputs.")(f)
+    f = click.option("--augment", "augment", type=click.IntRange(0), default=None,
+                     help="Add N synthetic human bodies (anny; the synth extra) to stages "
+                          "I and II as stepping stones, placed in the inputs' own frame "
+                          "(size, up axis, headings): the paper's remedy for few shapes. "
+                          "Stage I keeps the steps its epochs would take without them.")(f)
+    return f
+
+
 def _config_option(f):
     return click.option("--config", "config_file", type=click.Path(
         exists=True, dir_okay=False, path_type=Path),
@@ -383,9 +396,10 @@ def _print_stage1(report: dict, out: Path):
 @click.option("--resume", is_flag=True, help="Continue from the last checkpoint.")
 @click.option("--force", is_flag=True, help="Start stage I over (or reuse a non-run folder).")
 @_ablation_options
+@_augment_options
 @click.option("--epochs", type=click.IntRange(1), default=None, help="Override the epochs.")
 def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no_cycle,
-             arap_only, epochs):
+             arap_only, augment, augment_from, epochs):
     """Stage I: learn the implicit shape generator of SCANS (a folder of meshes or point
     clouds) with the induced-correspondence regularizers r_geo and r_cyc.
 
@@ -396,7 +410,8 @@ def implicit(scans, out, profile, config_file, device, resume, force, no_geo, no
 
     report = api.implicit(scans, out, profile=profile, config=config_file, resume=resume,
                           force=force, device=device, epochs=epochs, geo=not no_geo,
-                          cycle=not no_cycle, arap_only=arap_only)
+                          cycle=not no_cycle, arap_only=arap_only, augment=augment,
+                          augment_from=augment_from)
     _print_stage1(report, out)
 
 
@@ -495,10 +510,11 @@ def refine(run_dir, resume, force, device):
 @_ablation_options
 @click.option("--implicit-only", is_flag=True,
               help="Ablation: stop after stage II (the paper's GenCorres-Imp).")
+@_augment_options
 @click.option("--epochs", type=click.IntRange(1), default=None,
               help="Override the stage I epochs of the profile (a shorter demo run).")
 def fit(scans, out, profile, config_file, template_file, resume, force, device, workers,
-        no_geo, no_cycle, arap_only, implicit_only, epochs):
+        no_geo, no_cycle, arap_only, implicit_only, augment, augment_from, epochs):
     """Correspond every shape of SCANS: stages I (implicit generator), II (template fitting
     along its latent lines) and III (mesh generator), skipping what is finished.
 
@@ -515,13 +531,15 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
     run = api.fit(scans, out, profile=profile, config=config_file, template=template_file,
                   resume=resume, force=force, device=device, workers=workers, epochs=epochs,
                   geo=not no_geo, cycle=not no_cycle, arap_only=arap_only,
-                  implicit_only=implicit_only)
+                  implicit_only=implicit_only, augment=augment, augment_from=augment_from)
     _fit_summary(out, run.report())
 
 
 def _fit_summary(out: Path, report: dict):
+    aug = report.get("augmentation_shapes")
     echo(f"gencorres fit: {plural(report['shapes'], 'shape')} in {out} (outputs from "
-         f"{report['outputs_from']}; template {report['template']})")
+         f"{report['outputs_from']}; template {report['template']}"
+         + (f"; learnt with {plural(aug, 'augmentation shape')}" if aug else "") + ")")
     secs = report["seconds"]
     if secs:
         echo("  time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in secs.items())

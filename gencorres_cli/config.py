@@ -51,6 +51,9 @@ _STAGE1_QUICK = {
     "reg_faces": 2000,  # faces of the simplified regularizer mesh (the paper: 2000)
     "grid": 64,  # marching-cubes grid for outputs
     "checkpoint_every": 50,  # epochs between checkpoints
+    # optimizer steps in all; 0 = as many as `epochs` epochs over the inputs alone take, so
+    # that augmentation shapes ([augment]) cost no more steps, only more variety per step
+    "steps": 0,
     "seed": 0,
     "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
 }
@@ -100,6 +103,13 @@ _STAGE3_QUICK = {
     "threads": 0,
 }
 
+# unorganized shapes that stages I and II also learn from (gencorres/augment.py)
+_AUGMENT = {
+    "n": 0,  # synthetic anny bodies placed in the inputs' frame (`fit --augment N`)
+    "dir": "",  # a folder of the user's own unlabelled shapes (`fit --augment-from DIR`)
+    "seed": 0,
+}
+
 # maps between shapes (`match`, `eval`): the generator's map refined by ZoomOut
 _MAPS = {
     "refine": "zoomout",  # 'zoomout' or 'none'
@@ -127,14 +137,14 @@ _MAPS = {
 
 PROFILES = {
     "quick": {"stage1": _STAGE1_QUICK, "stage2": _STAGE2, "stage3": _STAGE3_QUICK,
-              "maps": _MAPS},
+              "maps": _MAPS, "augment": _AUGMENT},
     "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
                          "enc_points": 8192, "batch_points": 8192, "batch": 16,
                          "epochs": 2000, "reg_start": 0.25, "reg_every": 1},
               "stage2": _STAGE2,
               "stage3": {**_STAGE3_QUICK, "latent": 128, "width": 64,
                          "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16},
-              "maps": _MAPS},
+              "maps": _MAPS, "augment": _AUGMENT},
     "tiny": {"stage1": {**_STAGE1_QUICK, "latent": 8, "width": 32, "layers": 4,
                         "encoder_width": 32, "n_surface": 1024, "n_query": 2048,
                         "enc_points": 256, "batch_points": 256, "batch": 4, "epochs": 6,
@@ -145,7 +155,7 @@ PROFILES = {
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
-             "maps": {**_MAPS, "k_final": 40}},
+             "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT},
 }
 
 

@@ -34,7 +34,7 @@ from gencorres.run import Run
 
 log = logging.getLogger("gencorres")
 
-STAGE_DIRS = ("stage1", "stage2", "stage3", "shapes", "maps", "eval")
+STAGE_DIRS = ("stage1", "stage2", "stage3", "shapes", "maps", "eval", "augment")
 STAGE_FILES = ("report.json", "config.toml")
 
 
@@ -55,6 +55,7 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
               "template": run.template_name(),
               # shapes whose template fit failed: their maps are not to be trusted
               "failed": run.failed(),
+              "augmentation_shapes": len(run.augment_names()),
               "seconds": timings}
     r2 = run.stage_report(2) or {}
     if r2.get("hypotheses_kept"):  # which stage II hypothesis won, how often
@@ -78,6 +79,11 @@ def clear(run: Run):
         shutil.rmtree(run.path / d, ignore_errors=True)
     for f in STAGE_FILES:
         (run.path / f).unlink(missing_ok=True)
+    if run.exists() and "augment" in run.inputs():  # its files are gone with RUN/augment
+        info = run.inputs()
+        info.pop("augment")
+        info.pop("augment_made", None)
+        write_json(run.inputs_file, info)
 
 
 # ----------------------------------------------------------------------------- maps

@@ -1,7 +1,9 @@
 """The run folder: its layout, the inputs it was made for, and the lock against two writers.
 
     RUN/config.toml      the resolved configuration
-    RUN/inputs.json      each shape: name, source path, checksum, kind, counts; normalization
+    RUN/inputs.json      each shape: name, source path, checksum, kind, counts; normalization;
+                         under "augment", the unlabelled shapes stages I and II also learn from
+    RUN/augment/         the synthetic shapes of `fit --augment N` (NAME.ply)
     RUN/stage1/          samples/NAME.npz, checkpoint.pt, loss.csv, latents.npz, report.json
     RUN/.lock            the pid of the command writing the folder
 """
@@ -54,8 +56,17 @@ class Run:
         return Normalization.from_dict(self.inputs()["normalization"])
 
     def names(self) -> list[str]:
-        """The input shapes' names, in the run's order."""
+        """The input shapes' names, in the run's order (the shapes with outputs)."""
         return [s["name"] for s in self.inputs()["shapes"]]
+
+    def augment_names(self) -> list[str]:
+        """The augmentation shapes' names (`fit --augment`): stepping stones that stages I
+        and II learn from, with no outputs of their own."""
+        return [s["name"] for s in self.inputs().get("augment", [])]
+
+    def training_names(self) -> list[str]:
+        """What stage I learns from: the inputs, then the augmentation shapes."""
+        return self.names() + self.augment_names()
 
     def stage_report(self, k: int) -> dict | None:
         """Stage k's report.json if the stage is finished (stages I and III also write
@@ -132,10 +143,12 @@ class Run:
                                  "finished)")
         return read_map(p)
 
-    def load_shapes(self) -> list[Shape]:
-        """The input shapes, re-read from their sources and checked against the checksums."""
+    def load_shapes(self, augment: bool = False) -> list[Shape]:
+        """The input shapes (and, with ``augment``, the augmentation shapes after them),
+        re-read from their sources and checked against the checksums."""
         shapes = []
-        for entry in self.inputs()["shapes"]:
+        info = self.inputs()
+        for entry in info["shapes"] + (info.get("augment", []) if augment else []):
             src = Path(entry["source"])
             if not src.is_file() or sha256(src) != entry["sha256"]:
                 raise GencorresError(f"{src}: the input changed or disappeared since the run "
@@ -153,9 +166,7 @@ class Run:
         distributed.barrier()
 
     def _initialize(self, shapes: list[Shape], force: bool):
-        entries = [{"name": s.name, "source": str(Path(s.path).resolve()),
-                    "sha256": sha256(s.path), "kind": s.kind, "vertices": int(len(s.V)),
-                    "faces": 0 if s.F is None else int(len(s.F))} for s in shapes]
+        entries = [_entry(s) for s in shapes]
         if self.exists():
             old = self.inputs()
             same = [(e["name"], e["sha256"]) for e in old["shapes"]] == [
@@ -170,6 +181,13 @@ class Run:
                                  "choose another --out (or --force)")
         norm = fit_normalization(shapes)
         write_json(self.inputs_file, {"shapes": entries, "normalization": norm.to_dict()})
+
+    def set_augment(self, shapes: list[Shape], made: dict):
+        """Record the augmentation shapes (files already written) and how they were made."""
+        info = self.inputs()
+        info["augment"] = [_entry(s) for s in shapes]
+        info["augment_made"] = made
+        write_json(self.inputs_file, info)
 
     @contextlib.contextmanager
     def lock(self):
@@ -200,6 +218,12 @@ class Run:
             yield
         finally:
             lock.unlink(missing_ok=True)
+
+
+def _entry(s: Shape) -> dict:
+    return {"name": s.name, "source": str(Path(s.path).resolve()), "sha256": sha256(s.path),
+            "kind": s.kind, "vertices": int(len(s.V)),
+            "faces": 0 if s.F is None else int(len(s.F))}
 
 
 def _alive(pid: int) -> bool:

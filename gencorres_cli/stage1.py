@@ -41,13 +41,14 @@ def build_model(c: dict) -> ImplicitVAE:
 # ----------------------------------------------------------------------------- samples
 
 def ensure_samples(run: Run, c: dict) -> dict:
-    """SALD samples of every input in the normalized frame, cached in stage1/samples/."""
+    """SALD samples of every input and augmentation shape in the normalized frame, cached
+    in stage1/samples/."""
     folder = run.stage(1) / "samples"
-    names = run.names()
+    names = run.training_names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
     if todo and distributed.is_main():
         norm = run.normalization()
-        shapes = {s.name: s for s in run.load_shapes()}
+        shapes = {s.name: s for s in run.load_shapes(augment=True)}
         from gencorres.io import estimate_normals
 
         bar = progress.bar(len(todo), "samples", unit="shape")
@@ -73,14 +74,25 @@ def ensure_samples(run: Run, c: dict) -> dict:
 
 # ----------------------------------------------------------------------------- training
 
-def learning_rate(c: dict, epoch: int) -> float:
-    """lr until lr_decay_start of the epochs, then an exponential decay that reaches
-    lr * lr_final at the last epoch (at a constant 1e-3 the loss kept oscillating to the
-    end, so the last checkpoint landed wherever the last spike left it)."""
-    start = int(c["lr_decay_start"] * c["epochs"])
-    if epoch < start or c["epochs"] - 1 <= start:
+def epoch_count(c: dict, n_train: int, n_inputs: int) -> int:
+    """The epochs stage I runs over ``n_train`` shapes: ``steps`` optimizer steps where that
+    is set, else as many steps as ``epochs`` epochs over the ``n_inputs`` inputs alone take
+    (the same number, without augmentation shapes)."""
+    per_epoch = lambda n: -(-n // max(1, min(c["batch"], n)))  # noqa: E731  (ceil)
+    budget = c["steps"] or c["epochs"] * per_epoch(n_inputs)
+    return max(1, -(-budget // per_epoch(n_train)))
+
+
+def learning_rate(c: dict, epoch: int, epochs: int | None = None) -> float:
+    """lr until lr_decay_start of the ``epochs`` (default c["epochs"]), then an exponential
+    decay that reaches lr * lr_final at the last epoch (at a constant 1e-3 the loss kept
+    oscillating to the end, so the last checkpoint landed wherever the last spike left
+    it)."""
+    E = epochs or c["epochs"]
+    start = int(c["lr_decay_start"] * E)
+    if epoch < start or E - 1 <= start:
         return c["lr"]
-    return c["lr"] * c["lr_final"] ** ((epoch - start) / (c["epochs"] - 1 - start))
+    return c["lr"] * c["lr_final"] ** ((epoch - start) / (E - 1 - start))
 
 
 def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
@@ -90,7 +102,8 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     st = run.stage(1)
     dev, ckpt_path, rng, gen = begin(run, 1, c, resume, device, rank_seeded=True)
     samples = ensure_samples(run, c)
-    names = run.names()
+    names = run.training_names()  # the inputs, then the augmentation shapes
+    E = epoch_count(c, len(names), len(run.names()))
     model = build_model(c).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
     epoch0, step, rows = 0, 0, []
@@ -111,17 +124,17 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     grd = to_t(np.stack([samples[n]["grad"] for n in names]))  # (S, Nq, 3)
     S, Ns, Nq = len(names), surf.shape[1], qry.shape[1]
     B = min(c["batch"], S)
-    reg_from = int(c["reg_start"] * c["epochs"])
+    reg_from = int(c["reg_start"] * E)
     n_surf_q = c["batch_points"] // 4
     world, me = distributed.world_size(), distributed.rank()
     R = int(c.get("reg_latents", 1))  # regularizer latents per process and step
 
     t0 = time.perf_counter()
-    bar = progress.bar(c["epochs"], progress.stage_label(1, "implicit generator"),
-                       unit="epoch", initial=epoch0)
-    for epoch in range(epoch0, c["epochs"]):
+    bar = progress.bar(E, progress.stage_label(1, "implicit generator"), unit="epoch",
+                       initial=epoch0)
+    for epoch in range(epoch0, E):
         for group in opt.param_groups:
-            group["lr"] = learning_rate(c, epoch)
+            group["lr"] = learning_rate(c, epoch, E)
         order = rng.permutation(S)
         acc = {k: 0.0 for k in ("loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc")}
         n_steps, reg_evals, reg_skipped = 0, 0, 0
@@ -199,7 +212,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
         rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.4f}", r_geo=row["r_geo"] or "-")
         bar.update(1)
-        last = epoch + 1 == c["epochs"]
+        last = epoch + 1 == E
         stop = stop_everywhere(dev) and not last
         if (epoch + 1) % c["checkpoint_every"] == 0 or last or stop:
             save_checkpoint(ckpt_path, {
@@ -209,11 +222,12 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             write_log(st / "loss.csv", rows, LOG_FIELDS)
         if stop:
             bar.close()
-            raise Interrupted(f"stage I stopped after epoch {epoch + 1} of {c['epochs']}; "
+            raise Interrupted(f"stage I stopped after epoch {epoch + 1} of {E}; "
                               f"checkpoint saved in {ckpt_path}")
     bar.close()
     train_s = time.perf_counter() - t0
-    report = finish(run, cfg, model, samples, dev, train_s) if distributed.is_main() else None
+    report = (finish(run, cfg, model, samples, dev, train_s, E, step)
+              if distributed.is_main() else None)
     distributed.barrier()
     return report or run.stage_report(1)
 
@@ -242,13 +256,17 @@ def encode_points(model: ImplicitVAE, P: np.ndarray, n_points: int, dev, seed: i
     return mu[0].cpu().numpy()
 
 
-def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> dict:
-    """Latents, reconstructions and their Chamfer to the inputs (% of the shape's height)."""
+def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epochs: int,
+           steps: int) -> dict:
+    """Latents (of the inputs, then the augmentation shapes), reconstructions of the inputs
+    and their Chamfer to them (% of the shape's height)."""
     c = cfg["stage1"]
-    names = run.names()
     st = run.stage(1)
-    mus = encode_all(model, samples, names, c, dev)
-    write_npz(st / "latents.npz", names=np.array(names), mu=mus)
+    every = run.training_names()
+    mus_all = encode_all(model, samples, every, c, dev)
+    write_npz(st / "latents.npz", names=np.array(every), mu=mus_all)
+    names = run.names()
+    mus = mus_all[:len(names)]
     norm = run.normalization()
     per_shape, empty = {}, []
     bar = progress.bar(len(names), "reconstruct", unit="shape")
@@ -267,16 +285,19 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float) -> di
     bar.close()
     vals = [v["chamfer_pct_height"] for v in per_shape.values()]
     report = {"train_seconds": round(train_s, 1), "shapes": len(names),
+              "augmentation_shapes": len(every) - len(names), "epochs": epochs,
+              "steps": steps,
               "no_surface": empty, "mean_chamfer_pct_height": float(np.mean(vals)) if vals
               else None, "max_chamfer_pct_height": float(np.max(vals)) if vals else None,
               "per_shape": per_shape, "config": c}
     write_json(st / "report.json", report)
-    write_json(st / "done.json", {"epochs": c["epochs"]})
+    write_json(st / "done.json", {"epochs": epochs, "steps": steps})
     return report
 
 
 def load_model(run: Run, device: str = "auto"):
-    """The trained model and the latents: (model, names, mu (S, d), cfg section)."""
+    """The trained model and the latents: (model, names, mu (S, d), cfg section, device);
+    the names are the inputs', then the augmentation shapes' (``Run.training_names``)."""
     st = run.stage(1)
     run.require_stage(1)
     dev = pick_device(device)

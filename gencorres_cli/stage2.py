@@ -64,7 +64,8 @@ def target_of(shape, norm):
     return P, N
 
 
-def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None):
+def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
+          waypoints=None):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
     onto ``target`` (points, normals; its faces ``target_faces``, None for a point cloud),
     trying several hypotheses and keeping the one with the lowest ``hypothesis_score``:
@@ -72,6 +73,10 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
         path      the cfg["steps"] shapes decoded on the latent line z0 -> z1, one after
                   the other (the paper's interpolation-guided fit)
         direct    straight from the start (cfg["direct"])
+        graph     where ``waypoints`` (w, d) are given (the codes of other training
+                  shapes, augmentation's included, that a path z0 -> z1 through the shape
+                  space passes: registration/guided.latent_waypoints): the shapes decoded
+                  along that polyline instead of the straight line
         turn1..   where the better of those is in doubt (its geodesic distortion above
                   cfg["doubt"]; cfg["hypotheses"] = "always" tries them for every shape,
                   "off" never): the template turned about its centre and moved onto the
@@ -95,6 +100,12 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None)
     fits = {"path": res}
     if cfg.get("direct", True):
         fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
+    if waypoints is not None and len(waypoints):
+        from gencorres.registration.guided import polyline_points
+
+        line = polyline_points(np.vstack([z0[None], waypoints, z1[None]]), T + len(waypoints))
+        shapes = [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in line]
+        fits["graph"], _ = guided_fit(V, F, start, shapes, target)
     # a point cloud's geodesics are scaled by the area of the path-guided fit, for all
     area = None if target_faces is not None else surface_area(res.V, F)
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area)
@@ -208,7 +219,7 @@ def _init_worker(run_path: str, device: str, threads: int | None, parent: int | 
     with np.load(run.stage(2) / "template.npz") as t:
         tmpl = {k: t[k] for k in t.files}
     _W.update(run=run, model=model, names=names, mu=mu, dev=dev, tmpl=tmpl,
-              norm=run.normalization(), shapes={})
+              norm=run.normalization(), shapes={}, augmented=len(names) > len(run.names()))
 
 
 def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
@@ -225,11 +236,19 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
             start = f["X"]
         z0 = mu[names.index(parent)]
     z1 = mu[names.index(name)]
+    waypoints = None
+    if W["augmented"]:  # a path through the shape space's other codes, too
+        from gencorres.registration.guided import latent_waypoints
+
+        others = (np.linalg.norm(mu - z0, axis=1) > 1e-9) & (np.linalg.norm(mu - z1, axis=1)
+                                                            > 1e-9)
+        waypoints = latent_waypoints(mu[others], z0, z1, cfg["knn"])
     entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
     shape = read_shape(entry["source"], name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
-                               target_of(shape, W["norm"]), cfg, shape.F)
+                               target_of(shape, W["norm"]), cfg, shape.F, waypoints)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
+            "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
             "hypothesis": info["hypothesis"], "geodesic": info["geodesic"],
             "scores": info["scores"], "seconds": time.perf_counter() - t0}
@@ -258,7 +277,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     else:
         from gencorres.geometry.nearest import medoid
 
-        k = medoid(mu)
+        k = medoid(mu[:len(run.names())])  # among the inputs (augmentation shapes follow)
         z = mu[k]
         entry = run.inputs()["shapes"][k]
         shape = read_shape(entry["source"], entry["name"])
@@ -298,7 +317,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     with np.load(st / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     tmpl_name = run.template_name()
-    _, names, mu, _, _ = load_model(run, device)
+    _, every, mu_all, _, _ = load_model(run, device)
+    names = run.names()  # the inputs only: augmentation shapes get no fit
+    mu = mu_all[[every.index(n) for n in names]]
     quality = Quality.from_config(cfg)
     edge = mean_edge_length(V, F)
     fits = st / "fits"
@@ -434,8 +455,8 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
         write_map(st / "maps" / f"{n}.txt", idx)
         s = stats[n]
         per[n] = {k: s.get(k) for k in ("residual", "coverage", "distortion", "geodesic",
-                                        "missing", "seconds", "route", "hypothesis", "scores",
-                                        "passed", "failures")}
+                                        "missing", "waypoints", "seconds", "route",
+                                        "hypothesis", "scores", "passed", "failures")}
     hyp = [s["hypothesis"] for s in per.values() if s["hypothesis"]]
     return {"shapes": per, "passed": sum(s["passed"] for s in per.values()),
             "total": len(per), "failed": {n: s["failures"] for n, s in per.items()

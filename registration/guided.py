@@ -91,18 +91,13 @@ def rotation_samples() -> np.ndarray:
     return np.stack(out)
 
 
-def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float = 30.0,
-                 screen_points: int = 1500) -> list[np.ndarray]:
-    """Other rigid placements of the template, now at X (n, 3), on the target (points
-    (p, 3), normals (p, 3) or None): the template turned about its centre by each of the
-    72 ``rotation_samples`` (a body facing another way, upside down, lying on its side),
-    each moved onto the target by rigid ICP (on ``screen_points`` farthest points of X,
-    then refined on all of them for the ones kept); the ``keep`` best by a two-sided mean
-    distance, whose rotations differ from each other and from X's own by more than
-    ``min_angle`` degrees. For the cases where the fit from X itself may have fallen into
-    the wrong minimum. -> a list of (n, 3) starts, best first."""
-    from scipy.spatial.transform import Rotation
-
+def screen_rotations(X: np.ndarray, target: tuple, screen_points: int = 1500,
+                     identity: bool = False) -> list[tuple]:
+    """X (n, 3) turned about its centre by each of the 72 ``rotation_samples`` (the
+    identity only where ``identity``), each moved onto the target (points (p, 3), normals
+    (p, 3) or None) by rigid ICP on ``screen_points`` farthest points of X, and scored by
+    a two-sided mean distance (capped at a tenth of the target's size). -> [(score, R (3, 3),
+    t (3,)) with X @ R.T + t the placement], best first."""
     from gencorres.geometry.mesh import farthest_points
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
@@ -113,17 +108,35 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
     to_target, scale = Nearest(P), float(np.linalg.norm(np.ptp(P, axis=0)))
     cap = 0.1 * scale  # distances beyond a tenth of the target's size all count the same
     P_sub = P[farthest_points(P, min(screen_points, len(P)))]
-    found = []  # (score, rotation about c, translation)
-    for R in rotation_samples()[1:]:
+    found = []
+    for R in rotation_samples()[0 if identity else 1:]:
         Xk = (X[sub] - c) @ R.T + P.mean(0)
         Xk = rigid_align(Xk, to_target, 0.3 * scale, N)
         d_xp = np.minimum(to_target(Xk)[1], cap).mean()
         d_px = np.minimum(Nearest(Xk)(P_sub)[1], cap).mean()
         Rk, tk = kabsch(X[sub], Xk)
-        found.append((d_xp + d_px, Rk, tk))
+        found.append((float(d_xp + d_px), Rk, tk))
     found.sort(key=lambda f: f[0])
+    return found
+
+
+def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float = 30.0,
+                 screen_points: int = 1500) -> list[np.ndarray]:
+    """Other rigid placements of the template, now at X (n, 3), on the target (points
+    (p, 3), normals (p, 3) or None): the ``keep`` best of ``screen_rotations`` (the template
+    facing another way, upside down, lying on its side), refined by rigid ICP on all of its
+    vertices, whose rotations differ from each other and from X's own by more than
+    ``min_angle`` degrees. For the cases where the fit from X itself may have fallen into
+    the wrong minimum. -> a list of (n, 3) starts, best first."""
+    from scipy.spatial.transform import Rotation
+
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.arap import rigid_align
+
+    P, N = target
+    to_target, scale = Nearest(P), float(np.linalg.norm(np.ptp(P, axis=0)))
     chosen, rots = [], [np.eye(3)]
-    for _, Rk, tk in found:
+    for _, Rk, tk in screen_rotations(X, target, screen_points):
         if all(np.degrees(Rotation.from_matrix(Rk @ Q.T).magnitude()) > min_angle for Q in rots):
             chosen.append(rigid_align(X @ Rk.T + tk, to_target, 0.3 * scale, N))
             rots.append(Rk)
@@ -169,6 +182,33 @@ def knn_graph(Z: np.ndarray, k: int) -> sp.csr_matrix:
     rows = np.repeat(np.arange(S), k)
     W = sp.coo_matrix((w.ravel(), (rows, nbr.ravel())), shape=(S, S)).tocsr()
     return W.maximum(W.T).tocsr()
+
+
+def latent_waypoints(Z: np.ndarray, z0: np.ndarray, z1: np.ndarray, k: int) -> np.ndarray:
+    """The latent codes a path from z0 to z1 (d,) passes through on the way, among Z (S, d)
+    (the training codes, augmentation shapes' included): the shortest path in the kNN
+    graph of {z0, z1} and Z weighted by squared latent distance, so that it follows the
+    codes near the segment (where the generator has seen shapes) rather than cutting across
+    empty latent space. -> (w, d), w = 0 where the straight line is shortest."""
+    nodes = np.vstack([z0[None], z1[None], Z])
+    W = knn_graph(nodes, k)
+    W.data = W.data ** 2
+    _, pred = dijkstra(W, directed=False, indices=0, return_predecessors=True)
+    pred[0] = -9999
+    if pred[1] < 0:  # not connected: the straight line
+        return np.zeros((0, Z.shape[1]))
+    return nodes[path_to(pred.astype(np.int64), 1)[1:-1]]
+
+
+def polyline_points(Z: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points spread evenly by arc length over the interior of the polyline through
+    the rows of Z (m, d), ends excluded: (n, d)."""
+    seg = np.linalg.norm(np.diff(Z, axis=0), axis=1)  # (m - 1,)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = cum[-1] * np.arange(1, n + 1) / (n + 1)
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    t = (s - cum[i]) / np.maximum(seg[i], 1e-12)
+    return Z[i] + t[:, None] * (Z[i + 1] - Z[i])
 
 
 def shortest_path_parents(W: sp.csr_matrix, source: int, allowed: np.ndarray) -> np.ndarray:

@@ -1,0 +1,102 @@
+"""Augmentation (`fit --augment N`, `--augment-from DIR`): the inputs' frame is found, the
+shapes are learnt from and get no outputs, stage I keeps its step budget, and the latent
+path through the augmentation codes follows them."""
+
+import json
+import shutil
+
+import numpy as np
+from click.testing import CliRunner
+
+from gencorres.augment import collection_frame, place, snap_to_axis, synthetic_bodies
+from gencorres.cli import cli
+from gencorres.io import read_shape, write_off
+from gencorres.registration.guided import latent_waypoints, polyline_points
+from gencorres.stage1 import epoch_count
+
+
+def test_epoch_count_keeps_the_step_budget():
+    c = {"epochs": 6, "batch": 4, "steps": 0}
+    assert epoch_count(c, 4, 4) == 6  # no augmentation: the epochs as given
+    assert epoch_count(c, 7, 4) == 3  # 6 steps of one batch; 7 shapes take 2 a epoch
+    assert epoch_count({**c, "steps": 10}, 7, 4) == 5
+    assert epoch_count({"epochs": 700, "batch": 8, "steps": 0}, 48, 12) == 234  # 1400 steps
+
+
+def test_latent_path_follows_the_codes_near_the_segment():
+    z0, z1 = np.zeros(3), np.array([4.0, 0.0, 0.0])
+    on_line = np.array([[1.0, 0.05, 0.0], [2.0, -0.05, 0.0], [3.0, 0.0, 0.05]])
+    far = np.array([[2.0, 3.0, 0.0], [0.0, 0.0, 5.0]])
+    W = latent_waypoints(np.vstack([far, on_line]), z0, z1, k=4)
+    assert np.allclose(W, on_line)  # in order, the far codes skipped
+    assert len(latent_waypoints(far, z0, z1, k=4)) == 0  # nothing near: the straight line
+    P = polyline_points(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]), 3)
+    assert np.allclose(P, [[0.5, 0.0], [1.0, 0.0], [1.0, 0.5]])
+
+
+def test_snap_to_axis():
+    assert np.allclose(snap_to_axis(np.array([0.1, -0.99, 0.05])), [0, -1, 0])
+    u = np.array([0.5, 0.5, 0.7071])
+    assert np.allclose(snap_to_axis(u), u)  # 45 degrees off every axis: kept
+
+
+def test_frame_of_a_rotated_rescaled_collection(synth_set):
+    """Bodies stored in millimetres with y up and facing +x: the frame found places anny's
+    bodies the same way, so the shape space need not learn two orientations."""
+    R0 = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])  # z up -> y, -y -> x
+    assert np.isclose(np.linalg.det(R0), 1.0)
+    shapes = []
+    for p in sorted((synth_set / "off").glob("*.off"))[:4]:
+        s = read_shape(p)
+        s.V = 1000.0 * s.V @ R0.T
+        shapes.append(s)
+    bodies, body = synthetic_bodies(8, seed=1)
+    frame = collection_frame(shapes, body.V_rest, bodies)
+    assert np.allclose(frame["up"], R0 @ [0, 0, 1])  # snapped onto the axis
+    assert 700 < frame["scale"] < 1400  # millimetres per metre, up to the builds' spread
+    assert len(frame["headings"]) == 1  # the mild set faces one way (within 20 degrees)
+    assert frame["headings"][0] @ (R0 @ [0, -1, 0]) > np.cos(np.radians(40))
+    X = place(body.V_rest, frame, 0)  # the rest body placed stands on the inputs' up axis
+    extent = np.ptp(X, axis=0)
+    assert np.argmax(extent) == 1 and 800 < extent[1] < 2500
+
+
+def test_fit_with_augmentation(synth_set, tmp_path):
+    scans, extra = tmp_path / "scans", tmp_path / "mine"
+    scans.mkdir()
+    extra.mkdir()
+    offs = sorted((synth_set / "off").glob("*.off"))
+    for p in offs[:4]:
+        shutil.copy(p, scans / p.name)
+    for p in offs[4:6]:  # the user's own unlabelled shapes
+        shutil.copy(p, extra / p.name)
+    write_off(extra / "anny_000.off", *(lambda s: (s.V, s.F))(read_shape(offs[5])))
+    out = tmp_path / "run"
+    cfg = tmp_path / "fast.toml"  # stage II's extra hypotheses are tested elsewhere
+    cfg.write_text('[stage2]\nhypotheses = "off"\n')
+    args = ["fit", str(scans), "--out", str(out), "--profile", "tiny", "--workers", "1",
+            "--config", str(cfg), "--augment", "2", "--augment-from", str(extra)]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output + str(res.exception)
+    assert "learnt with 5 augmentation shapes" in res.output
+    info = json.loads((out / "inputs.json").read_text())
+    aug = [e["name"] for e in info["augment"]]
+    # the user's own, named apart from the inputs even where a file name repeats one
+    assert sorted(aug) == ["aug_000", "aug_001", "aug_anny_000", "aug_anny_004",
+                           "aug_anny_005"]
+    assert info["augment_made"]["frame"]["up"] == [0.0, 0.0, 1.0]
+    with np.load(out / "stage1" / "latents.npz") as z:
+        assert list(z["names"]) == [p.stem for p in offs[:4]] + aug
+    # outputs for the inputs only
+    assert sorted(p.stem for p in (out / "maps").iterdir()) == [p.stem for p in offs[:4]]
+    r2 = json.loads((out / "stage2" / "report.json").read_text())
+    assert sorted(r2["shapes"]) == [p.stem for p in offs[:4]]
+    assert json.loads((out / "report.json").read_text())["augmentation_shapes"] == 5
+    # another augmentation on the same run is refused, not mixed in
+    res = CliRunner().invoke(cli, args[:-3] + ["3"])
+    assert res.exit_code != 0 and "[augment] n: 2 vs 3" in str(res.exception)
+    # --force starts over: the old augmentation shapes go with the rest
+    res = CliRunner().invoke(cli, args[:10] + ["--implicit-only", "--force"])
+    assert res.exit_code == 0, res.output + str(res.exception)
+    assert not (out / "augment").exists()
+    assert "augment" not in json.loads((out / "inputs.json").read_text())
