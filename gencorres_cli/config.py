@@ -94,6 +94,10 @@ _STAGE3_QUICK = {
     "lambda_d": 1.0,  # weight of r_d relative to the Chamfer term (see stage3.py)
     "anchor": 0.0,  # weight of the regression to stage II kept during refinement
     "n_dirs": 2,  # random latent directions per shape for r_d
+    # r_d also at latents between and around the codes (on the line through each batch code
+    # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes
+    # (0: at the codes only)
+    "between": 1.0,
     "fd_step": 1e-2,  # finite-difference step of J v
     "norm": "trace",  # 'trace' or 'nuclear', as in stage I
     "acap_every": 25,  # epochs between recomputations of L_acap at the generated meshes

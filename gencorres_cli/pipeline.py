@@ -167,14 +167,18 @@ class Refiner:
         except spectral.SpectralError as exc:
             log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
             return T0, {"kept": False, "why": str(exc)}
-        if not self.check or FA is None or FB is None:  # nothing to choose with
-            return spectral.zoomout(A, B, T0, self.schedules[0]), {
-                "kept": True, "why": "no check" if not self.check
-                else "point cloud: first candidate, unchecked"}
+        if not self.check:
+            return spectral.zoomout(A, B, T0, self.schedules[0]), {"kept": True,
+                                                                   "why": "no check"}
         candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
-        i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
+        if FA is None or FB is None:
+            i, info = choose_on_points(src, dst, T0, candidates)
+        else:
+            i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
         T = candidates[i] if i >= 0 else T0
         info["scratch"] = False
+        if FA is None or FB is None:  # the map from scratch needs two meshes
+            return T, info
         if self.scratch == "always" or (self.scratch == "doubt" and (
                 doubt or info["distortion_after"] > self.scratch_doubt)):
             try:
@@ -190,6 +194,31 @@ class Refiner:
                 info.update(kept=True, distortion_after=why["distortion"])
                 T = T_new
         return T, info
+
+
+def choose_on_points(src: tuple, dst: tuple, T0: np.ndarray, candidates: list):
+    """``spectral.choose`` where A or B is a point cloud, through the meshes the run
+    generated for them (template topology, consistently oriented, no flipped normals): a
+    point cloud A is seen at its generated mesh's vertices (each maps as its nearest input
+    point does), a point cloud B keeps its points, with the geodesics of its kNN graph
+    scaled by its generated mesh's area and the normals of that mesh at its points. So a
+    candidate that mirrors the body is caught on point clouds as on meshes.
+    src, dst: as from ``generated``. -> choose's (index, info)."""
+    from gencorres.geometry.mesh import surface_area, vertex_normals
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration import spectral
+
+    VA, YA, F, FA = src
+    VB, YB, _, FB = dst
+    if FA is None:  # A seen through its generated mesh
+        at, _ = Nearest(VA)(YA)  # (n_t,) the input point of each generated vertex
+        VA, FA, T0, candidates = YA, F, T0[at], [T[at] for T in candidates]
+    normals_B = area_B = None
+    if FB is None:
+        j, _ = Nearest(YB)(VB)  # (n_B,) the generated vertex of each input point
+        normals_B, area_B = vertex_normals(YB, F)[j], surface_area(YB, F)
+    return spectral.choose(VA, FA, VB, FB, T0, candidates, normals_B=normals_B,
+                           area_B=area_B)
 
 
 def map_between(src: tuple, dst: tuple, located: Located | None = None,

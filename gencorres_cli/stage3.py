@@ -83,6 +83,22 @@ def _acap_list(Y: np.ndarray, F: np.ndarray, dev) -> list:
     return [acap_hessian(y, F) for y in Y]
 
 
+def _r_d_between(gen, Z, a, b, t, L_acap: list, c: dict, dirs):
+    """r_d (``Eq:Explicit:Regu``) at latents on the lines through pairs of training codes,
+    z = (1 - t) Z[a] + t Z[b] with t in [-0.2, 1.2] (between and a little around them), so
+    that the generator is as-rigid/as-conformal-as-possible where no input pins it, not
+    only at the codes. L_acap there: the blend of the two codes' (same template, same
+    sparsity), with t clipped to [0, 1] so that it stays positive semidefinite.
+    a, b: (k,) indices; t: (k,); dirs: (n_dirs, k, d)."""
+    from gencorres.models.mesh_generator import r_d
+
+    tt = torch.as_tensor(t, dtype=Z.dtype, device=Z.device)[:, None]
+    z = (1 - tt) * Z[a] + tt * Z[b]  # (k, d)
+    tc = np.clip(t, 0.0, 1.0)
+    L = [(1 - w) * L_acap[i] + w * L_acap[j] for i, j, w in zip(a, b, tc, strict=True)]
+    return r_d(gen, z, gen(z), L, c["n_dirs"], c["fd_step"], c["norm"], directions=dirs)
+
+
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
     from gencorres.geometry.nearest import Nearest
@@ -134,6 +150,11 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             # r_d's directions for the whole batch, drawn alike on every rank
             dirs = (torch.randn(c["n_dirs"], len(idx), c["latent"], generator=tgen)
                     if phase == "refine" else None)
+            between = phase == "refine" and c.get("between", 0) > 0 and S > 1
+            if between:  # latents between and around the batch's codes, drawn alike too
+                partner = order[rng.integers(0, S, len(idx))]
+                t_mix = rng.uniform(-0.2, 1.2, len(idx))
+                dirs_mix = torch.randn(c["n_dirs"], len(idx), c["latent"], generator=tgen)
             # this rank's part of the batch; each term is its share of the batch mean
             pos, w = distributed.batch_share(len(idx))
             mine = idx[pos]
@@ -149,6 +170,10 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
                         idx)
                     reg = r_d(gen, Z[mine], Y, [L_acap[i] for i in mine], c["n_dirs"],
                               c["fd_step"], c["norm"], directions=dirs[:, pos]) * w
+                    if between:
+                        reg = (reg + c["between"] * w * _r_d_between(
+                            gen, Z, mine, partner[pos], t_mix[pos], L_acap, c,
+                            dirs_mix[:, pos])) / (1 + c["between"])
                 if rd_scale is None:  # lambda_d is relative to the Chamfer term
                     f_all, r_all = distributed.sum_values([float(fit.detach()),
                                                            float(reg.detach())], dev)

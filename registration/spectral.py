@@ -238,15 +238,18 @@ def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int
     return C
 
 
-def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -> float:
+def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray | None, T: np.ndarray,
+                normals_B: np.ndarray | None = None) -> float:
     """How much a vertex map A -> B keeps the orientation of A's triangles: the mean sign of
     <(B[T b] - B[T a]) x (B[T c] - B[T a]), normals of B at T a, T b, T c> over the faces
     (a, b, c) of A whose image is not collapsed. About +0.6 for good maps between
     consistently oriented meshes (noise flips some small images), near 0 or below where a
-    map mirrors part of the shape (a left-right flip reverses orientation)."""
+    map mirrors part of the shape (a left-right flip reverses orientation). B may be a
+    point cloud: ``FB`` None and its consistently oriented ``normals_B`` (n_B, 3) given
+    (e.g. those of a mesh fitted to it; its own estimated ones may flip)."""
     from gencorres.geometry.mesh import vertex_normals
 
-    n_B = vertex_normals(VB, FB)  # (n_B, 3)
+    n_B = normals_B if normals_B is not None else vertex_normals(VB, FB)  # (n_B, 3)
     TF = T[FA]  # (m_A, 3)
     cr = np.cross(VB[TF[:, 1]] - VB[TF[:, 0]], VB[TF[:, 2]] - VB[TF[:, 0]])  # (m_A, 3)
     s = np.sign((cr * n_B[TF].sum(1)).sum(1))  # (m_A,)
@@ -254,8 +257,10 @@ def orientation(FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T: np.ndarray) -
     return float(s.mean()) if len(s) else 0.0
 
 
-def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: np.ndarray,
-           candidates: list, n_sources: int = 24) -> tuple[int, dict]:
+def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray | None,
+           T0: np.ndarray, candidates: list, n_sources: int = 24,
+           normals_B: np.ndarray | None = None,
+           area_B: float | None = None) -> tuple[int, dict]:
     """Which map A -> B to keep: the generator's T0 or one of the refined ``candidates``
     (each (n_A,)), from geodesics only (no ground truth). From ``n_sources`` farthest-point
     vertices s of A,
@@ -277,13 +282,19 @@ def choose(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray, T0: n
     coarse start sometimes lands on a half-mirrored map, which the orientation test
     catches (docs/benchmarks.md).
 
+    B may be a point cloud (``FB`` None): its geodesics on the kNN graph, scaled by
+    ``area_B``, its orientation from ``normals_B`` (both e.g. of a mesh fitted to it); a
+    point cloud A is passed as a mesh fitted to it, with the maps read at that mesh's
+    vertices (``Refiner`` does both).
+
     Returns (index into candidates, or -1 for T0; a dict of the numbers)."""
     from gencorres.geometry.geodesic import isometry_distortion
 
     maps = [T0, *candidates]
-    dist, D_B, s = isometry_distortion(VA, FA, VB, FB, maps, n_sources)  # (c,), (c, s, n_B)
+    dist, D_B, s = isometry_distortion(VA, FA, VB, FB, maps, n_sources,
+                                       area_B=area_B)  # (c,), (c, s, n_B)
     moved = np.array([np.median(D_B[0][np.arange(len(s)), T[s]]) for T in maps])  # (c,)
-    orient = np.array([orientation(FA, VB, FB, T) for T in maps])  # (c,)
+    orient = np.array([orientation(FA, VB, FB, T, normals_B) for T in maps])  # (c,)
     score = dist + moved
     if orient[0] >= 0.2:
         score[orient < 0.5 * orient[0]] = np.inf  # mirrored where T0 is not

@@ -98,7 +98,8 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     ``spectral.choose``). A path's cost is the sum of its legs' (a leg inverted from B -> A
     costs what that map costs), and its vote in the median is weighted 1 / cost^2, as an
     inverse-variance weight with the distortion standing for the error's scale. Where a
-    leg has no cost (a point cloud's unchecked map) the pair's paths vote equally.
+    leg has no cost (a map left unchecked: `[maps] check = false`) the pair's paths vote
+    equally.
 
     Returns (A, B) -> {"T": (n_A,) map, "via": how many paths voted besides the direct map
     (0: kept as it was), "changed": share of A's vertices whose image changed,

@@ -90,6 +90,37 @@ def test_choose_keeps_a_repair_and_not_the_mirror_map():
     assert i == -1 and not info["kept"]
 
 
+def test_a_mirrored_candidate_is_caught_on_point_clouds():
+    """Point clouds A and B (their points shuffled and jittered) with the meshes generated
+    for them: the choice sees the mirror map (as isometric as the truth) through those
+    meshes' geodesics and normals, as it does between meshes; the numbers it returns weigh
+    the consensus."""
+    from gencorres.pipeline import choose_on_points
+
+    V, F = sphere(1.0, 24)
+    V = V * np.array([2.0, 1.0, 0.7])  # ellipsoid: mirror-symmetric in x
+    rng = np.random.default_rng(4)
+    pa, pb = rng.permutation(len(V)), rng.permutation(len(V))
+    VA = V[pa] + rng.normal(0, 1e-3, V.shape)  # point i of A is vertex pa[i]
+    VB = V[pb] + rng.normal(0, 1e-3, V.shape)
+    inv_b = np.argsort(pb)  # vertex v is point inv_b[v] of B
+    mirror_v = np.argmin(np.linalg.norm(V[:, None] * [-1, 1, 1] - V[None], axis=2), axis=1)
+    truth, mirror = inv_b[pa], inv_b[mirror_v[pa]]
+    T0 = truth.copy()
+    bad = rng.random(len(V)) < 0.2
+    T0[bad] = rng.integers(0, len(V), bad.sum())
+    src, dst = (VA, V, F, None), (VB, V, F, None)
+    i, info = choose_on_points(src, dst, T0, [mirror, truth])
+    assert i == 1 and info["distortion_after"] < info["distortion_before"]
+    assert info["orientation_after"] > 0.9
+    i, info = choose_on_points(src, dst, T0, [mirror])
+    assert i == -1 and not info["kept"]
+    # a mesh A and a point cloud B
+    i, _ = choose_on_points((V, V, F, F), dst, inv_b[np.arange(len(V))],
+                            [inv_b[mirror_v], inv_b[np.arange(len(V))]])
+    assert i == 1
+
+
 def test_point_clouds_get_a_basis():
     V, F = blob()
     B = spectral.basis(V, None, k=10)
