@@ -94,18 +94,20 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     from gencorres.registration.guided import FINAL_SCHEDULE, guided_fit, rigid_starts
 
     T = cfg["steps"]
+    free = target_faces is None  # a point cloud's estimated normals may flip: unoriented
     path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
                           cfg["path_faces"], dev) for j in range(1, T + 1)]
-    res, missing = guided_fit(V, F, start, path, target)
+    res, missing = guided_fit(V, F, start, path, target, unoriented=free)
     fits = {"path": res}
     if cfg.get("direct", True):
-        fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE)
+        fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE,
+                                  unoriented=free)
     if waypoints is not None and len(waypoints):
         from gencorres.registration.guided import polyline_points
 
         line = polyline_points(np.vstack([z0[None], waypoints, z1[None]]), T + len(waypoints))
         shapes = [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in line]
-        fits["graph"], _ = guided_fit(V, F, start, shapes, target)
+        fits["graph"], _ = guided_fit(V, F, start, shapes, target, unoriented=free)
     # a point cloud's geodesics are scaled by the area of the path-guided fit, for all
     area = None if target_faces is not None else surface_area(res.V, F)
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area)
@@ -113,7 +115,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     mode = cfg.get("hypotheses", "doubt")
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         more = {f"turn{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                     rigid=False)
+                                     rigid=False, unoriented=free)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
             on = (target[0], target_faces) if target_faces is not None else decode_mesh(
@@ -121,7 +123,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
             X0 = spectral_start(V, F, *on) if on is not None else None
             if X0 is not None:
                 more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                            rigid=False)
+                                            rigid=False, unoriented=free)
         s_more, g_more = hypothesis_scores(V, F, more, target, target_faces, cfg, area)
         fits, scores, geo = {**fits, **more}, {**scores, **s_more}, {**geo, **g_more}
         best = min(scores, key=scores.get)

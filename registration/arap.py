@@ -114,11 +114,16 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
              w_plane: float = 1.0, w_reverse: float = 0.5, max_dist: float | None = None,
-             max_angle: float = 60.0, tol: float = 0.05, rigid: bool = True) -> ArapResult:
+             max_angle: float = 60.0, tol: float = 0.05, rigid: bool = True,
+             unoriented: bool = False) -> ArapResult:
     """Deform the source mesh (V (n,3), F (m,3)), starting from ``init`` (default V), onto
     target points (N, 3) with optional unit normals (N, 3). ``max_dist`` defaults to 10
     mean edge lengths of the source. With ``rigid``, a rigid ICP first moves the start onto
-    the target. Returns the deformed vertices and fit statistics."""
+    the target. Pairs whose normals differ by more than ``max_angle`` are dropped; with
+    ``unoriented`` (normals estimated on a point cloud, whose sign may flip from patch to
+    patch) the angle between the lines is used, so a flipped normal drops nothing (the
+    point-to-plane term is sign-free already). Returns the deformed vertices and fit
+    statistics."""
     P = np.asarray(V, dtype=np.float64)
     X = P.copy() if init is None else np.asarray(init, dtype=np.float64).copy()
     T = np.asarray(target, dtype=np.float64)
@@ -127,6 +132,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
     h = mean_edge_length(P, F)
     max_dist = 10.0 * h if max_dist is None else max_dist
     cos_max = np.cos(np.radians(max_angle))
+    agree = np.abs if unoriented else (lambda c: c)  # cosines of normals -> compared
     L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csr")  # (3n, 3n)
     to_target = Nearest(T)
     if rigid:
@@ -142,12 +148,12 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             Nn = target_normals[ci] if target_normals is not None else NX
             keep = cd < max_dist
             if target_normals is not None:
-                keep &= np.einsum("ij,ij->i", NX, target_normals[ci]) > cos_max
+                keep &= agree(np.einsum("ij,ij->i", NX, target_normals[ci])) > cos_max
             # target -> source
             vi, vd = Nearest(X)(T)
             rkeep = vd < max_dist
             if target_normals is not None:
-                rkeep &= np.einsum("ij,ij->i", NX[vi], target_normals) > cos_max
+                rkeep &= agree(np.einsum("ij,ij->i", NX[vi], target_normals)) > cos_max
             # rotations, then the linear solve
             R = procrustes_rotations(P, X, E)
             i, j = E[:, 0], E[:, 1]

@@ -146,13 +146,16 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
 
 
 def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
-               target: tuple, rest: np.ndarray | None = None, step_iters: int = 5):
+               target: tuple, rest: np.ndarray | None = None, step_iters: int = 5,
+               unoriented: bool = False):
     """Carry the template (rest vertices ``V`` (n,3), faces F), currently at ``start`` (n,3),
     through ``path`` (a list of (points (p,3), normals (p,3)) or None where a shape could not
     be decoded) onto ``target`` (points, normals).
 
     Returns (result of the last registration, number of missing path shapes). The ARAP rest
-    state is the template itself (``rest``, default V), so distortion is measured from it."""
+    state is the template itself (``rest``, default V), so distortion is measured from it.
+    ``unoriented``: the target's normals may flip sign (``arap_icp``); the path shapes,
+    decoded surfaces, are oriented."""
     rest = V if rest is None else rest
     X = start
     missing = 0
@@ -163,7 +166,8 @@ def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
         P, N = item
         X = arap_icp(rest, F, P, N, init=X, schedule=STEP_SCHEDULE, iters=step_iters).V
     P, N = target
-    return arap_icp(rest, F, P, N, init=X, schedule=FINAL_SCHEDULE), missing
+    return arap_icp(rest, F, P, N, init=X, schedule=FINAL_SCHEDULE,
+                    unoriented=unoriented), missing
 
 
 def knn_graph(Z: np.ndarray, k: int) -> sp.csr_matrix:

@@ -32,6 +32,22 @@ def test_rigid_motion_is_recovered():
     assert res.distortion < 0.01
 
 
+def test_flipped_point_cloud_normals_drop_no_pairs_when_unoriented():
+    """A point cloud whose estimated normals flipped on half of it: the oriented gate drops
+    that half (coverage about 0.5), the unoriented one keeps it and fits as well as with
+    the true normals."""
+    V, F = sphere(resolution=24)
+    T = V * np.array([1.1, 0.7, 1.3])
+    N = vertex_normals(T, F)
+    N_flip = np.where((T[:, 2] > 0)[:, None], -N, N)
+    oriented = arap_icp(V, F, T, N_flip)
+    free = arap_icp(V, F, T, N_flip, unoriented=True)
+    right = arap_icp(V, F, T, N)
+    assert oriented.coverage < 0.7
+    assert free.coverage > 0.95 and np.isclose(free.coverage, right.coverage, atol=0.02)
+    assert free.residual < 1.2 * right.residual + 1e-4
+
+
 def _body_pair(kind_b, n_src=2500, n_tgt=4000, steps=0, seed=3):
     """The same anny body in a relaxed pose (source mesh) and a second pose (target points),
     the target re-meshed on its own; ground truth by barycentric transfer."""
