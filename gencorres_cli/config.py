@@ -96,8 +96,10 @@ _STAGE3_QUICK = {
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code
     # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes
-    # (0: at the codes only)
-    "between": 1.0,
+    # (0: at the codes only). Off by default: at 1 on the hard set it changed neither the
+    # generator's maps (12.25 -> 12.25) nor the final ones (2.59 -> 2.62) and made stage
+    # III 2.7x slower (docs/benchmarks.md, "Stage III between the codes")
+    "between": 0.0,
     "fd_step": 1e-2,  # finite-difference step of J v
     "norm": "trace",  # 'trace' or 'nuclear', as in stage I
     "acap_every": 25,  # epochs between recomputations of L_acap at the generated meshes
