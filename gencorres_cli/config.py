@@ -63,6 +63,10 @@ _STAGE2 = {
     "grid": 64,  # marching-cubes grid of the intermediate shapes
     "path_faces": 12000,  # faces of each intermediate shape after simplification
     "template_faces": 12000,  # the template is simplified to this many faces
+    # where the medoid input is a point cloud, its template: "poisson" (a Poisson mesh of
+    # its points, normals oriented by the generator's surface) or "generator" (the
+    # generator's surface at its latent, marching cubes at twice stage I's grid)
+    "template_from_points": "poisson",
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair

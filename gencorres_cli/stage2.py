@@ -84,8 +84,8 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         spectral  in doubt too: each template vertex placed where a map from scratch
                   sends it (registration/spectral.from_scratch: intrinsic, so it knows
                   which limb is which whatever the pose) on the target mesh, or, for a
-                  point cloud, on the generator's own surface at z1, then fitted to the
-                  target (skipped where that map reverses orientation)
+                  point cloud, on a Poisson mesh of its points (``points_template``), then
+                  fitted to the target (skipped where that map reverses orientation)
 
     Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
     score and geodesic distortion of each one tried, and the fits themselves under
@@ -118,8 +118,12 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
                                      rigid=False, unoriented=free)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
-            on = (target[0], target_faces) if target_faces is not None else decode_mesh(
-                model, z1, cfg["grid"], cfg["path_faces"], dev)  # the point cloud's surface
+            if target_faces is not None:
+                on = (target[0], target_faces)
+            else:  # a point cloud: a Poisson mesh of it, oriented by the generator's surface
+                on = decode_mesh(model, z1, cfg["grid"], cfg["path_faces"], dev)
+                if on is not None:
+                    on = points_template(target[0], target[1], *on)
             X0 = spectral_start(V, F, *on) if on is not None else None
             if X0 is not None:
                 more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
@@ -294,7 +298,21 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
             if mesh is None:
                 raise GencorresError("the template latent decodes to no surface")
             V, F = mesh
+            how = cfg.get("template_from_points", "poisson")
+            if how not in ("poisson", "generator"):
+                raise GencorresError(f"[stage2] template_from_points = {how!r}: choose "
+                                     "'poisson' or 'generator'")
+            if how == "poisson":
+                V, F = points_template(norm.to_unit(shape.V), shape.N, V, F)
         source = entry["name"]
+    # a scan's loose vertices (holes, debris) and small pieces have no place in a template:
+    # an unconnected vertex makes the ARAP system singular
+    from gencorres.geometry.mesh import largest_component
+
+    n_in = len(V)
+    V, F, _ = largest_component(V, F)
+    if len(V) < n_in:
+        log.info("template: kept its largest connected piece (%d of %d vertices)", len(V), n_in)
     if len(F) > cfg["template_faces"]:
         V, F = simplify(V, F, cfg["template_faces"])
     st = run.stage(2)
@@ -303,6 +321,28 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
                                       "faces": int(len(F))})
     return {"V": V, "F": F, "z": z, "source": source}
+
+
+def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):
+    """A template mesh for a point cloud P (p, 3) (normalized frame): Poisson
+    reconstruction of its own points (finer than the generator's surface, whose Chamfer to
+    the inputs is a few % of the height), with its normals (given, or estimated) turned to
+    agree with those of the generator's surface (VD, FD) at the nearest point, which is
+    consistently oriented where an estimate may flip from patch to patch. The generator's
+    surface itself where Poisson gives nothing. -> (V, F)."""
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.models.meshing import poisson
+
+    N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
+    j, _ = Nearest(VD)(P)
+    N_D = vertex_normals(VD, FD)[j]  # (p, 3)
+    N = N * np.where(np.einsum("ij,ij->i", N, N_D) < 0, -1.0, 1.0)[:, None]
+    mesh = poisson(P, N)
+    if mesh is None:
+        log.warning("template: Poisson reconstruction of the point cloud gave no surface; "
+                    "using the generator's")
+        return VD, FD
+    return mesh
 
 
 def register(run: Run, cfg: dict, template_file=None, workers: int | None = None,

@@ -214,3 +214,23 @@ def extract_surface(f, resolution: int = 64, bound: float = 1.0, coarse: int | N
     if len(F) == 0:
         return None
     return V, F
+
+
+def poisson(P: np.ndarray, N: np.ndarray, depth: int = 8, trim: float = 0.02):
+    """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
+    reconstruction (Open3D), the ``trim`` share of vertices with the lowest sample density
+    (the shell Poisson closes far from the points) removed, largest component kept.
+    -> (V (v, 3), F (m, 3)), or None when nothing is left."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
+    pc.normals = o3d.utility.Vector3dVector(np.asarray(N, np.float64))
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)
+    density = np.asarray(density)
+    if trim > 0 and len(density):
+        mesh.remove_vertices_by_mask(density < np.quantile(density, trim))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64)
+    if len(F) == 0:
+        return None
+    V, F, _ = largest_component(V, F)
+    return V, F
