@@ -26,7 +26,7 @@ Conditions (every one keeps the ground truth exact or to within a vertex spacing
     points      the vertices as a point cloud, no normals, noise of 0.2 % of the height
     normals     the same with the true normals (.ply)
     outliers    `points` plus 2 % outliers anywhere in the (10 % larger) bounding box,
-                appended after the vertices
+                appended after the vertices (and in the truth's mesh as loose vertices)
     points_2k   re-meshed by decimation to 2k vertices, those as a point cloud
     points_50k  subdivided and decimated to 50k vertices, those as a point cloud
     rotated     each mesh turned by a random rotation (uniform over SO(3)) and scaled by
@@ -173,7 +173,11 @@ def make_condition(name: str, data: Path, out: Path, seed: int = 0) -> dict:
             units = None
             made[n] = {"scale": round(s, 4)}
         F_in = holes(V, F, rng) if name == "holes" else F
-        write_off(out / "off" / f"{n}.off", V, F)  # the truth's mesh (geodesics)
+        # the truth's mesh (geodesics); outliers are in it as loose vertices, so that the
+        # map files keep one line per input point and a point mapped onto an outlier
+        # counts as far off
+        V_gt = np.vstack([V, points[len(V):]]) if name == "outliers" else V
+        write_off(out / "off" / f"{n}.off", V_gt, F)
         write_vts(out / "corres" / f"{n}.vts", g)
         if points is not None:
             if normals is None:  # vertex-only: .xyz

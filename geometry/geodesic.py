@@ -37,6 +37,18 @@ def geodesic_rows(V: np.ndarray, F: np.ndarray, sources: np.ndarray,
     F = np.ascontiguousarray(F, dtype=np.int64)
     sources = np.asarray(sources, dtype=np.int64)
     n = len(V)
+    used = np.unique(F)
+    if len(used) < n and method != "dijkstra":
+        # loose vertices (a scan's holes, outliers): the solvers drop or mis-size them;
+        # solve on the referenced ones, the loose ones unreachable (as another component)
+        new = -np.ones(n, dtype=np.int64)
+        new[used] = np.arange(len(used))
+        D = np.full((len(sources), n), np.inf)
+        D[np.arange(len(sources)), sources] = 0.0
+        on = new[sources] >= 0
+        if on.any():
+            D[np.ix_(on, used)] = geodesic_rows(V[used], new[F], new[sources[on]], method)
+        return _finite_rows(D)
     if method == "heat":
         import potpourri3d as pp3d
 

@@ -50,6 +50,18 @@ def test_disconnected_components_count_as_far():
     assert D[0, len(V):].min() == pytest.approx(D[0, :len(V)].max())
 
 
+@pytest.mark.parametrize("method", ["heat", "exact", "dijkstra"])
+def test_loose_vertices_count_as_far_and_change_nothing_else(method):
+    """A scan's loose vertices (holes, outliers), first and last: the solvers see the
+    surface alone, and a loose vertex is as far as the farthest surface point."""
+    V, F = grid(8)
+    V2 = np.vstack([[[9.0, 9.0, 9.0]], V, [[7.0, 7.0, 7.0]]])
+    D = geodesic_rows(V2, F + 1, np.array([1, 20]), method)
+    D0 = geodesic_rows(V, F, np.array([0, 19]), method)
+    assert np.allclose(D[:, 1:-1], D0)
+    assert np.allclose(D[:, [0, -1]], D0.max(axis=1, keepdims=True))
+
+
 def test_pairs_and_shape_selection(tmp_path):
     names = [f"tr_reg_{i:03d}" for i in range(100)]
     chosen = select_shapes(None, names)
