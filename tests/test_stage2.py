@@ -153,3 +153,26 @@ def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
     assert info["scores"][info["hypothesis"]] == min(info["scores"].values())
     assert res.V.shape == V.shape and np.isfinite(res.V).all()
     assert all(np.isfinite(g) and g >= 0 for g in info["geodesics"].values())
+
+
+def test_a_point_cloud_template_is_a_poisson_mesh_oriented_by_the_generator():
+    """An ellipsoid's points whose estimated normals flipped on half of it, and a coarse
+    "generator surface" of it: the template is a single closed surface on the points (not
+    the coarse one), with outward normals everywhere."""
+    from gencorres.geometry.mesh import components, vertex_normals
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.stage2 import points_template
+
+    axes = np.array([1.0, 0.6, 0.4]) * 0.8
+    V, F = sphere(resolution=60)
+    P = V * axes
+    N = vertex_normals(P, F)
+    N_flip = np.where((P[:, 0] > 0)[:, None], -N, N)
+    VD, FD = sphere(resolution=8)
+    VD = VD * axes * 1.03  # coarse and a little off: only its orientation is used
+    VT, FT = points_template(P, N_flip, VD, FD)
+    assert components(len(VT), FT).max() == 0
+    d_tp = Nearest(P)(VT)[1]
+    assert np.median(d_tp) < 0.01 and np.median(Nearest(VD)(VT)[1]) > 2 * np.median(d_tp)
+    c = VT - VT.mean(0)
+    assert (np.einsum("ij,ij->i", vertex_normals(VT, FT), c) > 0).mean() > 0.95
