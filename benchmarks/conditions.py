@@ -231,7 +231,7 @@ def fit_and_score(name: str, cond: Path, runs: Path, args) -> dict:
     row.update(final=round(rep["mean_x100"], 2), final_median=round(rep["median_x100"], 2),
                generator=round(rep["generator"]["mean_x100"], 2),
                failed=len(json.loads((run / "report.json").read_text()).get("failed", {})))
-    if args.zoomout and name not in POINT_CONDITIONS:
+    if args.zoomout and name not in POINT_CONDITIONS | {"holes"}:  # holes: off/ is whole
         zo = runs / f"{name}.zoomout"
         rc, last = _run([sys.executable, str(ROOT / "benchmarks" / "run_baselines.py"),
                          str(cond), "--out", str(zo), "--methods", "zoomout", "--shapes",
