@@ -205,7 +205,12 @@ def ensure(run, cfg: dict) -> int:
         inputs = run.load_shapes()
         norm = run.normalization()
         progress.message(f"augmentation: {a['n']} synthetic bodies, placed in the inputs' frame")
-        bodies, body = synthetic_bodies(3 * a["n"], a["seed"])
+        try:
+            bodies, body = synthetic_bodies(3 * a["n"], a["seed"])
+        except GencorresError as exc:
+            raise GencorresError(f"--augment {a['n']} needs the anny body model (pip install "
+                                 "'gencorres[synth]'), or give your own shapes with "
+                                 f"--augment-from DIR ({exc})") from exc
         frame = collection_frame(inputs, body.V_rest, bodies[:16])
         folder = run.path / "augment"
         kept = 0

@@ -32,7 +32,7 @@ def test_every_condition_is_an_evaluable_collection(two_bodies, tmp_path, name):
     meshes, gt = load_gt(out, gt_names(out))
     ref_meshes, ref_gt = load_gt(two_bodies, ["anny_000", "anny_001"])
     assert sorted(meshes) == ["anny_000", "anny_001"]
-    for n, (V, F) in meshes.items():
+    for n, (V, _F) in meshes.items():
         V0 = ref_meshes[n][0]
         inp = [p for p in inputs_of(out).iterdir() if p.stem == n][0]
         shape = read_shape(inp)
