@@ -93,7 +93,8 @@ def score_pairs(meshes: dict, gt: dict, maps: dict, method: str = "heat",
     meshes: name -> (V (n,3), F (m,3)); gt: name -> (K,) 0-based vertex of each template
     sample; maps: (Y, X) -> (n_Y,) predicted vertex of X for each vertex of Y.
     Returns (Y, X) -> dict(err=(K,) geodesic error / sqrt(area(X)), dist=(K,) geodesic
-    error in the mesh's units)."""
+    error in the mesh's units); NaN at the samples the map says have no counterpart on X
+    (-1: a partial X), which the summaries skip and count in "coverage"."""
     by_target: dict[str, list] = {}
     for (Y, X) in maps:
         by_target.setdefault(X, []).append(Y)
@@ -105,8 +106,8 @@ def score_pairs(meshes: dict, gt: dict, maps: dict, method: str = "heat",
         D = geodesic_rows(V, F, sources, method=method)  # (s, n_X)
         sqrt_area = np.sqrt(surface_area(V, F))
         for Y in by_target[X]:
-            pred = maps[(Y, X)][gt[Y]]  # (K,) vertex of X hit by sample k
-            dist = D[row_of, pred]
+            pred = maps[(Y, X)][gt[Y]]  # (K,) vertex of X hit by sample k, -1: none
+            dist = np.where(pred >= 0, D[row_of, np.maximum(pred, 0)], np.nan)
             out[(Y, X)] = {"err": dist / sqrt_area, "dist": dist}
         if progress:
             progress(X)
@@ -118,17 +119,20 @@ def summarize(errors: dict, pairs: list, unit_to_cm: float | None = None,
     """Mean, median and the share of points above ``threshold`` (x100 units) over all pairs,
     and the cm equivalents where the unit is known."""
     all_err = np.concatenate([errors[p]["err"] for p in pairs]) * 100.0
+    have = ~np.isnan(all_err)  # samples with a counterpart (all, unless a map says -1)
+    e = all_err[have]
     s = {
         "pairs": len(pairs),
         "samples_per_pair": int(len(all_err) / max(len(pairs), 1)),
-        "mean_x100": float(all_err.mean()),
-        "median_x100": float(np.median(all_err)),
-        f"share_above_{threshold:g}": float((all_err > threshold).mean()),
+        "mean_x100": float(e.mean()) if len(e) else float("nan"),
+        "median_x100": float(np.median(e)) if len(e) else float("nan"),
+        f"share_above_{threshold:g}": float((e > threshold).mean()) if len(e) else 0.0,
+        "coverage": float(have.mean()) if len(have) else 0.0,
     }
     if unit_to_cm:
-        all_d = np.concatenate([errors[p]["dist"] for p in pairs]) * unit_to_cm
-        s["mean_cm"] = float(all_d.mean())
-        s["median_cm"] = float(np.median(all_d))
+        all_d = np.concatenate([errors[p]["dist"] for p in pairs])[have] * unit_to_cm
+        s["mean_cm"] = float(all_d.mean()) if len(all_d) else float("nan")
+        s["median_cm"] = float(np.median(all_d)) if len(all_d) else float("nan")
     return s
 
 

@@ -15,7 +15,9 @@ def pairs_csv(errors: dict, pairs: list, threshold: float = 10.0) -> str:
     rows = [f"source,target,mean_x100,median_x100,share_above_{threshold:g}"]
     for (Y, X) in pairs:
         e = errors[(Y, X)]["err"] * 100.0
-        rows.append(f"{Y},{X},{e.mean():.4f},{np.median(e):.4f},{(e > threshold).mean():.4f}")
+        e = e[~np.isnan(e)]  # the samples with a counterpart
+        rows.append(f"{Y},{X},{e.mean():.4f},{np.median(e):.4f},{(e > threshold).mean():.4f}"
+                    if len(e) else f"{Y},{X},nan,nan,0")
     return "\n".join(rows) + "\n"
 
 
@@ -28,7 +30,9 @@ def curve_png(curves: dict, title: str = "", max_x100: float = 25.0) -> bytes:
 
     fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
     for label, err in curves.items():
-        t, frac = cumulative_curve(np.asarray(err), max_x100)
+        err = np.asarray(err)
+        err = err[~np.isnan(err)]
+        t, frac = cumulative_curve(err, max_x100)
         ax.plot(t, 100 * frac, label=f"{label} (mean {np.mean(err):.2f})")
     ax.set_xlabel("geodesic error x100 (fraction of sqrt(area))")
     ax.set_ylabel("% of correspondences")

@@ -283,6 +283,10 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
     T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst),
                       doubt=bool(bad_A or bad_B))
+    if refiner.partial:  # -1 where B lacks the part of A ([maps] partial)
+        gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
+        T = np.where(gone, -1, T)
+        info["no_counterpart"] = float(gone.mean())
     info["failed"] = {k: v for k, v in (("A", bad_A), ("B", bad_B)) if v}
     for k, v in info["failed"].items():
         log.warning("%s (%s): its template fit failed (%s); this map is not to be trusted",
@@ -339,13 +343,15 @@ def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt
     right, yellow: 10 x100 or more wrong), front and back."""
     from gencorres.render import error_colors, mesh_strip_png
 
-    worst = sorted(pair_list, key=lambda p: -float(errors[p]["err"].mean()))[:k]
+    mean = {p: float(np.nanmean(errors[p]["err"])) for p in pair_list}
+    worst = sorted(pair_list, key=lambda p: -np.nan_to_num(mean[p]))[:k]
     shown, cols, titles = [], [], []
     for Y, X in worst:
         V, F = meshes[Y]
         shown.append((V, F))
-        cols.append(error_colors(V, gt[Y], errors[(Y, X)]["err"] * 100, vmax=10.0))
-        titles.append(f"{Y} -> {X}: {100 * errors[(Y, X)]['err'].mean():.1f}")
+        err = errors[(Y, X)]["err"]  # a sample with no counterpart shows as wrong
+        cols.append(error_colors(V, gt[Y], np.nan_to_num(err * 100, nan=10.0), vmax=10.0))
+        titles.append(f"{Y} -> {X}: {100 * mean[(Y, X)]:.1f}")
     with atomic_path(path) as tmp:
         tmp.write_bytes(mesh_strip_png(shown, titles, colors=cols))
 

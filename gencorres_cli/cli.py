@@ -266,7 +266,9 @@ def eval_group():
 def _score_line(s: dict) -> str:
     line = (f"mean {s['mean_x100']:.2f}  median {s['median_x100']:.2f}  "
             f"share > 10: {100 * s['share_above_10']:.1f}%")
-    return line + (f"  (mean {s['mean_cm']:.2f} cm)" if "mean_cm" in s else "")
+    line += f"  (mean {s['mean_cm']:.2f} cm)" if "mean_cm" in s else ""
+    cover = s.get("coverage", 1.0)  # < 1 where maps mark points with no counterpart
+    return line + (f"  coverage {100 * cover:.1f}%" if cover < 1.0 else "")
 
 
 def _print_score(summary: dict):

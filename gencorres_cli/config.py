@@ -140,6 +140,11 @@ _MAPS = {
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,
+    # partial scans: mark with -1 (map files, `eval` skips them and reports coverage) the
+    # vertices of A whose point on B's generated mesh lies farther than partial_share x
+    # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch)
+    "partial": False,
+    "partial_share": 0.04,
     # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
     # costs n_A x n_B x k_final
     "max_vertices": 20000,

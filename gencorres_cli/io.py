@@ -637,15 +637,16 @@ def _read_int_lines(path: Path) -> np.ndarray:
 
 
 def read_map(path, n_source: int | None = None, n_target: int | None = None) -> np.ndarray:
-    """Read a 0-based vertex map and check its length and index range."""
+    """Read a 0-based vertex map and check its length and index range; -1 marks a source
+    vertex with no counterpart on the target (a partial target, `[maps] partial`)."""
     path = Path(path)
     idx = _read_int_lines(path)
     if n_source is not None and len(idx) != n_source:
         raise ShapeError(path, f"has {len(idx)} lines, expected one per source vertex "
                                f"({n_source})")
-    if len(idx) and (idx.min() < 0 or (n_target is not None and idx.max() >= n_target)):
-        raise ShapeError(path, f"indices must lie in 0..{(n_target or 0) - 1} (0-based), found "
-                               f"{idx.min()}..{idx.max()}")
+    if len(idx) and (idx.min() < -1 or (n_target is not None and idx.max() >= n_target)):
+        raise ShapeError(path, f"indices must lie in 0..{(n_target or 0) - 1} (0-based; -1: "
+                               f"no counterpart), found {idx.min()}..{idx.max()}")
     return idx
 
 

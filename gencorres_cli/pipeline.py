@@ -141,6 +141,8 @@ class Refiner:
         k0 = min(20, self.k_max)  # the map from scratch: fitted at 20, then ZoomOut
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
+        self.partial = bool(cfg_maps.get("partial", False))
+        self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
         self.bases: dict = {}
 
@@ -221,6 +223,25 @@ def choose_on_points(src: tuple, dst: tuple, T0: np.ndarray, candidates: list):
                            area_B=area_B)
 
 
+def no_counterpart(src: tuple, dst: tuple, located: Located | None = None,
+                   share: float = 0.04) -> np.ndarray:
+    """Which vertices of A have no counterpart on B (a scan missing a hand, a foot, a
+    patch): those whose point on B's generated mesh (which the shape space completes)
+    lies farther than ``share`` x sqrt(area) of that mesh from B's own surface.
+    src, dst: as from ``generated``. -> (n_A,) bool."""
+    from gencorres.geometry.mesh import closest_points, surface_area
+    from gencorres.geometry.nearest import Nearest
+
+    VA, YA, F = src[:3]
+    VB, YB, _, FB = dst
+    Q = (located or Located(VA, YA, F)).on(YB)  # (n_A, 3)
+    if FB is not None and len(FB):
+        d = np.linalg.norm(closest_points(VB, FB, Q)["points"] - Q, axis=1)
+    else:
+        d = Nearest(VB)(Q)[1]
+    return d > share * np.sqrt(surface_area(YB, F))
+
+
 def map_between(src: tuple, dst: tuple, located: Located | None = None,
                 nearest_B=None) -> np.ndarray:
     """For each vertex of shape A, the index of its vertex on shape B (0-based), through
@@ -241,7 +262,8 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
-                 "via", "changed", "consistency_before", "consistency_after", "why")
+                 "via", "changed", "consistency_before", "consistency_after",
+                 "no_counterpart", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -281,17 +303,22 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
             maps[(Y, X)] = T
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
-    if not refiner.sync:
-        return maps, infos, raw
-    from gencorres.registration.synchronize import synchronize
+    if refiner.sync:
+        from gencorres.registration.synchronize import synchronize
 
-    # the returned map's distortion (best = 0, T0, where no candidate was kept)
-    cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
-    fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost, avoid=failed)
-    for p, r in fixed.items():
-        maps[p] = r["T"]
-        infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
-                                           "consistency_after")})
+        # the returned map's distortion (best = 0, T0, where no candidate was kept)
+        cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
+        fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost, avoid=failed)
+        for p, r in fixed.items():
+            maps[p] = r["T"]
+            infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
+                                               "consistency_after")})
+    if refiner.partial:  # last: -1 where B lacks the part (the maps above need all rows)
+        for (Y, X) in pairs:
+            gone = no_counterpart(cache[Y], cache[X], where[Y], refiner.partial_share)
+            maps[(Y, X)] = np.where(gone, -1, maps[(Y, X)])
+            raw[(Y, X)] = np.where(gone, -1, raw[(Y, X)])
+            infos[(Y, X)]["no_counterpart"] = float(gone.mean())
     return maps, infos, raw
 
 

@@ -298,3 +298,32 @@ def test_a_failed_fit_is_named_by_fit_match_and_eval(fitted, synth_set, tmp_path
                              out=tmp_path / "ev")["template_to_all"]
     assert t2a["failed_shapes"] == [victim] and t2a["pairs"] == 5
     assert t2a["without_failed"]["pairs"] == 4
+
+
+def test_a_part_missing_from_b_is_marked_and_skipped_by_the_evaluator():
+    """B is A's surface with a cap cut off (its generated mesh, the completed shape, still
+    has it): the vertices of A on the cap, and only those, get -1; the evaluator skips
+    them and reports the coverage."""
+    from conftest import sphere
+
+    from gencorres.eval.protocol import score_pairs, summarize
+    from gencorres.geometry.mesh import submesh
+    from gencorres.pipeline import map_between, no_counterpart
+
+    V, F = sphere(1.0, 30)
+    cap = V[:, 2] > 0.6
+    VB, FB, kept = submesh(V, F, ~cap)
+    src, dst = (V, V, F, F), (VB, V, F, FB)
+    gone = no_counterpart(src, dst)
+    assert gone[cap].mean() > 0.5 and not gone[V[:, 2] < 0.45].any()
+    T = np.where(gone, -1, map_between(src, dst))
+    # samples: the vertices off the cap and the marked ones on it (an unmarked cap vertex
+    # has no true counterpart to score against)
+    gt_A = np.flatnonzero(~cap | gone)
+    new_index = -np.ones(len(V), dtype=np.int64)
+    new_index[kept] = np.arange(len(kept))
+    gt_B = np.maximum(new_index[gt_A], 0)  # a cut sample's truth: any (it is skipped)
+    err = score_pairs({"A": (V, F), "B": (VB, FB)}, {"A": gt_A, "B": gt_B},
+                      {("A", "B"): T}, "dijkstra")
+    s = summarize(err, [("A", "B")])
+    assert np.isclose(s["coverage"], 1 - gone[gt_A].mean()) and s["mean_x100"] < 1.0
