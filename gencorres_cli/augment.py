@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -198,9 +199,17 @@ def ensure(run, cfg: dict) -> int:
     shapes = []
     made: dict = {"n": a["n"], "dir": a["dir"], "seed": a["seed"]}
     if a["dir"]:
+        inputs = {str(Path(e["source"]).resolve()) for e in info["shapes"]}
+        skipped = 0
         for s in require_folder(a["dir"], load_normals=False):
+            if str(Path(s.path).resolve()) in inputs:  # an input is no stepping stone
+                skipped += 1
+                continue
             s.name = fresh(f"aug_{s.name}")
             shapes.append(s)
+        if skipped:
+            log.warning("--augment-from %s: %d file(s) are inputs of the run; not added "
+                        "again", a["dir"], skipped)
     if a["n"]:
         inputs = run.load_shapes()
         norm = run.normalization()
