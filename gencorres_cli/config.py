@@ -137,6 +137,9 @@ _MAPS = {
     "scratch": "doubt",
     "scratch_doubt": 0.05,
     "scratch_ratio": 1.0,
+    # the map from scratch for point clouds too, between Poisson meshes of their points;
+    # off: on a tiny-profile check it made the maps worse (docs/benchmarks.md)
+    "scratch_points": False,
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,

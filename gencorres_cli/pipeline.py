@@ -138,6 +138,7 @@ class Refiner:
                                  "'always' or 'off'")
         self.scratch_doubt = float(cfg_maps.get("scratch_doubt", 0.05))
         self.scratch_ratio = float(cfg_maps.get("scratch_ratio", 1.0))
+        self.scratch_points = bool(cfg_maps.get("scratch_points", False))
         k0 = min(20, self.k_max)  # the map from scratch: fitted at 20, then ZoomOut
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
@@ -179,23 +180,53 @@ class Refiner:
             i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
         T = candidates[i] if i >= 0 else T0
         info["scratch"] = False
-        if FA is None or FB is None:  # the map from scratch needs two meshes
+        if (FA is None or FB is None) and not self.scratch_points:
             return T, info
         if self.scratch == "always" or (self.scratch == "doubt" and (
                 doubt or info["distortion_after"] > self.scratch_doubt)):
+            # between meshes, or the Poisson meshes of point clouds (a map from scratch
+            # needs faces): a_in (n_A,) the mesh vertex of each vertex of A, a_out the
+            # vertex of A of each mesh vertex; the same for B
+            both = FA is not None and FB is not None
             try:
-                T_new = spectral.from_scratch(VA, FA, A, VB, FB, B, self.scratch_ks)
+                (MA, GA, a_in, a_out), (MB, GB, b_in, b_out) = (
+                    self.mesh_of(key_A, src), self.mesh_of(key_B, dst))
+                T_new = spectral.from_scratch(
+                    MA, GA, A if FA is not None else self.basis((key_A, "mesh"), MA, GA),
+                    MB, GB, B if FB is not None else self.basis((key_B, "mesh"), MB, GB),
+                    self.scratch_ks)
             except spectral.SpectralError as exc:
                 log.warning("%s -> %s: no map from scratch (%s)", key_A, key_B, exc)
                 return T, info
-            keep, why = spectral.prefer(VA, FA, VB, FB, T, T_new, self.scratch_ratio,
-                                        distortion_T=info["distortion_after"])
+            keep, why = spectral.prefer(MA, GA, MB, GB, b_in[T[a_out]], T_new,
+                                        self.scratch_ratio,
+                                        distortion_T=info["distortion_after"] if both else None)
             info.update(scratch=keep, scratch_distortion=why["distortion"],
                         scratch_orientation=why["orientation"])
             if keep:
                 info.update(kept=True, distortion_after=why["distortion"])
-                T = T_new
+                T = b_out[T_new[a_in]]
         return T, info
+
+    def mesh_of(self, key, shape: tuple):
+        """A shape as a mesh for the map from scratch: itself, or for a point cloud a
+        Poisson mesh of its points (``stage2.points_template``, oriented by its generated
+        mesh), computed once. shape: as from ``generated``. -> (V (v, 3), F, in (n,) the
+        mesh vertex of each point, out (v,) the point of each mesh vertex)."""
+        V, Y, F, FV = shape
+        if FV is not None:
+            idx = np.arange(len(V))
+            return V, FV, idx, idx
+        if (key, "poisson") not in self.bases:
+            from gencorres.geometry.nearest import Nearest
+            from gencorres.models.meshing import simplify
+            from gencorres.stage2 import points_template
+
+            M, G = points_template(V, None, Y, F)
+            if len(G) > 2 * len(V):
+                M, G = simplify(M, G, 2 * len(V))
+            self.bases[(key, "poisson")] = (M, G, Nearest(M)(V)[0], Nearest(V)(M)[0])
+        return self.bases[(key, "poisson")]
 
 
 def choose_on_points(src: tuple, dst: tuple, T0: np.ndarray, candidates: list):
