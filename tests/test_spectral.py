@@ -244,3 +244,23 @@ def test_the_refiner_tries_a_map_from_scratch_in_doubt_and_survives_its_failure(
     assert (T == perm).mean() > 0.95
     with pytest.raises(Exception, match="scratch = 'bogus'"):
         Refiner({**PROFILES["tiny"]["maps"], "scratch": "bogus"})
+
+
+def test_a_point_cloud_is_seen_as_a_poisson_mesh_for_the_map_from_scratch():
+    """Refiner.mesh_of: a mesh is itself; a point cloud gets a mesh near its points, with
+    index maps both ways that land near, computed once."""
+    from gencorres.config import PROFILES
+    from gencorres.pipeline import Refiner
+
+    V, F = sphere(1.0, 40)
+    P = V[::2] * np.array([1.0, 0.8, 0.6])
+    r = Refiner(PROFILES["quick"]["maps"])
+    M, G, to_mesh, to_points = r.mesh_of("pc", (P, V * [1.0, 0.8, 0.6], F, None))
+    assert len(G) <= 2 * len(P) + 2
+    d_in, d_out = np.linalg.norm(M[to_mesh] - P, axis=1), np.linalg.norm(P[to_points] - M,
+                                                                          axis=1)
+    assert np.median(d_in) < 0.03 and np.median(d_out) < 0.03  # a vertex spacing: ~0.05
+    assert d_in.max() < 0.2 and d_out.max() < 0.2
+    assert r.mesh_of("pc", (P, V, F, None))[0] is M  # cached
+    same = r.mesh_of("m", (V, V, F, F))
+    assert same[1] is F and (same[2] == np.arange(len(V))).all()
