@@ -315,6 +315,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         log.info("template: kept its largest connected piece (%d of %d vertices)", len(V), n_in)
     if len(F) > cfg["template_faces"]:
         V, F = simplify(V, F, cfg["template_faces"])
+        V, F, _ = largest_component(V, F)  # simplification can pinch off small pieces
     st = run.stage(2)
     write_npz(st / "template.npz", V=V, F=F, z=z)
     write_ply(st / "template.ply", norm.to_input(V), F)

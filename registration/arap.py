@@ -110,6 +110,9 @@ def edge_distortion(P: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
     return float(np.mean(np.abs(np.log(np.maximum(lx[ok], 1e-12) / lp[ok]))))
 
 
+ANCHOR = 1e-6  # see arap_icp's linear solve
+
+
 def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
@@ -171,8 +174,10 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             cols = (np.arange(n)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, 1)
             D = sp.coo_matrix((A_blocks.ravel(), (rows.ravel(), cols.ravel())),
                               shape=(3 * n, 3 * n))
-            A = (w_arap * L2 + D).tocsc()
-            X_new = spla.splu(A).solve(b.reshape(-1)).reshape(n, 3)
+            # a vanishing pull to where each vertex is: a piece of the mesh with no data
+            # pair at all (a loose vertex, a pinched-off bit) would make A singular
+            A = (w_arap * L2 + D + ANCHOR * sp.identity(3 * n)).tocsc()
+            X_new = spla.splu(A).solve(b.reshape(-1) + ANCHOR * X.reshape(-1)).reshape(n, 3)
             step = float(np.abs(X_new - X).max()) / h
             X = X_new
             residual = float(cd[keep].mean()) if keep.any() else np.inf

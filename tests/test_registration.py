@@ -48,6 +48,19 @@ def test_flipped_point_cloud_normals_drop_no_pairs_when_unoriented():
     assert free.residual < 1.2 * right.residual + 1e-4
 
 
+def test_a_piece_with_no_data_pair_stays_put_instead_of_breaking_the_solve():
+    """A loose triangle far from the target (a bit that simplification pinched off): no
+    data term reaches it, so without the anchor the system is singular."""
+    V, F = sphere(resolution=20)
+    n = len(V)
+    V2 = np.vstack([V, [[5.0, 5.0, 5.0], [5.1, 5.0, 5.0], [5.0, 5.1, 5.0]]])
+    F2 = np.vstack([F, [[n, n + 1, n + 2]]])
+    T = V * 1.1
+    res = arap_icp(V2, F2, T, vertex_normals(T, F))
+    assert np.abs(res.V[n:] - V2[n:]).max() < 1e-4
+    assert np.linalg.norm(res.V[:n] - T, axis=1).mean() < 0.02
+
+
 def _body_pair(kind_b, n_src=2500, n_tgt=4000, steps=0, seed=3):
     """The same anny body in a relaxed pose (source mesh) and a second pose (target points),
     the target re-meshed on its own; ground truth by barycentric transfer."""
