@@ -384,7 +384,8 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     P, N = stage2.target_of(shape, norm)
     z = encode_points(model, P, c1["enc_points"], dev)
     c2 = cfg["stage2"]
-    res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F)
+    res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
+                                unoriented=shape.F is None and shape.N is None)
     X = res.V
     failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"])
     if stage3.stage_done(run) is None:

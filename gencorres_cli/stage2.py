@@ -65,7 +65,7 @@ def target_of(shape, norm):
 
 
 def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
-          waypoints=None):
+          waypoints=None, unoriented: bool | None = None):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
     onto ``target`` (points, normals; its faces ``target_faces``, None for a point cloud),
     trying several hypotheses and keeping the one with the lowest ``hypothesis_score``:
@@ -87,6 +87,9 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
                   point cloud, on a Poisson mesh of its points (``points_template``), then
                   fitted to the target (skipped where that map reverses orientation)
 
+    ``unoriented``: the target's normals were estimated and may flip from patch to patch
+    (``arap_icp``'s unoriented gate); default: wherever the target is a point cloud.
+
     Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
     score and geodesic distortion of each one tried, and the fits themselves under
     "fits")."""
@@ -94,7 +97,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     from gencorres.registration.guided import FINAL_SCHEDULE, guided_fit, rigid_starts
 
     T = cfg["steps"]
-    free = target_faces is None  # a point cloud's estimated normals may flip: unoriented
+    free = target_faces is None if unoriented is None else unoriented
     path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
                           cfg["path_faces"], dev) for j in range(1, T + 1)]
     res, missing = guided_fit(V, F, start, path, target, unoriented=free)
@@ -252,7 +255,8 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
     shape = read_shape(entry["source"], name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
-                               target_of(shape, W["norm"]), cfg, shape.F, waypoints)
+                               target_of(shape, W["norm"]), cfg, shape.F, waypoints,
+                               unoriented=shape.F is None and shape.N is None)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
