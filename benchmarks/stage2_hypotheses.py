@@ -42,6 +42,10 @@ def main():
         V, F, z_t = t["V"], t["F"], t["z"]
     tname = json.loads((run.stage(2) / "template.json").read_text())["source"]
     gt_t = read_vts(args.data / "corres" / f"{tname}.vts")
+    t_entry = next(e for e in run.inputs()["shapes"] if e["name"] == tname)
+    t_shape = read_shape(t_entry["source"], tname)
+    if t_shape.F is None or len(t_shape.V) != len(V):  # a Poisson or simplified template:
+        gt_t = Nearest(V)(norm.to_unit(t_shape.V[gt_t]))[0]  # its vertex nearest each sample
     rows = ["shape,hypothesis,score,geodesic,residual,coverage,distortion,gt_error,kept,oracle"]
     chosen_err, oracle_err, counts = [], [], {}
     todo = [n for n in names if n != tname]
@@ -53,8 +57,10 @@ def main():
         target = target_of(shape, norm)
         _, _, info = carry(model, dev, V, F, V, z_t, mu[names.index(n)], target, cfg, shape.F)
         gt = read_vts(args.data / "corres" / f"{n}.vts")
-        P = target[0]
-        D = geodesic_rows(P, shape.F, gt) / np.sqrt(surface_area(P, shape.F))  # (K, n_S)
+        P, PF = target[0], shape.F
+        if PF is None:  # a point cloud: geodesics on the truth's mesh (same vertex order)
+            PF = read_shape(args.data / "off" / f"{n}.off").F
+        D = geodesic_rows(P, PF, gt) / np.sqrt(surface_area(P, PF))  # (K, n_S)
         near = Nearest(P)
         errs = {}
         for k, fit in info["fits"].items():
