@@ -80,7 +80,7 @@ _STAGE2 = {
     "hypotheses": "doubt",
     "doubt": 0.05,
     # among them, the start from a map from scratch (WKS functional map; a point cloud's
-    # goes through the generator's surface at its latent)
+    # goes through a Poisson mesh of its points, oriented by the generator's surface)
     "spectral": True,
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     "workers": 0,  # parallel shape fits; 0 = the number of cores

@@ -130,7 +130,7 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
 
 def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
     """A point-cloud target (no faces): geodesics on its kNN graph score the hypotheses,
-    and the spectral start goes through the generator's own surface at its latent."""
+    and the spectral start goes through a Poisson mesh of its points."""
     from gencorres import stage2
     from gencorres.run import Run
     from gencorres.stage1 import encode_points, load_model
