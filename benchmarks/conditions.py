@@ -77,30 +77,19 @@ def _remesh_truth(V_old: np.ndarray, gt_old: np.ndarray, V_new: np.ndarray) -> n
 
 
 def _decimate(V, F, n_vertices: int):
-    import fast_simplification
+    """Quadric decimation to about ``n_vertices`` vertices (2 faces a vertex)."""
+    from gencorres.models.meshing import simplify
 
-    if 2 * n_vertices >= len(F):  # already as coarse
-        return V, F
-    P, Fd = fast_simplification.simplify(V.astype(np.float32), F.astype(np.int32),
-                                         target_count=2 * n_vertices)
-    return P.astype(np.float64), np.asarray(Fd, dtype=np.int64)
+    return simplify(V, F, 2 * n_vertices)
 
 
 def merged(V, F, rng):
     """Poisson reconstruction of surface samples: touching limbs merge (Open3D)."""
-    import open3d as o3d
-
-    from gencorres.geometry.mesh import largest_component
+    from gencorres.models.meshing import poisson
     from gencorres.models.sampling import sample_mesh_surface
 
     P, N = sample_mesh_surface(V, F, 30000, rng)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    pc.normals = o3d.utility.Vector3dVector(N)
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)
-    density = np.asarray(density)
-    mesh.remove_vertices_by_mask(density < np.quantile(density, 0.02))  # the far shell
-    Vm, Fm = np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64)
-    Vm, Fm, _ = largest_component(Vm, Fm)
+    Vm, Fm = poisson(P, N, depth=8, trim=0.02)  # the far shell trimmed, largest piece
     return _decimate(Vm, Fm, len(V))
 
 

@@ -26,7 +26,7 @@ def main():
     from gencorres.io import read_shape, read_vts
     from gencorres.run import Run
     from gencorres.stage1 import load_model
-    from gencorres.stage2 import carry, target_of
+    from gencorres.stage2 import carry, normals_estimated, target_of
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
@@ -55,7 +55,8 @@ def main():
         entry = next(e for e in run.inputs()["shapes"] if e["name"] == n)
         shape = read_shape(entry["source"], n)
         target = target_of(shape, norm)
-        _, _, info = carry(model, dev, V, F, V, z_t, mu[names.index(n)], target, cfg, shape.F)
+        _, _, info = carry(model, dev, V, F, V, z_t, mu[names.index(n)], target, cfg, shape.F,
+                           unoriented=normals_estimated(shape))  # as stage II fits it
         gt = read_vts(args.data / "corres" / f"{n}.vts")
         P, PF = target[0], shape.F
         if PF is None:  # a point cloud: geodesics on the truth's mesh (same vertex order)

@@ -11,8 +11,9 @@ of FAUST).
 
 The frame of the inputs is estimated, not assumed: anny's rest body is moved onto each
 input by rigid ICP from the 72 rotations of ``registration/guided.rotation_samples``; the
-up axis is the consensus of those placements, each input's heading its own. The scale is
-the ratio of the collections' median RMS radii (pose changes it less than the height).
+up axis is the consensus of those placements (snapped to a coordinate axis), the heading
+the inputs' common one or each input's own. The scale is the square root of the ratio of
+the collections' median surface areas (pose changes area little, unlike the height).
 
     RUN/augment/aug_NNN.ply   the synthetic bodies (input frame); inputs.json lists them
                               under "augment" and says how they were made ("augment_made")
@@ -186,8 +187,7 @@ def ensure(run, cfg: dict) -> int:
     if "augment" in info:
         return len(info["augment"])
     t0 = time.perf_counter()
-    users = set(run.names())
-    used = set(users)
+    used = set(run.names())  # names taken: an augmentation shape's must differ
 
     def fresh(stem: str) -> str:
         name = stem

@@ -79,8 +79,8 @@ def clear(run: Run):
         shutil.rmtree(run.path / d, ignore_errors=True)
     for f in STAGE_FILES:
         (run.path / f).unlink(missing_ok=True)
-    if run.exists() and "augment" in run.inputs():  # its files are gone with RUN/augment
-        info = run.inputs()
+    info = run.inputs() if run.exists() else {}
+    if "augment" in info:  # its files are gone with RUN/augment
         info.pop("augment")
         info.pop("augment_made", None)
         write_json(run.inputs_file, info)
@@ -385,7 +385,7 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     z = encode_points(model, P, c1["enc_points"], dev)
     c2 = cfg["stage2"]
     res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
-                                unoriented=shape.F is None and shape.N is None)
+                                unoriented=stage2.normals_estimated(shape))
     X = res.V
     failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"])
     if stage3.stage_done(run) is None:

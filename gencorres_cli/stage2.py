@@ -64,6 +64,13 @@ def target_of(shape, norm):
     return P, N
 
 
+def normals_estimated(shape) -> bool:
+    """Whether ``target_of`` estimates the shape's normals (a point cloud without normals of
+    its own): their sign may flip from patch to patch, so fits to it use ``arap_icp``'s
+    unoriented gate."""
+    return shape.F is None and shape.N is None
+
+
 def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
           waypoints=None, unoriented: bool | None = None):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
@@ -98,8 +105,11 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
 
     T = cfg["steps"]
     free = target_faces is None if unoriented is None else unoriented
-    path = [decode_points(model, z0 + (j / (T + 1)) * (z1 - z0), cfg["grid"],
-                          cfg["path_faces"], dev) for j in range(1, T + 1)]
+
+    def decoded(Z):  # the shapes at latents Z (k, d), None where one has no surface
+        return [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in Z]
+
+    path = decoded([z0 + (j / (T + 1)) * (z1 - z0) for j in range(1, T + 1)])
     res, missing = guided_fit(V, F, start, path, target, unoriented=free)
     fits = {"path": res}
     if cfg.get("direct", True):
@@ -109,8 +119,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         from gencorres.registration.guided import polyline_points
 
         line = polyline_points(np.vstack([z0[None], waypoints, z1[None]]), T + len(waypoints))
-        shapes = [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in line]
-        fits["graph"], _ = guided_fit(V, F, start, shapes, target, unoriented=free)
+        fits["graph"], _ = guided_fit(V, F, start, decoded(line), target, unoriented=free)
     # a point cloud's geodesics are scaled by the area of the path-guided fit, for all
     area = None if target_faces is not None else surface_area(res.V, F)
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area)
@@ -256,7 +265,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     shape = read_shape(entry["source"], name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
                                target_of(shape, W["norm"]), cfg, shape.F, waypoints,
-                               unoriented=shape.F is None and shape.N is None)
+                               unoriented=normals_estimated(shape))
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
