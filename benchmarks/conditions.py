@@ -16,7 +16,7 @@ OUT/NAME/ in the same layout, so ``gencorres eval RUN --gt OUT/NAME`` scores it:
 Conditions (every one keeps the ground truth exact or to within a vertex spacing):
 
     clean       the meshes as they are
-    merged      Poisson reconstruction of 30k surface samples (Open3D, depth 8): arms and
+    merged      Poisson reconstruction of 30k surface samples (Open3D, depth 7): arms and
                 legs that touch the body merge with it and the genus changes, as in real
                 scans; re-meshed to the original vertex count; truth: the nearest vertex
     holes       six holes (balls of 4 % of the height) and one extremity (a ball of 10 %
@@ -89,7 +89,9 @@ def merged(V, F, rng):
     from gencorres.models.sampling import sample_mesh_surface
 
     P, N = sample_mesh_surface(V, F, 30000, rng)
-    Vm, Fm = poisson(P, N, depth=8, trim=0.02)  # the far shell trimmed, largest piece
+    # depth from the samples' spacing (7 here), nothing trimmed: a density trim opened
+    # hundreds of holes (1700 boundary edges a body at depth 8, trim 2 %), far from a scan
+    Vm, Fm = poisson(P, N)
     return _decimate(Vm, Fm, len(V))
 
 

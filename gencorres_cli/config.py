@@ -54,6 +54,9 @@ _STAGE1_QUICK = {
     # optimizer steps in all; 0 = as many as `epochs` epochs over the inputs alone take, so
     # that augmentation shapes ([augment]) cost no more steps, only more variety per step
     "steps": 0,
+    # with augmentation shapes, the share of each batch that is the user's inputs (0 = a
+    # plain shuffle of all shapes, where 12 inputs among 48 are a quarter of every batch)
+    "input_share": 0.5,
     "seed": 0,
     "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
 }
@@ -67,6 +70,9 @@ _STAGE2 = {
     # its points, normals oriented by the generator's surface) or "generator" (the
     # generator's surface at its latent, marching cubes at twice stage I's grid)
     "template_from_points": "poisson",
+    # inputs nearest the medoid of the codes that may be the template: the one with the
+    # fewest handles and holes wins (merged limbs carry into every fit), the nearest on a tie
+    "template_candidates": 4,
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
@@ -148,6 +154,11 @@ _MAPS = {
     # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch)
     "partial": False,
     "partial_share": 0.04,
+    # what ZoomOut's Laplacian bases are built on: each shape's own surface ("input"), its
+    # generated mesh (template topology, fitted to the shape: "generated"), or the generated
+    # mesh only where the shape's own topology differs from the template's ("auto": point
+    # clouds, scans whose limbs merged or with holes, whose bases the broken surface bends)
+    "domain": "input",
     # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
     # costs n_A x n_B x k_final
     "max_vertices": 20000,

@@ -29,6 +29,7 @@ from gencorres import progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json
 from gencorres.geometry.mesh import closest_barycentric, mean_edge_length
+from gencorres.geometry.nearest import Nearest
 from gencorres.io import read_shape, write_map
 from gencorres.run import Run
 
@@ -145,7 +146,12 @@ class Refiner:
         self.partial = bool(cfg_maps.get("partial", False))
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
+        self.domain = cfg_maps.get("domain", "input")
+        if self.domain not in ("input", "generated", "auto"):
+            raise GencorresError(f"[maps] domain = {self.domain!r}: choose 'input', "
+                                 "'generated' or 'auto'")
         self.bases: dict = {}
+        self.views: dict = {}
 
     def basis(self, key, V, F):
         from gencorres.registration import spectral
@@ -162,6 +168,23 @@ class Refiner:
 
         if not self.on:
             return T0, {"kept": False, "why": "refine = none"}
+        a_in, b_out = self.generated_view(key_A, src), self.generated_view(key_B, dst)
+        if a_in is not None or b_out is not None:
+            # on the generated meshes instead (template topology, the scan's shape), T0
+            # carried there through nearest vertices, and the result carried back
+            if a_in is not None:
+                src, key_A, T0 = (src[1], src[1], src[2], src[2]), ("generated", key_A), \
+                    T0[a_in[1]]
+            if b_out is not None:
+                dst, key_B, T0 = (dst[1], dst[1], dst[2], dst[2]), ("generated", key_B), \
+                    b_out[0][T0]
+            T, info = self(key_A, src, key_B, dst, T0, doubt)
+            if a_in is not None:
+                T = T[a_in[0]]
+            if b_out is not None:
+                T = b_out[1][T]
+            info["domain"] = "+".join(k for k, v in (("A", a_in), ("B", b_out)) if v)
+            return T, info
         VA, FA, VB, FB = src[0], src[3], dst[0], dst[3]
         if max(len(VA), len(VB)) > self.max_vertices:
             return T0, {"kept": False, "why": f"more than {self.max_vertices} vertices"}
@@ -208,6 +231,25 @@ class Refiner:
                 T = b_out[T_new[a_in]]
         return T, info
 
+    def generated_view(self, key, shape: tuple):
+        """Whether the refinement sees this shape through its generated mesh ([maps]
+        domain): "generated" always, "auto" where the shape's own surface has another
+        topology than the template's (a point cloud; a scan with merged limbs or holes,
+        whose Laplacian basis the broken surface bends), "input" never. A generated mesh
+        is already in template topology, so it is never viewed again. shape: as from
+        ``generated``. -> None, or (in (n,) the generated vertex nearest each input vertex,
+        out (n_t,) the input vertex nearest each generated vertex), computed once."""
+        from gencorres.geometry.mesh import handles_and_holes
+
+        V, Y, F, FV = shape
+        if self.domain == "input" or (isinstance(key, tuple) and key[0] == "generated"):
+            return None
+        if key not in self.views:
+            use = (self.domain == "generated" or FV is None
+                   or handles_and_holes(V, FV) != handles_and_holes(Y, F))
+            self.views[key] = (Nearest(Y)(V)[0], Nearest(V)(Y)[0]) if use else None
+        return self.views[key]
+
     def mesh_of(self, key, shape: tuple):
         """A shape as a mesh for the map from scratch: itself, or for a point cloud a
         Poisson mesh of its points (``stage2.points_template``, oriented by its generated
@@ -218,7 +260,6 @@ class Refiner:
             idx = np.arange(len(V))
             return V, FV, idx, idx
         if (key, "poisson") not in self.bases:
-            from gencorres.geometry.nearest import Nearest
             from gencorres.models.meshing import simplify
             from gencorres.stage2 import points_template
 
@@ -238,7 +279,6 @@ def choose_on_points(src: tuple, dst: tuple, T0: np.ndarray, candidates: list):
     candidate that mirrors the body is caught on point clouds as on meshes.
     src, dst: as from ``generated``. -> choose's (index, info)."""
     from gencorres.geometry.mesh import surface_area, vertex_normals
-    from gencorres.geometry.nearest import Nearest
     from gencorres.registration import spectral
 
     VA, YA, F, FA = src
@@ -261,7 +301,6 @@ def no_counterpart(src: tuple, dst: tuple, located: Located | None = None,
     lies farther than ``share`` x sqrt(area) of that mesh from B's own surface.
     src, dst: as from ``generated``. -> (n_A,) bool."""
     from gencorres.geometry.mesh import closest_points, surface_area
-    from gencorres.geometry.nearest import Nearest
 
     VA, YA, F = src[:3]
     VB, YB, _, FB = dst
@@ -281,7 +320,6 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
     src, dst: (input vertices, generated vertices, faces, input faces) as from
     ``generated``; ``located`` (A's vertices on its generated mesh) and ``nearest_B`` (a
     Nearest over B's vertices) may be passed in when they are reused across pairs."""
-    from gencorres.geometry.nearest import Nearest
 
     VA, YA, F = src[:3]
     VB, YB = dst[:2]
@@ -314,7 +352,6 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
-    from gencorres.geometry.nearest import Nearest
 
     pairs = list(dict.fromkeys(pairs))
     failed = set(run.failed())
@@ -390,7 +427,6 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"])
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F, failures
-    from gencorres.geometry.nearest import Nearest
     from gencorres.models.mesh_generator import chamfer, generate_all
 
     gen, gnames, Z, F3, c3 = stage3.load_generator(run, device)

@@ -83,6 +83,34 @@ def epoch_count(c: dict, n_train: int, n_inputs: int) -> int:
     return max(1, -(-budget // per_epoch(n_train)))
 
 
+def epoch_batches(rng: np.random.Generator, S: int, n_inputs: int, B: int,
+                  input_share: float) -> list[np.ndarray]:
+    """One epoch's batches of shape indices into the S training shapes, the n_inputs inputs
+    first: a permutation cut into ceil(S / B) batches of B (a last batch of one is topped up
+    to B, to keep pairs for the interpolated latents). With augmentation shapes (S >
+    n_inputs), each batch holds round(input_share * B) inputs (at least 1), taken in turn
+    from a permutation of the inputs that restarts when spent, and augmentation shapes for
+    the rest: without it each input is seen S / n_inputs times less often per step, and its
+    reconstruction, the generator's fit to the user's shapes, coarsens (3.2 -> 5.4 % of the
+    height at 12 + 36 shapes). -> list of (b,) int arrays."""
+    if S <= n_inputs or input_share <= 0:
+        order = rng.permutation(S)
+        out = [order[b0:b0 + B] for b0 in range(0, S, B)]
+        if len(out) > 1 and len(out[-1]) < 2:  # topped up: the last shape is still seen
+            out[-1] = np.concatenate([out[-1], order[:B - 1]])
+        return out
+    k_in = int(min(B - 1, n_inputs, max(1, round(input_share * B))))
+    n_steps = -(-S // B)
+    inputs = np.concatenate([rng.permutation(n_inputs)
+                             for _ in range(-(-n_steps * k_in // n_inputs))])
+    extra = n_inputs + np.concatenate([rng.permutation(S - n_inputs)
+                                       for _ in range(-(-n_steps * (B - k_in)
+                                                        // (S - n_inputs)))])
+    return [np.concatenate([inputs[i * k_in:(i + 1) * k_in],
+                            extra[i * (B - k_in):(i + 1) * (B - k_in)]])
+            for i in range(n_steps)]
+
+
 def learning_rate(c: dict, epoch: int, epochs: int | None = None) -> float:
     """lr until lr_decay_start of the ``epochs`` (default c["epochs"]), then an exponential
     decay that reaches lr * lr_final at the last epoch (at a constant 1e-3 the loss kept
@@ -124,6 +152,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     grd = to_t(np.stack([samples[n]["grad"] for n in names]))  # (S, Nq, 3)
     S, Ns, Nq = len(names), surf.shape[1], qry.shape[1]
     B = min(c["batch"], S)
+    n_in = len(run.names())  # the inputs come first in `names`
     reg_from = int(c["reg_start"] * E)
     n_surf_q = c["batch_points"] // 4
     world, me = distributed.world_size(), distributed.rank()
@@ -135,13 +164,10 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     for epoch in range(epoch0, E):
         for group in opt.param_groups:
             group["lr"] = learning_rate(c, epoch, E)
-        order = rng.permutation(S)
         acc = {k: 0.0 for k in ("loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc")}
         n_steps, reg_evals, reg_skipped = 0, 0, 0
-        for b0 in range(0, S, B):
-            idx = torch.as_tensor(order[b0:b0 + B], device=dev)
-            if len(idx) < 2 and S >= 2:  # keep pairs for the interpolated latents
-                idx = torch.as_tensor(order[:B], device=dev)
+        for batch in epoch_batches(rng, S, n_in, B, c["input_share"]):
+            idx = torch.as_tensor(batch, device=dev)
             # the draws the whole batch shares, alike on every rank
             pe = torch.as_tensor(rng.integers(0, Ns, c["enc_points"]), device=dev)
             eps = torch.randn(len(idx), c["latent"], device=dev)  # the encoder's noise (b, d)

@@ -276,16 +276,23 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
 # ----------------------------------------------------------------------------- the stage
 
 def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto") -> dict:
-    """The template mesh (normalized frame) and its latent: the given file, or the input
-    nearest the medoid of the latent codes (its mesh, or the generator's surface at a fine
-    grid when it is a point cloud). Written to stage2/template.npz and template.ply."""
-    import torch
-
+    """The template mesh (normalized frame) and its latent: the given file, or else the
+    cleanest surface near the medoid of the inputs' latent codes. Candidates are the
+    ``template_candidates`` inputs nearest the medoid (their meshes; a point cloud's is a
+    Poisson mesh of its points, see :func:`points_template`); the one with the fewest
+    handles and holes wins (:func:`handles_and_holes`), the nearest on a tie. A scan whose
+    arm merged with its torso would carry that merge into every fit. Where no candidate
+    is a clean closed surface (or the medoid is a point cloud) and the run has
+    augmentation meshes, the clean one nearest the medoid is the template instead.
+    Written to stage2/template.npz, template.ply and template.json (its source, and
+    the candidates' handles and holes)."""
+    from gencorres.geometry.mesh import largest_component
     from gencorres.models.meshing import simplify
     from gencorres.stage1 import encode_points, load_model
 
     model, names, mu, c, dev = load_model(run, device)
     norm = run.normalization()
+    tried = []
     if template_file is not None:
         shape = read_shape(template_file)
         if shape.F is None:
@@ -296,36 +303,51 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     else:
         from gencorres.geometry.nearest import medoid
 
-        k = medoid(mu[:len(run.names())])  # among the inputs (augmentation shapes follow)
-        z = mu[k]
-        entry = run.inputs()["shapes"][k]
-        shape = read_shape(entry["source"], entry["name"])
-        if shape.F is not None:
-            V, F = norm.to_unit(shape.V), shape.F
-        else:
-            from gencorres.models.meshing import extract_surface
-            from gencorres.models.regularizers import decoder_as_numpy
-
-            mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
-                z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
-            if mesh is None:
-                raise GencorresError("the template latent decodes to no surface")
-            V, F = mesh
-            how = cfg.get("template_from_points", "poisson")
-            if how not in ("poisson", "generator"):
-                raise GencorresError(f"[stage2] template_from_points = {how!r}: choose "
-                                     "'poisson' or 'generator'")
-            if how == "poisson":
-                V, F = points_template(norm.to_unit(shape.V), shape.N, V, F)
-        source = entry["name"]
+        info = run.inputs()
+        n_in = len(info["shapes"])
+        k = medoid(mu[:n_in])  # among the inputs (augmentation shapes follow)
+        dist = np.linalg.norm(mu - mu[k], axis=1)  # (S,)
+        order = np.argsort(dist[:n_in], kind="stable")[:max(1, cfg["template_candidates"])]
+        best = None
+        for i in order:
+            mesh, defects = _candidate(info["shapes"][i], model, mu[i], c, cfg, norm, dev)
+            tried.append({"name": info["shapes"][i]["name"], "handles_and_holes": defects,
+                          "latent_distance": float(dist[i])})
+            if mesh is not None and (best is None or sum(defects) < sum(best[2])):
+                best = (i, mesh, defects)
+            if mesh is not None and sum(defects) == 0 and info["shapes"][i].get("faces"):
+                break  # a clean closed mesh: nothing nearer the medoid can beat it
+        if best is None:
+            raise GencorresError("no template: none of the inputs nearest the medoid has a "
+                                 "surface (see stage1/report.json)")
+        extra = info.get("augment", [])
+        if extra and (sum(best[2]) > 0 or not info["shapes"][best[0]].get("faces")):
+            for j in n_in + np.argsort(dist[n_in:], kind="stable")[:len(order)]:
+                entry = extra[j - n_in]
+                if not entry.get("faces"):
+                    continue
+                mesh, defects = _candidate(entry, model, mu[j], c, cfg, norm, dev)
+                tried.append({"name": entry["name"], "handles_and_holes": defects,
+                              "latent_distance": float(dist[j]), "augment": True})
+                if mesh is not None and sum(defects) == 0:
+                    best = (j, mesh, defects)
+                    break
+        i, (V, F), defects = best
+        z = mu[i]
+        source = names[i]
+        if i != k:
+            log.info("template: %s (handles, holes) = %s, in place of the medoid %s", source,
+                     defects, names[k])
+        if sum(defects):
+            log.warning("template %s has %d handle(s) and %d hole(s): the nearest inputs "
+                        "to the medoid are no clean closed surface (merged limbs?); fits "
+                        "inherit them", source, *defects)
     # a scan's loose vertices (holes, debris) and small pieces have no place in a template:
     # an unconnected vertex makes the ARAP system singular
-    from gencorres.geometry.mesh import largest_component
-
-    n_in = len(V)
+    n_v = len(V)
     V, F, _ = largest_component(V, F)
-    if len(V) < n_in:
-        log.info("template: kept its largest connected piece (%d of %d vertices)", len(V), n_in)
+    if len(V) < n_v:
+        log.info("template: kept its largest connected piece (%d of %d vertices)", len(V), n_v)
     if len(F) > cfg["template_faces"]:
         V, F = simplify(V, F, cfg["template_faces"])
         V, F, _ = largest_component(V, F)  # simplification can pinch off small pieces
@@ -333,8 +355,35 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     write_npz(st / "template.npz", V=V, F=F, z=z)
     write_ply(st / "template.ply", norm.to_input(V), F)
     write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
-                                      "faces": int(len(F))})
+                                      "faces": int(len(F)), "candidates": tried})
     return {"V": V, "F": F, "z": z, "source": source}
+
+
+def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev):
+    """A template candidate's mesh (normalized frame) and its (handles, holes): a mesh's
+    own, a point cloud's Poisson mesh (``template_from_points = "poisson"``) or the
+    generator's surface at z on a fine grid. -> ((V, F) or None, (g, b))."""
+    import torch
+
+    from gencorres.geometry.mesh import handles_and_holes
+    from gencorres.models.meshing import extract_surface
+    from gencorres.models.regularizers import decoder_as_numpy
+
+    shape = read_shape(entry["source"], entry["name"])
+    if shape.F is not None:
+        V, F = norm.to_unit(shape.V), shape.F
+        return (V, F), handles_and_holes(V, F)
+    how = cfg.get("template_from_points", "poisson")
+    if how not in ("poisson", "generator"):
+        raise GencorresError(f"[stage2] template_from_points = {how!r}: choose "
+                             "'poisson' or 'generator'")
+    mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
+        z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
+    if mesh is None:
+        return None, (0, 0)
+    if how == "poisson":
+        mesh = points_template(norm.to_unit(shape.V), shape.N, *mesh)
+    return mesh, handles_and_holes(*mesh)
 
 
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):

@@ -70,6 +70,25 @@ def largest_component(V: np.ndarray, F: np.ndarray):
     return submesh(V, F, labels == np.bincount(labels).argmax())
 
 
+def handles_and_holes(V: np.ndarray, F: np.ndarray) -> tuple[int, int]:
+    """(genus g, boundary loops b) of the largest piece, from its Euler characteristic
+    chi = V - E + F = 2 - 2g - b: a clean closed body is (0, 0), a scan whose arm merged
+    with the torso (1, 0), a hole adds a loop. Non-manifold edges (which Poisson meshes can
+    have) make it an estimate, never below 0."""
+    V, F, _ = largest_component(V, F)
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    edges, uses = np.unique(E, axis=0, return_counts=True)  # (e, 2), (e,)
+    border = edges[uses == 1]  # (k, 2)
+    b = 0
+    if len(border):
+        n = len(V)
+        A = sp.coo_matrix((np.ones(len(border)), (border[:, 0], border[:, 1])), shape=(n, n))
+        labels = connected_components(A, directed=False)[1]
+        b = len(np.unique(labels[np.unique(border)]))
+    chi = len(V) - len(edges) + len(F)
+    return max(0, (2 - chi - b) // 2), b
+
+
 def remove_degenerate_faces(F: np.ndarray) -> np.ndarray:
     """Drop faces that repeat a vertex."""
     ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])

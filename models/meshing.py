@@ -216,13 +216,33 @@ def extract_surface(f, resolution: int = 64, bound: float = 1.0, coarse: int | N
     return V, F
 
 
-def poisson(P: np.ndarray, N: np.ndarray, depth: int = 8, trim: float = 0.02):
-    """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
-    reconstruction (Open3D), the ``trim`` share of vertices with the lowest sample density
-    (the shell Poisson closes far from the points) removed, largest component kept.
-    -> (V (v, 3), F (m, 3)), or None when nothing is left."""
+def poisson_depth(P: np.ndarray) -> int:
+    """The octree depth at which screened Poisson's finest cells are about as wide as the
+    spacing of the points P (p, 3) (twice the mean distance to the nearest other point): finer cells
+    than the samples grow handles and holes between them (on 5k points of a body, depth 8
+    doubles the geodesic distortion of depth 6), coarser ones merge what is apart.
+    Open3D's octree spans 1.1x the largest extent. -> an int in [5, 10]."""
     import open3d as o3d
 
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
+    s = float(np.mean(np.asarray(pc.compute_nearest_neighbor_distance())))
+    extent = 1.1 * float(np.ptp(P, axis=0).max())
+    if not s > 0:
+        return 8
+    return int(np.clip(np.floor(np.log2(extent / (2.0 * s))), 5, 10))
+
+
+def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0):
+    """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
+    reconstruction (Open3D) at octree ``depth`` (default :func:`poisson_depth`, matched to
+    the points' spacing), the ``trim`` share of vertices with the lowest sample density
+    (the shell Poisson closes far from the points; it also opens holes where the samples
+    are sparse, so 0 unless the points leave whole regions open) removed, largest
+    component kept. -> (V (v, 3), F (m, 3)), or None when nothing is left."""
+    import open3d as o3d
+
+    if depth is None:
+        depth = poisson_depth(P)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
     pc.normals = o3d.utility.Vector3dVector(np.asarray(N, np.float64))
     mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)

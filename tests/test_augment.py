@@ -12,7 +12,30 @@ from gencorres.augment import collection_frame, place, snap_to_axis, synthetic_b
 from gencorres.cli import cli
 from gencorres.io import read_shape, write_off
 from gencorres.registration.guided import latent_waypoints, polyline_points
-from gencorres.stage1 import epoch_count
+from gencorres.stage1 import epoch_batches, epoch_count
+
+
+def test_epoch_batches_keep_a_share_of_inputs():
+    rng = np.random.default_rng(0)
+    # no augmentation: one permutation of all shapes, the last batch of one topped up
+    plain = epoch_batches(rng, 9, 9, 4, 0.5)
+    assert [len(b) for b in plain] == [4, 4, 4]
+    assert sorted(np.concatenate(plain[:2]).tolist() + plain[2][:1].tolist()) == list(range(9))
+    assert len(set(plain[2].tolist())) == 4
+    # 12 inputs among 48 shapes, batches of 8: 4 inputs in every batch, no repeats within
+    # a batch, every input once before any comes again
+    batches = epoch_batches(rng, 48, 12, 8, 0.5)
+    assert len(batches) == 6
+    for b in batches:
+        assert len(b) == 8 and len(set(b.tolist())) == 8
+        assert (b < 12).sum() == 4 and b.min() >= 0 and b.max() < 48
+    first = np.concatenate([b[b < 12] for b in batches[:3]])
+    assert sorted(first.tolist()) == list(range(12))
+    # share 0: the plain shuffle, where inputs are a quarter of the shapes
+    assert sorted(np.concatenate(epoch_batches(rng, 48, 12, 8, 0.0)).tolist()) == list(range(48))
+    # at least one input, and at least one augmentation shape
+    assert all((b < 12).sum() == 1 for b in epoch_batches(rng, 48, 12, 8, 0.01))
+    assert all((b < 12).sum() == 7 for b in epoch_batches(rng, 48, 12, 8, 1.0))
 
 
 def test_epoch_count_keeps_the_step_budget():

@@ -138,3 +138,24 @@ def test_batches_do_not_change_the_result():
     assert max(calls) <= 1000
     V1, F1 = extract_surface(ball(), resolution=32)
     assert np.array_equal(V, V1) and np.array_equal(F, F1)
+
+
+def test_poisson_depth_follows_the_spacing_of_the_points():
+    """Finer cells than the samples' spacing grow handles and holes on sparse, noisy points;
+    the default depth is matched to the spacing, so a noisy sphere comes back closed."""
+    from gencorres.geometry.mesh import handles_and_holes
+    from gencorres.models.meshing import poisson, poisson_depth
+
+    rng = np.random.default_rng(0)
+
+    def on_sphere(n):
+        P = rng.normal(size=(n, 3))
+        return P / np.linalg.norm(P, axis=1, keepdims=True)
+
+    sparse, dense = on_sphere(2000), on_sphere(50000)
+    assert poisson_depth(sparse) < poisson_depth(dense) <= 10
+    assert poisson_depth(sparse * 1000.0) == poisson_depth(sparse)  # units do not matter
+    noisy = sparse + rng.normal(scale=0.01, size=sparse.shape)
+    V, F = poisson(noisy, sparse)
+    assert handles_and_holes(V, F) == (0, 0)
+    assert np.abs(np.linalg.norm(V, axis=1) - 1).mean() < 0.03

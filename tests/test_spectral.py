@@ -131,6 +131,7 @@ def test_point_clouds_get_a_basis():
     ("refine", "bogus", "refine = 'bogus'"),
     ("k_init", "5,x", "separated by commas"),
     ("k_init", "5,500", "between 2 and k_final"),
+    ("domain", "bogus", "domain = 'bogus'"),
 ])
 def test_refiner_refuses_bad_settings(key, value, message):
     from gencorres.config import PROFILES
@@ -264,3 +265,31 @@ def test_a_point_cloud_is_seen_as_a_poisson_mesh_for_the_map_from_scratch():
     assert r.mesh_of("pc", (P, V, F, None))[0] is M  # cached
     same = r.mesh_of("m", (V, V, F, F))
     assert same[1] is F and (same[2] == np.arange(len(V))).all()
+
+
+def test_a_scan_with_broken_topology_is_refined_on_its_generated_mesh():
+    """[maps] domain = "auto": a scan with a hole (its Laplacian basis bent by it) is seen
+    through its generated mesh (template topology), the map carried there and back; a
+    clean scan keeps its own surface; "input" never switches."""
+    from gencorres.config import PROFILES
+    from gencorres.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    Y_B = V_B[perm]  # B's generated mesh: template (blob) order and faces
+    holed = F[~np.isin(F, np.arange(40)).any(axis=1)]  # A's scan: a hole at vertices 0..39
+    rng = np.random.default_rng(1)
+    T0 = perm.copy()
+    bad = rng.random(len(V)) < 0.3
+    T0[bad] = rng.integers(0, len(V), bad.sum())
+    src, dst = (V, V, F, holed), (V_B, Y_B, F, F_B)
+    cfg = {**PROFILES["quick"]["maps"], "sync": False, "k_final": 40}
+    T, info = Refiner({**cfg, "domain": "auto"})("a", src, "b", dst, T0)
+    assert info["domain"] == "A" and info["kept"]
+    assert (T == perm).mean() > 0.95 > (T0 == perm).mean()
+    T, info = Refiner({**cfg, "domain": "auto"})("a", (V, V, F, F), "b", dst, T0)
+    assert "domain" not in info  # a clean scan: its own surface
+    T, info = Refiner({**cfg, "domain": "generated"})("a", (V, V, F, F), "b", dst, T0)
+    assert info["domain"] == "A+B" and (T == perm).mean() > 0.95
+    T, info = Refiner({**cfg, "domain": "input"})("a", src, "b", dst, T0)
+    assert "domain" not in info

@@ -176,3 +176,52 @@ def test_a_point_cloud_template_is_a_poisson_mesh_oriented_by_the_generator():
     assert np.median(d_tp) < 0.01 and np.median(Nearest(VD)(VT)[1]) > 2 * np.median(d_tp)
     c = VT - VT.mean(0)
     assert (np.einsum("ij,ij->i", vertex_normals(VT, FT), c) > 0).mean() > 0.95
+
+
+def test_handles_and_holes_count_what_a_template_should_not_have():
+    from conftest import sphere
+
+    from gencorres.geometry.mesh import handles_and_holes
+
+    V, F = sphere(resolution=16)
+    assert handles_and_holes(V, F) == (0, 0)
+    assert handles_and_holes(V, F[~(F == 0).any(axis=1)]) == (0, 1)  # a fan removed: a hole
+    # a torus: one handle
+    u, v = np.meshgrid(np.arange(24) * 2 * np.pi / 24, np.arange(12) * 2 * np.pi / 12,
+                       indexing="ij")
+    T = np.stack([(2 + np.cos(v)) * np.cos(u), (2 + np.cos(v)) * np.sin(u), np.sin(v)],
+                 -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(24), np.arange(12), indexing="ij")
+    a, b = i * 12 + j, ((i + 1) % 24) * 12 + j
+    c, d = ((i + 1) % 24) * 12 + (j + 1) % 12, i * 12 + (j + 1) % 12
+    FT = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                         np.stack([a, c, d], -1).reshape(-1, 3)])
+    assert handles_and_holes(T, FT) == (1, 0)
+
+
+def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path):
+    """The medoid's scan with a hole loses the template to a clean neighbour, and
+    template.json says why."""
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    run = _copy_run(trained, tmp_path)
+    cfg = dict(config.resolve("quick")["stage2"])
+    stage2.choose_template(Run(run), cfg)
+    medoid = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    info = json.loads((run / "inputs.json").read_text())
+    entry = next(e for e in info["shapes"] if e["name"] == medoid)
+    shape = read_shape(entry["source"])
+    holed = tmp_path / f"{medoid}.off"
+    write_off(holed, shape.V, shape.F[~(shape.F == 0).any(axis=1)])  # a hole at vertex 0
+    entry["source"] = str(holed)
+    (run / "inputs.json").write_text(json.dumps(info))
+    stage2.choose_template(Run(run), cfg)
+    chosen = json.loads((run / "stage2" / "template.json").read_text())
+    assert chosen["source"] != medoid
+    first, kept = chosen["candidates"][0], chosen["candidates"][-1]
+    assert first["name"] == medoid and first["handles_and_holes"][1] >= 1
+    assert kept["name"] == chosen["source"] and kept["handles_and_holes"] == [0, 0]
+    # one candidate only: the medoid, holes and all
+    stage2.choose_template(Run(run), dict(cfg, template_candidates=1))
+    assert json.loads((run / "stage2" / "template.json").read_text())["source"] == medoid
