@@ -183,6 +183,20 @@ def resolvent_mask(lam_A: np.ndarray, lam_B: np.ndarray, gamma: float = 0.5) -> 
     return (re_a[:, None] - re_b[None]) ** 2 + (im_a[:, None] - im_b[None]) ** 2
 
 
+def commutator_gram(X_A: np.ndarray, X_B: np.ndarray) -> np.ndarray:
+    """sum_d R_d^T R_d, where R_d c = vec(C X_B[d] - X_A[d] C) is C's failure to commute
+    with the d-th pair of operators (c = C.ravel(), so R_d = kron(I, X_B[d]^T) -
+    kron(X_A[d], I)). Expanded, kron(I, sum X_B X_B^T) + kron(sum X_A^T X_A, I) - sum
+    kron(X_A, X_B) - sum kron(X_A^T, X_B^T): k^4 work per pair, not the k^6 of forming
+    R_d^T R_d. (q, k, k), (q, k, k) -> (k^2, k^2)."""
+    q, k, _ = X_A.shape
+    Id = np.eye(k)
+    G = (np.kron(Id, np.einsum("dij,dlj->il", X_B, X_B))
+         + np.kron(np.einsum("dji,djl->il", X_A, X_A), Id))
+    cross = np.einsum("dij,dkl->ikjl", X_A, X_B) + np.einsum("dji,dlk->ikjl", X_A, X_B)
+    return G - cross.reshape(k * k, k * k)
+
+
 def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int = 50,
                    w_descr: float = 1.0, w_lap: float = 0.1, w_dcomm: float = 0.3,
                    w_orient: float = 3.0) -> np.ndarray:
@@ -214,21 +228,14 @@ def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int
     rhs = w_descr * K.T @ a.ravel() / s_d
     H += w_lap * normalized(np.diag(resolvent_mask(A.evals[:k], B.evals[:k]).ravel()))
     PA, PB = A.Phi[:, :k], B.Phi[:, :k]
-    H_c = np.zeros_like(H)
-    for d_A, d_B in zip(DA.T, DB.T, strict=True):  # multiplication operators
-        X_A = PA.T @ ((A.M * d_A)[:, None] * PA)
-        X_B = PB.T @ ((B.M * d_B)[:, None] * PB)
-        R = np.kron(Id, X_B.T) - np.kron(X_A, Id)
-        H_c += R.T @ R
-    H += w_dcomm * normalized(H_c)
+    # the descriptors' multiplication operators (q, k, k)
+    X_A = (PA.T[None] * (A.M[:, None] * DA).T[:, None, :]) @ PA  # (q, k, n) @ (n, k)
+    X_B = (PB.T[None] * (B.M[:, None] * DB).T[:, None, :]) @ PB
+    H += w_dcomm * normalized(commutator_gram(X_A, X_B))
     if w_orient > 0:
-        H_o = np.zeros_like(H)
         O_A = orientation_operators(VA, FA, A, DA, k)
         O_B = orientation_operators(VB, FB, B, DB, k)
-        for oa, ob in zip(O_A, O_B, strict=True):
-            R = np.kron(Id, ob.T) - np.kron(oa, Id)
-            H_o += R.T @ R
-        H += w_orient * normalized(H_o)
+        H += w_orient * normalized(commutator_gram(O_A, O_B))
     try:
         C = np.linalg.solve(H + 1e-9 * np.eye(k * k), rhs).reshape(k, k)
     except np.linalg.LinAlgError as exc:

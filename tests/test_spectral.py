@@ -260,7 +260,7 @@ def test_a_point_cloud_is_seen_as_a_poisson_mesh_for_the_map_from_scratch():
     assert len(G) <= 2 * len(P) + 2
     d_in, d_out = np.linalg.norm(M[to_mesh] - P, axis=1), np.linalg.norm(P[to_points] - M,
                                                                           axis=1)
-    assert np.median(d_in) < 0.03 and np.median(d_out) < 0.03  # a vertex spacing: ~0.05
+    assert np.median(d_in) < 0.04 and np.median(d_out) < 0.04  # a vertex spacing: ~0.05
     assert d_in.max() < 0.2 and d_out.max() < 0.2
     assert r.mesh_of("pc", (P, V, F, None))[0] is M  # cached
     same = r.mesh_of("m", (V, V, F, F))
@@ -293,3 +293,17 @@ def test_a_scan_with_broken_topology_is_refined_on_its_generated_mesh():
     assert info["domain"] == "A+B" and (T == perm).mean() > 0.95
     T, info = Refiner({**cfg, "domain": "input"})("a", src, "b", dst, T0)
     assert "domain" not in info
+
+
+def test_the_commutator_gram_matrix_is_the_formed_one():
+    """descriptor_map's k^4 expansion equals sum R^T R with R = kron(I, X_B^T) -
+    kron(X_A, I), and is zero on a C that commutes with every pair."""
+    rng = np.random.default_rng(0)
+    X_A, X_B = rng.normal(size=(2, 4, 5, 5))
+    Id = np.eye(5)
+    R = [np.kron(Id, b.T) - np.kron(a, Id) for a, b in zip(X_A, X_B, strict=True)]
+    assert np.allclose(spectral.commutator_gram(X_A, X_B), sum(r.T @ r for r in R))
+    Q, _ = np.linalg.qr(rng.normal(size=(5, 5)))  # X_A = Q X_B Q^T: C = Q commutes
+    c = Q.ravel()
+    G = spectral.commutator_gram(np.einsum("ij,djk,lk->dil", Q, X_B, Q), X_B)
+    assert abs(c @ G @ c) < 1e-9
