@@ -10,6 +10,17 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 
+def scatter_add(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """out[index[r]] += values[r] over the rows of values (k, ...), into n rows: np.add.at's
+    sum by one bincount per component, an order of magnitude faster. -> (n, ...) float64"""
+    values = np.asarray(values, dtype=np.float64)
+    flat = values.reshape(len(values), -1)  # (k, c)
+    out = np.empty((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + values.shape[1:])
+
+
 def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area of every triangle. (n,3), (m,3) -> (m,)"""
     e1 = V[F[:, 1]] - V[F[:, 0]]  # (m, 3)
@@ -146,9 +157,7 @@ def directed_edges(F: np.ndarray) -> np.ndarray:
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals of a mesh. (n,3), (m,3) -> (n,3)"""
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # (m, 3), |fn| = 2 area
-    N = np.zeros_like(V, dtype=np.float64)
-    for c in range(3):
-        np.add.at(N, F[:, c], fn)
+    N = scatter_add(np.asarray(F).ravel(), np.repeat(fn, 3, axis=0), len(V))  # (n, 3)
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-30)
 
 

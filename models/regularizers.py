@@ -34,7 +34,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-from gencorres.geometry.mesh import directed_edges, graph_laplacian
+from gencorres.geometry.mesh import directed_edges, graph_laplacian, scatter_add
 
 ALPHA = 10.0
 MU = 1e-4
@@ -75,16 +75,12 @@ def _hessian(g: np.ndarray, F: np.ndarray, conformal: bool) -> sp.csr_matrix:
         Bij = np.concatenate([-e[:, :, None], cross_matrix(e)], axis=2)  # (2e, 3, 4)
         Dinv_terms = sq[:, None, None] * np.eye(4)
         Dinv_terms[:, 1:, 1:] -= ee
-        k = 4
     else:  # B_ij = [e_ij]x; D_ii^-1 = sum |e|^2 I_3 - e e^T
         Bij = cross_matrix(e)  # (2e, 3, 3)
         Dinv_terms = sq[:, None, None] * np.eye(3) - ee
-        k = 3
-    Dinv = np.zeros((n, k, k))
-    np.add.at(Dinv, i, Dinv_terms)
+    Dinv = scatter_add(i, Dinv_terms, n)  # (n, k, k), k = 4 (conformal) or 3
     D = np.linalg.pinv(Dinv)  # (n, k, k); pinv: a 1-ring of parallel edges is rank-deficient
-    Bii = np.zeros((n, 3, k))
-    np.add.at(Bii, i, Bij)
+    Bii = scatter_add(i, Bij, n)  # (n, 3, k)
     ar = np.arange(n)
     B = block_sparse(np.concatenate([ar, i]), np.concatenate([ar, j]),
                      np.concatenate([Bii, Bij]), (n, n))  # (3n, kn)

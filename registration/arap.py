@@ -26,6 +26,7 @@ from gencorres.geometry.mesh import (
     directed_edges,
     graph_laplacian,
     mean_edge_length,
+    scatter_add,
     unique_edges,
     vertex_normals,
 )
@@ -50,8 +51,7 @@ def procrustes_rotations(P: np.ndarray, X: np.ndarray, E: np.ndarray) -> np.ndar
     edges x_i - x_j over the 1-ring. E: (2e, 2) directed edges."""
     n = len(P)
     i, j = E[:, 0], E[:, 1]
-    S = np.zeros((n, 3, 3))
-    np.add.at(S, i, (P[i] - P[j])[:, :, None] * (X[i] - X[j])[:, None, :])  # sum e_p e_x^T
+    S = scatter_add(i, (P[i] - P[j])[:, :, None] * (X[i] - X[j])[:, None, :], n)  # sum e_p e_x^T
     U, _, Vt = np.linalg.svd(S)
     R = np.einsum("nji,nkj->nik", Vt, U)  # V U^T
     flip = np.linalg.det(R) < 0
@@ -160,8 +160,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             # rotations, then the linear solve
             R = procrustes_rotations(P, X, E)
             i, j = E[:, 0], E[:, 1]
-            b_arap = np.zeros((n, 3))
-            np.add.at(b_arap, i, np.einsum("nab,nb->na", R[i] + R[j], P[i] - P[j]))
+            b_arap = scatter_add(i, np.einsum("nab,nb->na", R[i] + R[j], P[i] - P[j]), n)
             w = keep.astype(np.float64)
             A_blocks = (w_point * w)[:, None, None] * np.eye(3) + (w_plane * w)[:, None, None] * (
                 Nn[:, :, None] * Nn[:, None, :])  # (n, 3, 3)
