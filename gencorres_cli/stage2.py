@@ -383,7 +383,19 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
         return None, (0, 0)
     if how == "poisson":
         mesh = points_template(norm.to_unit(shape.V), shape.N, *mesh)
-    return mesh, handles_and_holes(*mesh)
+    defects = handles_and_holes(*mesh)
+    if len(mesh[1]) < cfg["template_faces"] // 2:
+        # a Poisson mesh at the depth sparse points support is coarser than the points (3k
+        # vertices for 5k points): every map through the template would be quantized to
+        # it. One Loop subdivision (smooth, so that simplification back to template_faces
+        # keeps the new vertices spread out)
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh[0]),
+                                      o3d.utility.Vector3iVector(mesh[1]))
+        m = m.subdivide_loop(number_of_iterations=1)
+        mesh = np.asarray(m.vertices), np.asarray(m.triangles).astype(np.int64)
+    return mesh, defects
 
 
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):
