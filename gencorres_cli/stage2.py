@@ -315,8 +315,8 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                           "latent_distance": float(dist[i])})
             if mesh is not None and (best is None or sum(defects) < sum(best[2])):
                 best = (i, mesh, defects)
-            if mesh is not None and sum(defects) == 0 and info["shapes"][i].get("faces"):
-                break  # a clean closed mesh: nothing nearer the medoid can beat it
+            if mesh is not None and sum(defects) == 0:
+                break  # clean and closed: no farther candidate can beat it
         if best is None:
             raise GencorresError("no template: none of the inputs nearest the medoid has a "
                                  "surface (see stage1/report.json)")
@@ -333,6 +333,18 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                     best = (j, mesh, defects)
                     break
         i, (V, F), defects = best
+        if i < n_in and not info["shapes"][i].get("faces") and \
+                len(F) < cfg["template_faces"] // 2:
+            # a Poisson mesh at the depth sparse points support is coarser than the points
+            # (3k vertices for 5k points): every map through the template would be quantized
+            # to it. One Loop subdivision (smooth, so that simplification back to
+            # template_faces keeps the new vertices spread out)
+            import open3d as o3d
+
+            m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V),
+                                          o3d.utility.Vector3iVector(F))
+            m = m.subdivide_loop(number_of_iterations=1)
+            V, F = np.asarray(m.vertices), np.asarray(m.triangles).astype(np.int64)
         z = mu[i]
         source = names[i]
         if i != k:
@@ -383,19 +395,7 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
         return None, (0, 0)
     if how == "poisson":
         mesh = points_template(norm.to_unit(shape.V), shape.N, *mesh)
-    defects = handles_and_holes(*mesh)
-    if len(mesh[1]) < cfg["template_faces"] // 2:
-        # a Poisson mesh at the depth sparse points support is coarser than the points (3k
-        # vertices for 5k points): every map through the template would be quantized to
-        # it. One Loop subdivision (smooth, so that simplification back to template_faces
-        # keeps the new vertices spread out)
-        import open3d as o3d
-
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh[0]),
-                                      o3d.utility.Vector3iVector(mesh[1]))
-        m = m.subdivide_loop(number_of_iterations=1)
-        mesh = np.asarray(m.vertices), np.asarray(m.triangles).astype(np.int64)
-    return mesh, defects
+    return mesh, handles_and_holes(*mesh)
 
 
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):

@@ -33,11 +33,12 @@ def surface_area(V: np.ndarray, F: np.ndarray) -> float:
     return float(face_areas(V, F).sum())
 
 
-def unique_edges(F: np.ndarray) -> np.ndarray:
-    """Undirected edges, each once, as (e, 2) with i < j."""
+def unique_edges(F: np.ndarray, return_counts: bool = False):
+    """Undirected edges, each once, as (e, 2) with i < j; with ``return_counts`` also how
+    many faces share each, (e,) (1 on a boundary, 2 inside a manifold surface)."""
     E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=0)  # (3m, 2)
     E = np.sort(E, axis=1)
-    return np.unique(E, axis=0)
+    return np.unique(E, axis=0, return_counts=return_counts)
 
 
 def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
@@ -87,8 +88,7 @@ def handles_and_holes(V: np.ndarray, F: np.ndarray) -> tuple[int, int]:
     with the torso (1, 0), a hole adds a loop. Non-manifold edges (which Poisson meshes can
     have) make it an estimate, never below 0."""
     V, F, _ = largest_component(V, F)
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    edges, uses = np.unique(E, axis=0, return_counts=True)  # (e, 2), (e,)
+    edges, uses = unique_edges(F, return_counts=True)  # (e, 2), (e,)
     border = edges[uses == 1]  # (k, 2)
     b = 0
     if len(border):

@@ -189,7 +189,7 @@ def commutator_gram(X_A: np.ndarray, X_B: np.ndarray) -> np.ndarray:
     kron(X_A[d], I)). Expanded, kron(I, sum X_B X_B^T) + kron(sum X_A^T X_A, I) - sum
     kron(X_A, X_B) - sum kron(X_A^T, X_B^T): k^4 work per pair, not the k^6 of forming
     R_d^T R_d. (q, k, k), (q, k, k) -> (k^2, k^2)."""
-    q, k, _ = X_A.shape
+    k = X_A.shape[1]
     Id = np.eye(k)
     G = (np.kron(Id, np.einsum("dij,dlj->il", X_B, X_B))
          + np.kron(np.einsum("dji,djl->il", X_A, X_A), Id))

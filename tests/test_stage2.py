@@ -179,8 +179,6 @@ def test_a_point_cloud_template_is_a_poisson_mesh_oriented_by_the_generator():
 
 
 def test_handles_and_holes_count_what_a_template_should_not_have():
-    from conftest import sphere
-
     from gencorres.geometry.mesh import handles_and_holes
 
     V, F = sphere(resolution=16)
