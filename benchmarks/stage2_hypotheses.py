@@ -37,7 +37,7 @@ def main():
     run = Run(args.run)
     cfg = dict(config_mod.for_run(run)["stage2"], hypotheses="always")
     model, names, mu, _, dev = load_model(run, "cpu")
-    norm = run.normalization()
+    norms = run.normalizations()
     with np.load(run.stage(2) / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     tname = json.loads((run.stage(2) / "template.json").read_text())["source"]
@@ -45,7 +45,7 @@ def main():
     t_entry = next(e for e in run.inputs()["shapes"] if e["name"] == tname)
     t_shape = read_shape(t_entry["source"], tname)
     if t_shape.F is None or len(t_shape.V) != len(V):  # a Poisson or simplified template:
-        gt_t = Nearest(V)(norm.to_unit(t_shape.V[gt_t]))[0]  # its vertex nearest each sample
+        gt_t = Nearest(V)(norms[tname].to_unit(t_shape.V[gt_t]))[0]  # its vertex at each sample
     rows = ["shape,hypothesis,score,geodesic,residual,coverage,distortion,gt_error,kept,oracle"]
     chosen_err, oracle_err, counts = [], [], {}
     todo = [n for n in names if n != tname]
@@ -54,7 +54,7 @@ def main():
     for n in todo:
         entry = next(e for e in run.inputs()["shapes"] if e["name"] == n)
         shape = read_shape(entry["source"], n)
-        target = target_of(shape, norm)
+        target = target_of(shape, norms[n])
         _, _, info = carry(model, dev, V, F, V, z_t, mu[names.index(n)], target, cfg, shape.F,
                            unoriented=normals_estimated(shape))  # as stage II fits it
         gt = read_vts(args.data / "corres" / f"{n}.vts")

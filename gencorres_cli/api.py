@@ -24,7 +24,7 @@ import numpy as np
 
 from gencorres import augment as augment_mod
 from gencorres import config as config_mod
-from gencorres import distributed, pipeline, progress
+from gencorres import distributed, pipeline, prealign, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json, write_text
 from gencorres.run import Run
@@ -116,6 +116,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         if distributed.is_main():
             write_text(stored, config_mod.to_toml(cfg))
             augment_mod.ensure(run, cfg)
+            prealign.ensure(run, cfg)
         distributed.barrier()
         timings = {}
         for k, name, module, work in stages:
@@ -169,6 +170,7 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
                     (run.stage(1) / p).unlink(missing_ok=True)
             write_text(run.path / "config.toml", config_mod.to_toml(cfg))
             augment_mod.ensure(run, cfg)
+            prealign.ensure(run, cfg)
         distributed.barrier()
         return stage1.train(run, cfg, resume=resume, device=device)
 
@@ -233,7 +235,7 @@ def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None 
             raise GencorresError(f"{n!r} is not a shape of {run.path} (shapes: "
                                  f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''})")
     za, zb = mu[names.index(a)], mu[names.index(b)]
-    norm = run.normalization()
+    frame_a, frame_b = run.normalization(a), run.normalization(b)
     meshes = []
     with progress.bar(steps, "interpolate", unit="shape") as bar:
         for k, t in enumerate(np.linspace(0.0, 1.0, steps)):
@@ -244,6 +246,8 @@ def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None 
             if mesh is None:
                 log.warning("t = %.2f: no surface", t)
                 continue
+            # in A's frame up to the middle, then in B's (aligned runs give each shape its own)
+            norm = frame_a if t <= 0.5 else frame_b
             meshes.append((float(t), norm.to_input(mesh[0]), mesh[1]))
             if out is not None:
                 write_ply(Path(out) / f"interp_{k:02d}.ply", meshes[-1][1], mesh[1])

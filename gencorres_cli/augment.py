@@ -28,24 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from gencorres.errors import GencorresError
+from gencorres.geometry.mesh import area_of
 
 log = logging.getLogger("gencorres")
 
 ANNY_UP = np.array([0.0, 0.0, 1.0])  # anny: z up
 ANNY_FORWARD = np.array([0.0, -1.0, 0.0])  # anny: facing -y
-
-
-def area_of(V: np.ndarray, F: np.ndarray | None, k: int = 8) -> float:
-    """A shape's surface area: exact for a mesh; for a point cloud (p, 3) the sum over its
-    points of pi r_k^2 / k (r_k: the distance to the k-th nearest point), which a uniform
-    sample of a surface makes its area. Pose changes area little, unlike height or radius."""
-    from gencorres.geometry.mesh import surface_area
-    from gencorres.geometry.nearest import Nearest
-
-    if F is not None:
-        return surface_area(V, F)
-    _, d = Nearest(V).knn(V, k + 1)  # (p, k + 1), the point itself first
-    return float(np.pi * (d[:, -1] ** 2).sum() / k)
 
 
 def surface_points(V: np.ndarray, F: np.ndarray | None, n: int = 4000, seed: int = 0):

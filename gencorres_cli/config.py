@@ -126,6 +126,16 @@ _AUGMENT = {
     "seed": 0,
 }
 
+# rigid pre-alignment before stage I (gencorres/prealign.py, registration/align.py)
+_ALIGN = {
+    "rotate": True,  # turn every mesh onto one reference (intrinsic map + Kabsch)
+    "rescale": True,  # scale every shape to the same surface area
+    # turn point clouds too; off: their intrinsic maps (no faces, noisy normals) placed a
+    # third of the hard set's clouds 110-180 degrees off, so they keep their orientation
+    "points": False,
+    "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
+}
+
 # maps between shapes (`match`, `eval`): the generator's map refined by ZoomOut
 _MAPS = {
     "refine": "zoomout",  # 'zoomout' or 'none'
@@ -166,14 +176,14 @@ _MAPS = {
 
 PROFILES = {
     "quick": {"stage1": _STAGE1_QUICK, "stage2": _STAGE2, "stage3": _STAGE3_QUICK,
-              "maps": _MAPS, "augment": _AUGMENT},
+              "maps": _MAPS, "augment": _AUGMENT, "align": _ALIGN},
     "paper": {"stage1": {**_STAGE1_QUICK, "latent": 256, "width": 512, "layers": 8,
                          "enc_points": 8192, "batch_points": 8192, "batch": 16,
                          "epochs": 2000, "reg_start": 0.25, "reg_every": 1},
               "stage2": _STAGE2,
               "stage3": {**_STAGE3_QUICK, "latent": 128, "width": 64,
                          "regress_epochs": 2000, "refine_epochs": 1000, "batch": 16},
-              "maps": _MAPS, "augment": _AUGMENT},
+              "maps": _MAPS, "augment": _AUGMENT, "align": _ALIGN},
     "tiny": {"stage1": {**_STAGE1_QUICK, "latent": 8, "width": 32, "layers": 4,
                         "encoder_width": 32, "n_surface": 1024, "n_query": 2048,
                         "enc_points": 256, "batch_points": 256, "batch": 4, "epochs": 6,
@@ -184,7 +194,7 @@ PROFILES = {
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
-             "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT},
+             "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT, "align": _ALIGN},
 }
 
 

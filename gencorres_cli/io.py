@@ -535,23 +535,39 @@ def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
 
 @dataclass
 class Normalization:
-    """One similarity for the whole collection: x_unit = (x - center) / scale."""
+    """A similarity into the generators' frame: x_unit = R (x - center) / scale. One for
+    the whole collection (R the identity), or one per shape where the run aligned its
+    inputs (registration/align.py)."""
 
     center: np.ndarray  # (3,)
     scale: float
+    R: np.ndarray | None = None  # (3, 3) rotation; None = the identity
 
     def to_unit(self, X: np.ndarray) -> np.ndarray:
-        return (X - self.center) / self.scale
+        """Points (n, 3), input frame -> unit frame."""
+        X = X - self.center
+        return (X if self.R is None else X @ self.R.T) / self.scale
 
     def to_input(self, X: np.ndarray) -> np.ndarray:
-        return X * self.scale + self.center
+        """Points (n, 3), unit frame -> input frame."""
+        X = X * self.scale
+        return (X if self.R is None else X @ self.R) + self.center
+
+    def normals_to_unit(self, N: np.ndarray) -> np.ndarray:
+        """Directions (n, 3), input frame -> unit frame (turned, not scaled)."""
+        return N if self.R is None else N @ self.R.T
 
     def to_dict(self) -> dict:
-        return {"center": [float(c) for c in self.center], "scale": float(self.scale)}
+        d = {"center": [float(c) for c in self.center], "scale": float(self.scale)}
+        if self.R is not None:
+            d["rotation"] = [[float(x) for x in row] for row in self.R]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Normalization":
-        return cls(np.asarray(d["center"], dtype=np.float64), float(d["scale"]))
+        R = d.get("rotation")
+        return cls(np.asarray(d["center"], dtype=np.float64), float(d["scale"]),
+                   None if R is None else np.asarray(R, dtype=np.float64))
 
 
 def fit_normalization(shapes, radius: float = 0.9) -> Normalization:

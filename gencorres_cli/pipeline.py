@@ -81,9 +81,10 @@ def clear(run: Run):
     for f in STAGE_FILES:
         (run.path / f).unlink(missing_ok=True)
     info = run.inputs() if run.exists() else {}
-    if "augment" in info:  # its files are gone with RUN/augment
-        info.pop("augment")
-        info.pop("augment_made", None)
+    # the augmentation's files are gone with RUN/augment; the frames are made again
+    if any(k in info for k in ("augment", "frames")):
+        for k in ("augment", "augment_made", "frames", "align"):
+            info.pop(k, None)
         write_json(run.inputs_file, info)
 
 
@@ -408,14 +409,14 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     import torch
 
     from gencorres import config as config_mod
-    from gencorres import stage2, stage3
+    from gencorres import prealign, stage2, stage3
     from gencorres.registration.guided import Quality
     from gencorres.stage1 import encode_points, load_model
 
-    norm = run.normalization()
+    cfg = config_mod.for_run(run)
+    norm = prealign.frame_for(run, shape, cfg)
     progress.message(f"{label}: encoding it, then carrying the template to it (stage II)")
     model, names, mu, c1, dev = load_model(run, device)
-    cfg = config_mod.for_run(run)
     with np.load(run.stage(2) / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     P, N = stage2.target_of(shape, norm)

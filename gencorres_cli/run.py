@@ -2,7 +2,9 @@
 
     RUN/config.toml      the resolved configuration
     RUN/inputs.json      each shape: name, source path, checksum, kind, counts; normalization;
-                         under "augment", the unlabelled shapes stages I and II also learn from
+                         under "augment", the unlabelled shapes stages I and II also learn from;
+                         under "frames", each shape's similarity into the generators' frame
+                         (rigid pre-alignment, gencorres/prealign.py), "align" how
     RUN/augment/         the synthetic shapes of `fit --augment N` (NAME.ply)
     RUN/stage1/          samples/NAME.npz, checkpoint.pt, loss.csv, latents.npz, report.json
     RUN/.lock            the pid of the command writing the folder
@@ -52,8 +54,26 @@ class Run:
         except ValueError as exc:
             raise GencorresError(f"{self.inputs_file}: unreadable ({exc})")
 
-    def normalization(self) -> Normalization:
-        return Normalization.from_dict(self.inputs()["normalization"])
+    def normalization(self, name: str | None = None) -> Normalization:
+        """The similarity from a shape's input frame into the generators' frame: the
+        shape's own where the run aligned its shapes (``frames``), else the collection's.
+        Without ``name``, the run's own frame (the reference shape's; the collection's
+        before alignment)."""
+        return _normalization(self.inputs(), name)
+
+    def normalizations(self) -> dict:
+        """{name: Normalization} for every input and augmentation shape."""
+        info = self.inputs()
+        return {e["name"]: _normalization(info, e["name"])
+                for e in info["shapes"] + info.get("augment", [])}
+
+    def set_frames(self, frames: dict, info: dict):
+        """Record each shape's similarity into the generators' frame ({name:
+        Normalization}) and how they were found (prealign.ensure)."""
+        data = self.inputs()
+        data["frames"] = {n: f.to_dict() for n, f in frames.items()}
+        data["align"] = info
+        write_json(self.inputs_file, data)
 
     def names(self) -> list[str]:
         """The input shapes' names, in the run's order (the shapes with outputs)."""
@@ -218,6 +238,15 @@ class Run:
             yield
         finally:
             lock.unlink(missing_ok=True)
+
+
+def _normalization(info: dict, name: str | None) -> Normalization:
+    frames = info.get("frames", {})
+    if name is None:
+        name = info.get("align", {}).get("reference")
+    if name is not None and name in frames:
+        return Normalization.from_dict(frames[name])
+    return Normalization.from_dict(info["normalization"])
 
 
 def _entry(s: Shape) -> dict:

@@ -47,17 +47,19 @@ def ensure_samples(run: Run, c: dict) -> dict:
     names = run.training_names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
     if todo and distributed.is_main():
-        norm = run.normalization()
+        norms = run.normalizations()
         shapes = {s.name: s for s in run.load_shapes(augment=True)}
         from gencorres.io import estimate_normals
 
         bar = progress.bar(len(todo), "samples", unit="shape")
         for name in todo:
             s = shapes[name]
-            V = norm.to_unit(s.V)
+            V = norms[name].to_unit(s.V)
             N = s.N
             if s.F is None and N is None:
                 N = estimate_normals(s.V)
+            if N is not None:
+                N = norms[name].normals_to_unit(N)
             rng = np.random.default_rng([c["seed"], names.index(name)])
             data = sald_samples(V, s.F, N, c["n_surface"], c["n_query"], rng=rng)
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
@@ -293,7 +295,7 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epoch
     write_npz(st / "latents.npz", names=np.array(every), mu=mus_all)
     names = run.names()
     mus = mus_all[:len(names)]
-    norm = run.normalization()
+    norms = run.normalizations()
     per_shape, empty = {}, []
     bar = progress.bar(len(names), "reconstruct", unit="shape")
     for n, mu in zip(names, mus, strict=True):
@@ -303,8 +305,8 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epoch
         if mesh is None:
             empty.append(n)
             continue
-        V = norm.to_input(mesh[0])
-        P = norm.to_input(samples[n]["surface"].astype(np.float64))
+        V = norms[n].to_input(mesh[0])
+        P = norms[n].to_input(samples[n]["surface"].astype(np.float64))
         ch = chamfer(V, P)
         per_shape[n] = {"chamfer": ch, "chamfer_pct_height": 100 * ch / float(
             samples[n]["height"]), "vertices": int(len(V))}

@@ -61,7 +61,7 @@ def target_of(shape, norm):
     if shape.F is not None:
         return P, vertex_normals(P, shape.F)
     N = shape.N if shape.N is not None else estimate_normals(shape.V)
-    return P, N
+    return P, norm.normals_to_unit(N)
 
 
 def normals_estimated(shape) -> bool:
@@ -237,7 +237,7 @@ def _init_worker(run_path: str, device: str, threads: int | None, parent: int | 
     with np.load(run.stage(2) / "template.npz") as t:
         tmpl = {k: t[k] for k in t.files}
     _W.update(run=run, model=model, names=names, mu=mu, dev=dev, tmpl=tmpl,
-              norm=run.normalization(), shapes={}, augmented=len(names) > len(run.names()))
+              norms=run.normalizations(), shapes={}, augmented=len(names) > len(run.names()))
 
 
 def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
@@ -264,7 +264,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
     shape = read_shape(entry["source"], name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
-                               target_of(shape, W["norm"]), cfg, shape.F, waypoints,
+                               target_of(shape, W["norms"][name]), cfg, shape.F, waypoints,
                                unoriented=normals_estimated(shape))
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "waypoints": 0 if waypoints is None else len(waypoints),
@@ -291,7 +291,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     from gencorres.stage1 import encode_points, load_model
 
     model, names, mu, c, dev = load_model(run, device)
-    norm = run.normalization()
+    norm, norms = run.normalization(), run.normalizations()  # the run's frame; each shape's
     tried = []
     if template_file is not None:
         shape = read_shape(template_file)
@@ -310,7 +310,8 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         order = np.argsort(dist[:n_in], kind="stable")[:max(1, cfg["template_candidates"])]
         best = None
         for i in order:
-            mesh, defects = _candidate(info["shapes"][i], model, mu[i], c, cfg, norm, dev)
+            mesh, defects = _candidate(info["shapes"][i], model, mu[i], c, cfg,
+                                       norms[names[i]], dev)
             tried.append({"name": info["shapes"][i]["name"], "handles_and_holes": defects,
                           "latent_distance": float(dist[i])})
             if mesh is not None and (best is None or sum(defects) < sum(best[2])):
@@ -326,7 +327,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                 entry = extra[j - n_in]
                 if not entry.get("faces"):
                     continue
-                mesh, defects = _candidate(entry, model, mu[j], c, cfg, norm, dev)
+                mesh, defects = _candidate(entry, model, mu[j], c, cfg, norms[names[j]], dev)
                 tried.append({"name": entry["name"], "handles_and_holes": defects,
                               "latent_distance": float(dist[j]), "augment": True})
                 if mesh is not None and sum(defects) == 0:
@@ -365,7 +366,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         V, F, _ = largest_component(V, F)  # simplification can pinch off small pieces
     st = run.stage(2)
     write_npz(st / "template.npz", V=V, F=F, z=z)
-    write_ply(st / "template.ply", norm.to_input(V), F)
+    write_ply(st / "template.ply", norms.get(source, norm).to_input(V), F)
     write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
                                       "faces": int(len(F)), "candidates": tried})
     return {"V": V, "F": F, "z": z, "source": source}
@@ -394,7 +395,8 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
     if mesh is None:
         return None, (0, 0)
     if how == "poisson":
-        mesh = points_template(norm.to_unit(shape.V), shape.N, *mesh)
+        N = None if shape.N is None else norm.normals_to_unit(shape.N)
+        mesh = points_template(norm.to_unit(shape.V), N, *mesh)
     return mesh, handles_and_holes(*mesh)
 
 
@@ -566,16 +568,16 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
     template (nearest fitted-template vertex of every input vertex)."""
     from gencorres.geometry.nearest import Nearest
 
-    norm = run.normalization()
+    norms = run.normalizations()
     st = run.stage(2)
     per = {}
     for entry in run.inputs()["shapes"]:
         n = entry["name"]
         with np.load(st / "fits" / f"{n}.npz") as f:
             X = f["X"]
-        write_ply(st / "shapes" / f"{n}.ply", norm.to_input(X), F)
+        write_ply(st / "shapes" / f"{n}.ply", norms[n].to_input(X), F)
         shape = read_shape(entry["source"], n)
-        idx, _ = Nearest(X)(norm.to_unit(shape.V))
+        idx, _ = Nearest(X)(norms[n].to_unit(shape.V))
         write_map(st / "maps" / f"{n}.txt", idx)
         s = stats[n]
         per[n] = {k: s.get(k) for k in ("residual", "coverage", "distortion", "geodesic",

@@ -226,10 +226,11 @@ def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
     from gencorres.geometry.nearest import Nearest
 
     st = run.stage(3)
-    norm = run.normalization()
+    norms = run.normalizations()
     per = {}
     entries = {e["name"]: e for e in run.inputs()["shapes"]}
     for i, n in enumerate(names):
+        norm = norms[n]
         write_ply(st / "shapes" / f"{n}.ply", norm.to_input(Y[i]), F)
         shape = read_shape(entries[n]["source"], n)
         idx, _ = Nearest(Y[i])(norm.to_unit(shape.V))

@@ -33,6 +33,18 @@ def surface_area(V: np.ndarray, F: np.ndarray) -> float:
     return float(face_areas(V, F).sum())
 
 
+def area_of(V: np.ndarray, F: np.ndarray | None, k: int = 8) -> float:
+    """A shape's surface area: exact for a mesh; for a point cloud (p, 3) the sum over its
+    points of pi r_k^2 / k (r_k: the distance to the k-th nearest point), which a uniform
+    sample of a surface makes its area. Pose changes area little, unlike height or radius."""
+    from gencorres.geometry.nearest import Nearest
+
+    if F is not None:
+        return surface_area(V, F)
+    _, d = Nearest(V).knn(V, k + 1)  # (p, k + 1), the point itself first
+    return float(np.pi * (d[:, -1] ** 2).sum() / k)
+
+
 def unique_edges(F: np.ndarray, return_counts: bool = False):
     """Undirected edges, each once, as (e, 2) with i < j; with ``return_counts`` also how
     many faces share each, (e,) (1 on a boundary, 2 inside a manifold surface)."""

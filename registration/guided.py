@@ -91,6 +91,17 @@ def rotation_samples() -> np.ndarray:
     return np.stack(out)
 
 
+def two_sided(X: np.ndarray, to_target, P_sub: np.ndarray, cap: float) -> float:
+    """How far a rigid placement X (q, 3) lies from a target: the mean distance from X to
+    the target (``to_target``, its Nearest) plus from the target's points ``P_sub`` (p, 3)
+    to X, each distance capped at ``cap`` (far misses count the same). Lower is better."""
+    from gencorres.geometry.nearest import Nearest
+
+    d_xp = np.minimum(to_target(X)[1], cap).mean()
+    d_px = np.minimum(Nearest(X)(P_sub)[1], cap).mean()
+    return float(d_xp + d_px)
+
+
 def screen_rotations(X: np.ndarray, target: tuple, screen_points: int = 1500,
                      identity: bool = False) -> list[tuple]:
     """X (n, 3) turned about its centre by each of the 72 ``rotation_samples`` (the
@@ -112,10 +123,8 @@ def screen_rotations(X: np.ndarray, target: tuple, screen_points: int = 1500,
     for R in rotation_samples()[0 if identity else 1:]:
         Xk = (X[sub] - c) @ R.T + P.mean(0)
         Xk = rigid_align(Xk, to_target, 0.3 * scale, N)
-        d_xp = np.minimum(to_target(Xk)[1], cap).mean()
-        d_px = np.minimum(Nearest(Xk)(P_sub)[1], cap).mean()
         Rk, tk = kabsch(X[sub], Xk)
-        found.append((float(d_xp + d_px), Rk, tk))
+        found.append((two_sided(Xk, to_target, P_sub, cap), Rk, tk))
     found.sort(key=lambda f: f[0])
     return found
 

@@ -199,7 +199,7 @@ def commutator_gram(X_A: np.ndarray, X_B: np.ndarray) -> np.ndarray:
 
 def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int = 50,
                    w_descr: float = 1.0, w_lap: float = 0.1, w_dcomm: float = 0.3,
-                   w_orient: float = 3.0) -> np.ndarray:
+                   w_orient: float = 3.0, reversing: bool = False) -> np.ndarray:
     """A functional map C (k, k) B -> A from nothing but the two shapes: WKS descriptors
     preserved (C b = a), commuting with the Laplacians (C Lambda_B = Lambda_A C, in the
     resolvent form), with the descriptors' multiplication operators and with their
@@ -208,6 +208,9 @@ def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int
     quadratic in C: one least-squares solve over its k^2 entries, each term scaled to the
     same mean curvature before its weight is applied. The recipe is pyFM's; the weights were
     chosen on 15 pairs of a hard synthetic set (docs/benchmarks.md, "Maps from scratch").
+
+    ``reversing``: the map that reverses orientation instead (C O_B = -O_A C), e.g. a
+    body's left-right symmetry when A and B are the same shape.
 
     (n_A, 3), (m_A, 3), Basis, ... -> C (k, k)."""
     k = min(k, A.Phi.shape[1], B.Phi.shape[1])
@@ -228,14 +231,15 @@ def descriptor_map(VA, FA, A: Basis, VB, FB, B: Basis, k: int = 20, n_descr: int
     rhs = w_descr * K.T @ a.ravel() / s_d
     H += w_lap * normalized(np.diag(resolvent_mask(A.evals[:k], B.evals[:k]).ravel()))
     PA, PB = A.Phi[:, :k], B.Phi[:, :k]
-    # the descriptors' multiplication operators (q, k, k)
-    X_A = (PA.T[None] * (A.M[:, None] * DA).T[:, None, :]) @ PA  # (q, k, n) @ (n, k)
-    X_B = (PB.T[None] * (B.M[:, None] * DB).T[:, None, :]) @ PB
+    # the descriptors' multiplication operators Phi^T diag(M d_q) Phi (q, k, k); one
+    # contraction (a batched (q, k, n) @ (n, k) matmul was 50x slower)
+    X_A = np.einsum("nk,nq,nl->qkl", PA, A.M[:, None] * DA, PA, optimize=True)
+    X_B = np.einsum("nk,nq,nl->qkl", PB, B.M[:, None] * DB, PB, optimize=True)
     H += w_dcomm * normalized(commutator_gram(X_A, X_B))
     if w_orient > 0:
         O_A = orientation_operators(VA, FA, A, DA, k)
         O_B = orientation_operators(VB, FB, B, DB, k)
-        H += w_orient * normalized(commutator_gram(O_A, O_B))
+        H += w_orient * normalized(commutator_gram(-O_A if reversing else O_A, O_B))
     try:
         C = np.linalg.solve(H + 1e-9 * np.eye(k * k), rhs).reshape(k, k)
     except np.linalg.LinAlgError as exc:

@@ -1,0 +1,111 @@
+"""Rigid pre-alignment of a run's shapes before stage I (registration/align.py): each input
+and augmentation shape gets its own similarity into the generators' frame, so that a
+collection scanned in any orientation and at any scale gives the shape space the same
+shapes as an aligned one, without the user aligning anything.
+
+    [align] rotate = true     turn every mesh onto the reference shape
+            rescale = true    scale every shape to the same surface area
+            points = false    turn point clouds too (their intrinsic maps are too rough to
+                              trust: off, they keep their input orientation)
+
+Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
+(the reference, and which candidate placed each shape). A run whose stage I started
+before this existed keeps the collection's single similarity.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from gencorres import progress
+from gencorres.io import Normalization, estimate_normals
+
+log = logging.getLogger("gencorres")
+
+
+def shape_tuple(s, rotate_points: bool) -> tuple:
+    """(V, F, N) for registration/align.frames: a point cloud's normals where it may turn."""
+    if s.F is not None or not rotate_points:
+        return s.V, s.F, None
+    return s.V, None, s.N if s.N is not None else estimate_normals(s.V)
+
+
+def ensure(run, cfg: dict) -> dict | None:
+    """Compute and record the frames once, before stage I; None where they exist already
+    or stage I has started without them (its samples are in the collection's frame)."""
+    from gencorres.registration import align
+
+    info = run.inputs()
+    if "frames" in info:
+        return None
+    samples = run.stage(1) / "samples"
+    if samples.is_dir() and any(samples.iterdir()):
+        log.info("stage I started before alignment: the collection's frame is kept")
+        return None
+    a = cfg["align"]
+    t0 = time.perf_counter()
+    shapes = run.load_shapes(augment=True)
+    rotate = bool(a["rotate"])
+    progress.message(f"alignment: {len(shapes)} shapes"
+                     + (", turned onto one reference" if rotate else "")
+                     + (", each scaled to the same area" if a["rescale"] else ""))
+    turnable = [s.F is not None or a["points"] for s in shapes]
+    with progress.bar(len(shapes) + sum(turnable) if rotate else 0, "align",
+                      unit="step") as bar:
+        found, how = align.frames([shape_tuple(s, a["points"]) for s in shapes],
+                                  max_vertices=a["max_vertices"], rotate=rotate,
+                                  rescale=bool(a["rescale"]), turnable=turnable,
+                                  progress=bar.update)
+    names = [s.name for s in shapes]
+    frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
+    record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),
+              "seconds": round(time.perf_counter() - t0, 1)}
+    if "reference" in how:
+        record["reference"] = names[how["reference"]]
+        record["placed"] = {names[i]: p for i, p in how["placed"].items()}
+        chosen = [p.get("chosen", "kept") for p in how["placed"].values()]
+        record["chosen"] = {c: chosen.count(c) for c in sorted(set(chosen))}
+        log.info("alignment: reference %s; %s", record["reference"], record["chosen"])
+    run.set_frames(frames, record)
+    return record
+
+
+def frame_for(run, shape, cfg: dict) -> Normalization:
+    """The similarity into the run's generators' frame for a shape that is not one of its
+    inputs (``match`` of a new file), found as the inputs' were: its centre and area, and,
+    where the run turned its shapes, its placement on the run's reference."""
+    from gencorres.registration import align
+
+    info = run.inputs()
+    if "frames" not in info:
+        return run.normalization()
+    a, how = cfg["align"], info["align"]
+    ref_name = how.get("reference", info["shapes"][0]["name"])
+    ref = next(s for s in run.load_shapes(augment=True) if s.name == ref_name)
+    ref_frame = run.normalization(ref_name)
+    V, F, N = shape_tuple(ref, a["points"])
+    A = align.lighten(V, F, N, a["max_vertices"])
+    g = ref_frame.scale / A.s  # the collection's scale, in the reference's sizes
+    V, F, N = shape_tuple(shape, a["points"])
+    B = align.lighten(V, F, N, a["max_vertices"])
+    if not how.get("rescale", True):  # every frame has the reference's scale
+        B = align.Light(B.V * B.s / A.s, B.F, B.c, A.s, B.N)
+    R, t = np.eye(3), np.zeros(3)
+    if "reference" in how and (shape.F is not None or a["points"]):
+        from gencorres.registration import spectral
+
+        try:
+            bA, bB = spectral.basis(A.V, A.F, 50), spectral.basis(B.V, B.F, 50)
+        except spectral.SpectralError as exc:
+            log.warning("%s: no Laplacian basis (%s); it keeps its orientation", shape.path,
+                        exc)
+        else:
+            R, t, placed = align.place(A, B, bA, bB, align.mirror_map(A, bA))
+            log.info("%s placed on the reference %s: %s", shape.path, ref_name,
+                     placed.get("chosen"))
+    C = np.eye(3) if ref_frame.R is None else ref_frame.R  # the reference's principal frame
+    R, t = C @ R, C @ t
+    return Normalization(B.c - B.s * (R.T @ t), B.s * g, R)

@@ -1,0 +1,339 @@
+"""Rigid pre-alignment: each shape of a collection turned, moved and scaled onto one
+reference before stage I, so that the shape space learns pose and build, not where the
+scanner stood ("the shapes must be rigidly pre-aligned" is what users hold against every
+peer; issue 15, item 4). Numpy in, numpy out.
+
+A shape's frame is the similarity x_ref = R (x - c) / s, with
+
+    c   its centre (area-weighted for a mesh, the mean for a point cloud)
+    s   the square root of its surface area (``geometry/mesh.area_of``: pose changes area
+        little, unlike height or radius), so that every shape has unit area
+    R   the rotation that puts it on the reference A, chosen among candidates:
+
+      spectral  an intrinsic map T: A -> B from scratch (WKS descriptors, then ZoomOut; it
+                knows a head from a foot whatever way B faces), then Kabsch on the pairs
+                (a, T a), refitted without the pairs the map got wrong. It is placed by that
+                rotation, not by the ICP below (ICP between two poses settles where the
+                surfaces overlap most, 10-30 degrees from the rotation the true
+                correspondences give).
+      mirrored  intrinsic descriptors cannot tell a body from its mirror image, and a
+                rotation fitted to a mirrored T turns the body to face backwards; T composed
+                with A's own symmetry map (``mirror_map``) is fitted instead.
+      screened  the best of the 72 rotations of ``guided.rotation_samples`` (the identity
+                among them), each moved by rigid ICP (``guided.screen_rotations``).
+
+    The orientation test (``spectral.orientation``) says whether T keeps orientation
+    (then "spectral" is taken), mirrors (then "mirrored"), or cannot say (half-mirrored
+    maps): then the candidates are scored after rigid ICP onto A by the two-sided capped
+    distance (``guided.two_sided``), and a spectral one is kept unless the screened
+    rotation lies ``margin`` times closer. A point cloud's map has no orientation
+    operators and its test reads estimated normals: nothing is vouched for, and by default
+    point clouds are not turned at all (``frames(turnable=...)``, ``[align] points``).
+
+The reference A is chosen from intrinsic quantities only (Laplacian spectra) and put in
+its own principal frame (``canonical``). Every step turns with the shape, so a collection
+in random orientations and scales gets the frames of the aligned one (measured on the hard
+synthetic set: the same shapes in the generators' frame to 0.1 % of their size).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger("gencorres")
+
+
+@dataclass
+class Light:
+    """A shape reduced for alignment: centred at the origin, unit area, at most a few
+    thousand vertices (a decimated mesh or a subset of a point cloud)."""
+
+    V: np.ndarray  # (n, 3)
+    F: np.ndarray | None  # (m, 3) or None for a point cloud
+    c: np.ndarray  # (3,) centre of the full shape, input frame
+    s: float  # sqrt(area) of the full shape, input units
+    N: np.ndarray | None = None  # (n, 3) a point cloud's oriented normals, if known
+
+
+def centre_and_size(V: np.ndarray, F: np.ndarray | None) -> tuple[np.ndarray, float]:
+    """(c (3,), s): the area-weighted centre of a mesh (the mean of a point cloud) and the
+    square root of its surface area."""
+    from gencorres.geometry.mesh import area_of, face_areas
+
+    if F is not None and len(F):
+        a = face_areas(V, F)  # (m,)
+        c = (a[:, None] * V[F].mean(1)).sum(0) / max(a.sum(), 1e-30)
+    else:
+        c = V.mean(0)
+    return c, float(np.sqrt(max(area_of(V, F if F is not None and len(F) else None), 1e-30)))
+
+
+def outward(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """F with its winding flipped where the mesh's signed volume is negative (inside out),
+    so that ``spectral.orientation`` reads orientation the same way on every shape."""
+    vol = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()
+    return F[:, ::-1].copy() if vol < 0 else F
+
+
+def lighten(V: np.ndarray, F: np.ndarray | None, N: np.ndarray | None = None,
+            max_vertices: int = 4000, seed: int = 0) -> Light:
+    """The shape centred and scaled to unit area and made light: a mesh decimated
+    (fast-simplification) to about ``max_vertices`` and wound outward; a point cloud
+    subsampled to ``max_vertices`` points, with its normals ``N`` (consistently oriented,
+    e.g. io.estimate_normals; they decide the orientation test) where given. (A Poisson
+    mesh of a raw cloud is no help here: where the estimated normals flip, it grows shells
+    that double its area.)"""
+    from gencorres.geometry.mesh import largest_component
+    from gencorres.models.meshing import simplify
+
+    c, s = centre_and_size(V, F)
+    X = (V - c) / s
+    if F is None or not len(F):
+        keep = np.arange(len(V))
+        if len(V) > max_vertices:
+            keep = np.sort(np.random.default_rng(seed).choice(len(V), max_vertices,
+                                                              replace=False))
+        return Light(X[keep], None, c, s, None if N is None else N[keep])
+    if len(X) > max_vertices:
+        X, F = simplify(X, F, 2 * max_vertices)
+        X, F, _ = largest_component(X, F)
+    return Light(X, outward(X, F), c, s)
+
+
+def oriented_triangles(V: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """One small triangle per point of a cloud (the point and its two nearest others),
+    wound counter-clockwise about its normal: enough surface for ``spectral.orientation``.
+    (n, 3), (n, 3) -> (n, 3) int64."""
+    from gencorres.geometry.nearest import Nearest
+
+    nb, _ = Nearest(V).knn(V, 3)  # (n, 3), the point itself first
+    F = np.asarray(nb, dtype=np.int64)
+    cr = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # (n, 3)
+    flip = np.einsum("ij,ij->i", cr, N) < 0
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return F
+
+
+def principal_axes(L: Light) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The principal axes of a lightened shape's surface (area-weighted face centroids; a
+    point cloud's points: vertex density, denser at hands and face, does not bias them):
+    -> (axes (3, 3), rows by decreasing spread; the centred points (q, 3); weights (q,))."""
+    from gencorres.geometry.mesh import face_areas
+
+    if L.F is not None:
+        P, w = L.V[L.F].mean(1), face_areas(L.V, L.F)  # (m, 3), (m,)
+    else:
+        P, w = L.V, np.ones(len(L.V))
+    w = w / w.sum()
+    P = P - (w[:, None] * P).sum(0)
+    _, vecs = np.linalg.eigh((w[:, None] * P).T @ P)  # ascending
+    return vecs[:, ::-1].T.copy(), P, w
+
+
+def canonical(L: Light) -> np.ndarray:
+    """The rotation C (3, 3) that puts a lightened shape in its principal frame
+    (``principal_axes``), the two axes whose third moments are largest made to point
+    where their skewness is positive, the third completing a right-handed frame. It turns
+    with the shape, so that the reference, too, comes out the same whatever way it was
+    scanned."""
+    C, P, w = principal_axes(L)
+    skew = ((P @ C.T) ** 3 * w[:, None]).sum(0)  # (3,)
+    order = np.argsort(-np.abs(skew))
+    for i in order[:2]:
+        if skew[i] < 0:
+            C[i] = -C[i]
+    if np.linalg.det(C) < 0:
+        C[order[2]] = -C[order[2]]
+    return C
+
+
+def spectrum(b, k: int = 20) -> np.ndarray:
+    """The first ``k`` nonzero eigenvalues of a unit-area shape's Laplacian (its "shape
+    DNA"): rotation- and nearly pose-invariant. (k,)"""
+    return np.asarray(b.evals[1:k + 1], dtype=np.float64)
+
+
+def reference(spectra: list, is_mesh: list) -> int:
+    """The shape to align the others to: among the meshes (all shapes where there are none),
+    the one whose spectrum has the smallest sum of |log| ratios to the others' (a medoid of
+    build; from intrinsic quantities only, so turning the shapes does not change it)."""
+    L = np.log(np.maximum(np.stack(spectra), 1e-12))  # (S, k)
+    D = np.abs(L[:, None] - L[None]).sum(-1).sum(1)  # (S,)
+    pool = [i for i, m in enumerate(is_mesh) if m] or list(range(len(spectra)))
+    return min(pool, key=lambda i: (D[i], i))
+
+
+def robust_kabsch(A: np.ndarray, B: np.ndarray, rounds: int = 3):
+    """Rigid (R, t) with R a + t ~ b for the rows of A, B (k, 3), refitted on the pairs
+    within twice the median residual (a map's wrong pairs drop out)."""
+    from gencorres.registration.arap import kabsch
+
+    w = np.ones(len(A))
+    for _ in range(rounds):
+        R, t = kabsch(A, B, w)
+        r = np.linalg.norm(A @ R.T + t - B, axis=1)  # (k,)
+        w = (r <= 2.0 * np.median(r) + 1e-12).astype(np.float64)
+    return R, t
+
+
+def mirror_map(A: Light, basis_A=None) -> np.ndarray | None:
+    """The lightened mesh A's intrinsic symmetry as a vertex map A -> A (for a body, each
+    point to its left-right counterpart): the orientation-reversing self-map
+    (``spectral.descriptor_map`` with ``reversing``, then ZoomOut). A map A -> B that
+    mirrors the body, composed with it, no longer does. (A rigid reflection cannot stand
+    in for it: a body in an asymmetric pose has no mirror plane, and measured on the hard
+    synthetic set, the reflection fitted to the true symmetric correspondences was as
+    often a poor fit as not.) -> (n_A,), or None for a point cloud or where the eigensolver
+    fails."""
+    from gencorres.registration import spectral
+
+    if A.F is None:
+        return None
+    try:
+        b = basis_A if basis_A is not None else spectral.basis(A.V, A.F, 50)
+        ks = spectral.schedule(20, 20, min(50, b.Phi.shape[1]), 5)
+        C = spectral.descriptor_map(A.V, A.F, b, A.V, A.F, b, k=ks[0], reversing=True)
+        return spectral.zoomout(b, b, spectral.pointwise(b, b, C), ks)
+    except spectral.SpectralError:
+        return None
+
+
+def candidates(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
+               pairs: int = 2000) -> tuple[list, dict]:
+    """Rotations R (3, 3) with B ~ R A from the intrinsic map A -> B (see the module
+    docstring); ``sym_A``: A's ``mirror_map``. -> ([(name, R, vouched)], info). Empty where
+    the eigensolver fails."""
+    from gencorres.geometry.mesh import farthest_points
+    from gencorres.registration import spectral
+
+    meshes = A.F is not None and B.F is not None
+    try:
+        ks = spectral.schedule(20, 20, min(50, basis_A.Phi.shape[1]), 5)
+        # the orientation operators need faces: a point cloud's map may come out mirrored,
+        # and the orientation test below (on its normals) says which
+        C = spectral.descriptor_map(A.V, A.F, basis_A, B.V, B.F, basis_B, k=ks[0],
+                                    w_orient=3.0 if meshes else 0.0)
+        T = spectral.zoomout(basis_A, basis_B, spectral.pointwise(basis_A, basis_B, C), ks)
+    except spectral.SpectralError as exc:
+        return [], {"spectral": str(exc)}
+    F_A = A.F if A.F is not None else (None if A.N is None else oriented_triangles(A.V, A.N))
+    o = 0.0
+    if F_A is not None and (B.F is not None or B.N is not None):
+        o = spectral.orientation(F_A, B.V, B.F, T, B.N)
+    s = farthest_points(A.V, min(pairs, len(A.V)))  # (q,) pairs spread over A
+    out = []
+    if o > -0.2:
+        out.append(("spectral", robust_kabsch(A.V[s], B.V[T[s]])[0], o >= 0.2))
+    if o < 0.2 and sym_A is not None:  # T mirrors: T composed with A's symmetry does not
+        out.append(("spectral_mirrored", robust_kabsch(A.V[s], B.V[T[sym_A[s]]])[0],
+                    o <= -0.2))
+    return out, {"orientation": round(float(o), 3)}
+
+
+def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
+          margin: float = 1.1, screen_points: int = 1500) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The rigid motion that puts B on the reference A, both ``lighten``ed:
+    -> (R (3, 3), t (3,), info) with B.V @ R.T + t on A, info saying which candidate won
+    and the scores. A spectral candidate that the orientation test vouched for is taken;
+    otherwise the spectral candidates and the best screened rotation are scored, and the
+    better spectral one is kept unless the screened one lies ``margin`` times closer."""
+    from gencorres.geometry.mesh import farthest_points
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.arap import rigid_align
+    from gencorres.registration.guided import screen_rotations, two_sided
+
+    to_A, size = Nearest(A.V), float(np.linalg.norm(np.ptp(A.V, axis=0)))
+    cap = 0.1 * size
+    sub = farthest_points(B.V, min(screen_points, len(B.V)))  # (q,)
+    A_sub = A.V[farthest_points(A.V, min(screen_points, len(A.V)))]
+    spec, info = candidates(A, B, basis_A, basis_B, sym_A)
+    found = []  # (score, name, R, t)
+    for name, R_AB, vouched in spec:
+        # scored after rigid ICP, but placed by the map's own rotation: ICP between two
+        # poses settles where the surfaces overlap most, 10-30 degrees from the rotation
+        # that the true correspondences give (measured on the hard synthetic set)
+        X = rigid_align(B.V[sub] @ R_AB, to_A, 0.3 * size)  # R_AB^T b: B turned onto A
+        found.append((two_sided(X, to_A, A_sub, cap), name, R_AB.T, np.zeros(3)))
+        if vouched and A.F is not None and B.F is not None:
+            info.update({"chosen": name, "score": round(found[-1][0], 5)})
+            return R_AB.T, np.zeros(3), info
+    screened = screen_rotations(B.V, (A.V, None), screen_points, identity=True)
+    score, R, t = screened[0]
+    chosen = (score, "screened", R, t)
+    if found:
+        best = min(found, key=lambda f: f[0])
+        if best[0] <= margin * score:
+            chosen = best
+    if A.F is None or B.F is None:
+        # on point clouds the orientation test vouches for nothing (measured: a third of
+        # the placements it passed were turned 110-180 degrees): the identity (after the
+        # ICP the screen gives it) stays unless another placement lies ``margin`` closer
+        X = rigid_align(B.V[sub], to_A, 0.3 * size)
+        found.append((two_sided(X, to_A, A_sub, cap), "identity", np.eye(3), np.zeros(3)))
+        if found[-1][0] <= margin * min(chosen[0], score):
+            chosen = found[-1]
+    info.update({"chosen": chosen[1], "score": round(chosen[0], 5),
+                 "scores": {f[1]: round(f[0], 5) for f in [*found, (score, "screened")]}})
+    return chosen[2], chosen[3], info
+
+
+def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
+           rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
+           progress=None) -> tuple[list, dict]:
+    """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
+    F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
+    oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
+    x_unit = R (x - center) / scale inside the ball of ``radius``, info), the reference at
+    the origin in its principal frame (``canonical``). ``rotate`` False keeps every R the
+    identity; ``turnable[i]`` False gives shape i the reference's frame turn only (it keeps
+    its input orientation relative to the reference's); ``rescale`` False gives all shapes
+    the same scale (their median size). ``progress(n)`` is called as work is done."""
+    from gencorres.registration import spectral
+
+    light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
+    if not rescale:
+        med = float(np.median([L.s for L in light]))
+        light = [Light(L.V * L.s / med, L.F, L.c, med, L.N) for L in light]
+    turnable = [True] * len(shapes) if turnable is None else list(turnable)
+    info: dict = {}
+    R = [np.eye(3) for _ in shapes]
+    t = [np.zeros(3) for _ in shapes]
+    bases: list = [None] * len(shapes)
+    if rotate:
+        for i, L in enumerate(light):
+            if turnable[i]:
+                try:
+                    bases[i] = spectral.basis(L.V, L.F, k)
+                except spectral.SpectralError as exc:
+                    log.warning("alignment: shape %d has no Laplacian basis (%s); it keeps "
+                                "its orientation", i, exc)
+            if progress is not None:
+                progress(1)
+    ok = [i for i, b in enumerate(bases) if b is not None]
+    if len(ok) > 1:
+        r = ok[reference([spectrum(bases[i]) for i in ok],
+                         [shapes[i][1] is not None for i in ok])]
+        A = light[r]
+        sym_A = mirror_map(A, bases[r])
+        info["reference"] = r
+        info["placed"] = {}
+        for i in ok:
+            if i != r:
+                R[i], t[i], info["placed"][i] = place(A, light[i], bases[r], bases[i], sym_A)
+            if progress is not None:
+                progress(1)
+        C = canonical(A)  # the reference's own principal frame, for every shape
+        R = [C @ Ri for Ri in R]
+        t = [C @ ti for ti in t]
+    elif progress is not None and rotate:
+        progress(len(ok))
+    g = max(float(np.linalg.norm((V - L.c) / L.s @ Ri.T + ti, axis=1).max())
+            for (V, _, _), L, Ri, ti in zip(shapes, light, R, t, strict=True)) / radius
+    out = []
+    for L, Ri, ti in zip(light, R, t, strict=True):
+        # x_unit = (R (x - c) / s + t) / g = R (x - (c - s R^T t)) / (s g)
+        out.append((L.c - L.s * (Ri.T @ ti), L.s * g, Ri))
+    return out, info

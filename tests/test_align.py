@@ -1,0 +1,141 @@
+"""Rigid pre-alignment (registration/align.py): a collection in random orientations and
+scales gets the frames of the aligned one, and the rotations between bodies are those the
+true correspondences give."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gencorres.io import Normalization, read_shape, read_vts
+from gencorres.registration import align
+from gencorres.registration.arap import kabsch
+
+
+def _bodies(synth_set, n=4):
+    paths = sorted((synth_set / "off").glob("*.off"))[:n]
+    shapes = [read_shape(p) for p in paths]
+    gt = [read_vts(synth_set / "corres" / f"{p.stem}.vts") for p in paths]
+    return shapes, gt
+
+
+def _angle(R) -> float:
+    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
+
+
+def test_a_turned_and_scaled_collection_gets_the_aligned_frames(synth_set):
+    shapes, gt = _bodies(synth_set)
+    rng = np.random.default_rng(4)
+    Q = Rotation.random(len(shapes), random_state=rng).as_matrix()  # (S, 3, 3)
+    scale = np.exp(rng.uniform(np.log(0.5), np.log(2.0), len(shapes)))
+    shift = rng.normal(0, 1.0, (len(shapes), 3))
+    turned = [(k * s.V @ q.T + d, s.F, None)
+              for s, q, k, d in zip(shapes, Q, scale, shift, strict=True)]
+    f0, i0 = align.frames([(s.V, s.F, None) for s in shapes], max_vertices=1500)
+    f1, i1 = align.frames(turned, max_vertices=1500)
+    assert i0["reference"] == i1["reference"]  # chosen from intrinsic spectra
+    r = i0["reference"]
+    errors = []
+    for i, s in enumerate(shapes):
+        U0 = Normalization(*f0[i]).to_unit(s.V)
+        U1 = Normalization(*f1[i]).to_unit(turned[i][0])
+        assert np.abs(U0).max() < 0.9 + 1e-9
+        # the same shape in the generators' frame, whatever way it was scanned
+        assert np.sqrt(((U0 - U1) ** 2).sum(1).mean()) < 0.01, i
+        if i != r:
+            # the rotation onto the reference is the one the true correspondences give
+            R_gt, _ = kabsch(s.V[gt[i]], shapes[r].V[gt[r]])  # (3, 3) body i -> reference
+            errors.append(_angle(f0[r][2].T @ f0[i][2] @ R_gt.T))
+    # between two poses the "true" rotation is itself loose (a wide step against raised
+    # arms: 53 degrees from the whole-body Kabsch fit); most bodies land within 25
+    assert np.median(errors) < 25.0 and max(errors) < 70.0, errors
+    areas = [align.centre_and_size(Normalization(*f).to_unit(s.V), s.F)[1]
+             for f, s in zip(f0, shapes, strict=True)]
+    assert np.ptp(areas) < 1e-6  # every shape scaled to the same area
+
+
+def test_without_rotation_and_rescaling_the_shapes_keep_their_orientation(synth_set):
+    shapes, _ = _bodies(synth_set, 3)
+    f, info = align.frames([(s.V, s.F, None) for s in shapes], rotate=False, rescale=False)
+    assert "reference" not in info
+    assert all(np.allclose(R, np.eye(3)) for _, _, R in f)
+    assert len({round(k, 9) for _, k, _ in f}) == 1  # one scale for all
+
+
+def test_a_mirrored_map_gives_the_rotation_and_not_the_body_turned_around():
+    """Intrinsic maps cannot tell a body from its mirror image; fitted by a rotation, a
+    mirrored map turns the shape around. Composed with the shape's own symmetry map, it
+    gives the right rotation. On a shape with an exact mirror plane (x = 0) and no other
+    symmetry."""
+    from gencorres.geometry.nearest import nearest
+    from tests.conftest import sphere
+
+    V, F = sphere(resolution=16)
+    V = V * np.array([1.0, 0.5, 2.0])  # like a body: thinner front to back than across
+    V[:, 1] += 0.3 * V[:, 2] ** 2  # bent forward: no front-back or up-down symmetry
+    V[:, 2] += 0.2 * V[:, 1] ** 3
+    sym = nearest(V * [-1.0, 1.0, 1.0], V)  # (n,) each vertex to its mirror image
+    assert np.abs(V[sym] - V * [-1.0, 1.0, 1.0]).max() < 1e-9
+    Q = Rotation.from_euler("zy", [100, 30], degrees=True).as_matrix()
+    A = align.Light(V, F, np.zeros(3), 1.0)
+    B = align.Light(V @ Q.T, F, np.zeros(3), 1.0)
+    T = sym  # A -> B through the symmetry: a mirrored map
+    R_m, _ = align.robust_kabsch(A.V, B.V[T[sym]])  # as candidates() composes it
+    assert _angle(R_m.T @ Q) < 1e-6
+    from gencorres.registration.arap import kabsch
+
+    R_plain, _ = kabsch(A.V, B.V[T])  # the mirrored map fitted as it is
+    assert _angle(R_plain.T @ Q) > 90.0
+
+
+def test_an_intrinsic_map_places_a_turned_body(synth_set):
+    from gencorres.registration import spectral
+
+    shapes, _ = _bodies(synth_set, 1)
+    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
+    Q = Rotation.from_euler("zy", [100, 30], degrees=True).as_matrix()
+    B = align.Light(A.V @ Q.T, A.F, A.c, A.s)
+    bA, bB = spectral.basis(A.V, A.F, 50), spectral.basis(B.V, B.F, 50)
+    R, _, info = align.place(A, B, bA, bB, align.mirror_map(A, bA))
+    assert info["chosen"] == "spectral" and info["orientation"] > 0.2
+    assert _angle(R @ Q) < 5.0, info  # R turns B back onto A
+
+
+def test_canonical_frame_turns_with_the_shape():
+    from tests.conftest import sphere
+
+    V, F = sphere(resolution=16)
+    V = V * np.array([2.0, 1.0, 0.5])
+    V[V[:, 0] > 1.5] *= 1.2  # a bump on one end: skewed along the long axis
+    V[V[:, 1] > 0.8, 1] *= 1.3  # and one along the middle axis
+    L = align.Light(V, F, np.zeros(3), 1.0)
+    C = align.canonical(L)
+    assert np.isclose(np.linalg.det(C), 1.0)
+    Q = Rotation.from_euler("xyz", [40, -70, 15], degrees=True).as_matrix()
+    C_turned = align.canonical(align.Light(V @ Q.T, F, np.zeros(3), 1.0))
+    assert np.allclose(C_turned @ Q, C, atol=1e-6)
+
+
+def test_a_normalization_with_a_rotation_round_trips():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=rng).as_matrix()
+    n = Normalization(np.array([1.0, -2.0, 0.5]), 3.0, R)
+    X, N = rng.normal(size=(10, 3)), rng.normal(size=(10, 3))
+    assert np.allclose(n.to_input(n.to_unit(X)), X)
+    assert np.allclose(n.normals_to_unit(N), N @ R.T)
+    back = Normalization.from_dict(n.to_dict())
+    assert np.allclose(back.to_unit(X), n.to_unit(X))
+    assert "rotation" not in Normalization(np.zeros(3), 1.0).to_dict()  # old runs' format
+
+
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_point_clouds_keep_their_orientation_unless_asked(synth_set, with_normals):
+    from gencorres.io import estimate_normals
+
+    shapes, _ = _bodies(synth_set, 3)
+    items = [(s.V, s.F, None) for s in shapes[:2]]
+    P = shapes[2].V
+    items.append((P, None, estimate_normals(P) if with_normals else None))
+    f, info = align.frames(items, max_vertices=1500, turnable=[True, True, False])
+    C = f[info["reference"]][2]  # the reference's principal frame, which every shape shares
+    assert np.allclose(f[2][2], C)
+    assert 2 not in info["placed"]
