@@ -551,6 +551,11 @@ def _fit_summary(out: Path, report: dict):
                        ("stage3_chamfer_pct_height", "stage III fit")):
         if key in report:
             echo(f"  {label}: Chamfer {report[key]:.3f}% of height")
+    al = report.get("alignment") or {}
+    if al.get("reference"):
+        echo(f"  alignment: every shape turned onto {al['reference']} ("
+             + ", ".join(f"{k} {v}" for k, v in al.get("chosen", {}).items())
+             + f"; {out}/inputs.json)")
     hyp = report.get("stage2_hypotheses")
     if hyp:
         echo("  stage II fits kept: " + ", ".join(f"{k} {v}" for k, v in sorted(
