@@ -20,9 +20,12 @@ def trained(tmp_path_factory):
     for k, axes in enumerate([(1, 1, 1), (1.3, 1, 0.85), (0.85, 1.15, 1.25), (1.2, 0.8, 1)]):
         write_off(scans / f"e{k}.off", V * np.array(axes) * 30.0, F)
     run = d / "run"
+    # the exact ground truth below is the inputs' own vertex order in their own frame;
+    # the alignment would turn each ellipsoid by one of its symmetries (all equally good)
+    (d / "keep.toml").write_text("[align]\nrotate = false\n")
     res = CliRunner().invoke(cli, ["-q", "implicit", str(scans), "--out", str(run),
-                                   "--profile", "tiny", "--epochs", "8"],
-                             catch_exceptions=False)
+                                   "--profile", "tiny", "--epochs", "8", "--config",
+                                   str(d / "keep.toml")], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     return d
 
