@@ -84,7 +84,7 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
         return run.normalization()
     a, how = cfg["align"], info["align"]
     ref_name = how.get("reference", info["shapes"][0]["name"])
-    ref = next(s for s in run.load_shapes(augment=True) if s.name == ref_name)
+    ref = run.load_shapes(augment=True, only={ref_name})[0]
     ref_frame = run.normalization(ref_name)
     V, F, N = shape_tuple(ref, a["points"])
     A = align.lighten(V, F, N, a["max_vertices"])

@@ -163,12 +163,15 @@ class Run:
                                  "finished)")
         return read_map(p)
 
-    def load_shapes(self, augment: bool = False) -> list[Shape]:
+    def load_shapes(self, augment: bool = False, only=None) -> list[Shape]:
         """The input shapes (and, with ``augment``, the augmentation shapes after them),
-        re-read from their sources and checked against the checksums."""
+        re-read from their sources and checked against the checksums; with ``only`` (a set
+        of names), just those."""
         shapes = []
         info = self.inputs()
         for entry in info["shapes"] + (info.get("augment", []) if augment else []):
+            if only is not None and entry["name"] not in only:
+                continue
             src = Path(entry["source"])
             if not src.is_file() or sha256(src) != entry["sha256"]:
                 raise GencorresError(f"{src}: the input changed or disappeared since the run "
