@@ -517,18 +517,21 @@ def require_folder(folder, load_normals: bool = True) -> list[Shape]:
 # --------------------------------------------------------------------------- normals
 
 def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
-    """Unit normals of a point cloud: Open3D KNN estimate, consistent orientation by the
-    tangent-plane graph, then flipped so that they point away from the centroid on the
-    whole. (n, 3) -> (n, 3)"""
+    """Unit normals of a point cloud: Open3D's KNN plane fit, each signed from outside
+    (geometry/points.orient_normals: the outer sheet of an offset surface of the points;
+    the tangent-plane graph's propagation flips whole patches where limbs touch). A cloud
+    too small for that keeps the sign that points away from the centroid on the whole.
+    (n, 3) -> (n, 3)"""
+    from gencorres.geometry.points import orient_normals
+
     o3d = _o3d()
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(V))
     k = int(min(k, len(V) - 1))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=k))
-    pc.orient_normals_consistent_tangent_plane(k)
     N = np.asarray(pc.normals).copy()
     if np.sum(np.einsum("ij,ij->i", N, V - V.mean(axis=0))) < 0:
         N = -N
-    return N
+    return orient_normals(V, N)
 
 
 # --------------------------------------------------------------------------- normalization

@@ -1,0 +1,45 @@
+"""Normals of point clouds signed from outside (geometry/points.py): known answers on
+shapes whose outside is known, and a body whose limbs come close."""
+
+import numpy as np
+import pytest
+from conftest import sphere
+
+from gencorres.geometry.mesh import surface_area, vertex_normals
+from gencorres.geometry.points import orient_normals, outer_offset
+from gencorres.io import estimate_normals
+
+
+def test_the_outer_sheet_of_a_sphere_is_a_closed_surface_wound_outward():
+    V, _ = sphere(resolution=30)
+    W, F, r = outer_offset(V)
+    radius = np.linalg.norm(W, axis=1)
+    assert abs(radius.mean() - (1.0 + r)) < 0.05  # the offset at r, not the inner sheet
+    assert (np.einsum("ij,ij->i", vertex_normals(W, F), W / radius[:, None]) > 0.9).all()
+
+
+def test_two_spheres_that_nearly_touch_get_outward_normals_on_both():
+    V, _ = sphere(resolution=30)
+    P = np.vstack([V, V + [2.05, 0.0, 0.0]])  # a gap of 0.05 radii, inside the offset
+    centre = np.where(np.arange(len(P))[:, None] < len(V), 0.0, [2.05, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    N = P - centre
+    N *= rng.choice([-1.0, 1.0], size=len(P))[:, None]  # unsigned: any sign to start
+    N = orient_normals(P, N)
+    assert (np.einsum("ij,ij->i", N, P - centre) > 0).mean() > 0.99
+
+
+def test_the_normals_of_a_body_point_cloud_point_outward_and_poisson_keeps_its_area(
+        synth_set):
+    from gencorres.io import read_shape
+    from gencorres.models.meshing import poisson
+
+    body = read_shape(sorted((synth_set / "off").glob("*.off"))[0])
+    rng = np.random.default_rng(1)
+    height = np.ptp(body.V, axis=0).max()
+    P = body.V + rng.normal(scale=0.002 * height, size=body.V.shape)  # 0.2 % noise
+    N = estimate_normals(P)
+    right = np.einsum("ij,ij->i", N, vertex_normals(body.V, body.F)) > 0
+    assert right.mean() > 0.85
+    V, F = poisson(P, N)
+    assert surface_area(V, F) == pytest.approx(surface_area(body.V, body.F), rel=0.2)
