@@ -89,6 +89,11 @@ _STAGE2 = {
     # goes through a Poisson mesh of its points, oriented by the generator's surface)
     "spectral": True,
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
+    # a rigid restart (turn1, turn2) is kept only where its score is this share below the
+    # best of the others: the shapes are turned onto one reference before stage I, so a
+    # large turn is the unlikely answer (on the hard set's point clouds a turn that won by
+    # 0.3 % put the body back to front, 73.5 against the path's 19.2)
+    "turn_margin": 0.05,
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }
 
@@ -130,9 +135,11 @@ _AUGMENT = {
 _ALIGN = {
     "rotate": True,  # turn every mesh onto one reference (intrinsic map + Kabsch)
     "rescale": True,  # scale every shape to the same surface area
-    # turn point clouds too; off: their intrinsic maps (no faces, noisy normals) placed a
-    # third of the hard set's clouds 110-180 degrees off, so they keep their orientation
-    "points": False,
+    # turn point clouds too, each through a Poisson mesh of its points (their own
+    # Laplacian placed a third of the hard set's clouds 110-180 degrees off; the Poisson
+    # meshes, since normals are signed from outside, 10 of 11 within 48); off: they keep
+    # their input orientation
+    "points": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }
 

@@ -5,8 +5,8 @@ shapes as an aligned one, without the user aligning anything.
 
     [align] rotate = true     turn every mesh onto the reference shape
             rescale = true    scale every shape to the same surface area
-            points = false    turn point clouds too (their intrinsic maps are too rough to
-                              trust: off, they keep their input orientation)
+            points = true     turn point clouds too, each through a Poisson mesh of its
+                              points (off: they keep their input orientation)
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -27,10 +27,20 @@ log = logging.getLogger("gencorres")
 
 
 def shape_tuple(s, rotate_points: bool) -> tuple:
-    """(V, F, N) for registration/align.frames: a point cloud's normals where it may turn."""
+    """(V, F, N) for registration/align.frames. A point cloud that may turn is seen through
+    a Poisson mesh of its points (normals given, or estimated and signed from outside,
+    geometry/points.py): the mesh's intrinsic map and orientation test place it as a
+    mesh is placed, where the point cloud's own Laplacian is too rough to (measured in
+    docs/benchmarks.md, "Point clouds: normals oriented from the outside")."""
     if s.F is not None or not rotate_points:
         return s.V, s.F, None
-    return s.V, None, s.N if s.N is not None else estimate_normals(s.V)
+    from gencorres.models.meshing import poisson
+
+    N = s.N if s.N is not None else estimate_normals(s.V)
+    mesh = poisson(s.V, N)
+    if mesh is None:
+        return s.V, None, N
+    return mesh[0], mesh[1], None
 
 
 def ensure(run, cfg: dict) -> dict | None:
