@@ -142,7 +142,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
                                             rigid=False, unoriented=free)
         s_more, g_more = hypothesis_scores(V, F, more, target, target_faces, cfg, area)
         fits, scores, geo = {**fits, **more}, {**scores, **s_more}, {**geo, **g_more}
-        best = min(scores, key=scores.get)
+        best = pick(scores, cfg.get("turn_margin", 0.0))
     info = {"hypothesis": best, "geodesic": round(float(geo[best]), 5),
             "scores": {k: round(float(v), 5) for k, v in scores.items()},
             "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits}
@@ -151,6 +151,18 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
                  scores["path"])
     return fits[best], missing, info
+
+
+def pick(scores: dict, turn_margin: float = 0.0) -> str:
+    """The hypothesis with the lowest score, where a rigid restart ("turn1", "turn2") must
+    be ``turn_margin`` (a share) below the best of the others to be kept: the inputs are
+    turned onto one reference before stage I, so a large turn is the unlikely answer."""
+    best = min(scores, key=scores.get)
+    rest = {k: v for k, v in scores.items() if not k.startswith("turn")}
+    if best.startswith("turn") and rest and scores[best] > (1.0 - turn_margin) * min(
+            rest.values()):
+        return min(rest, key=rest.get)
+    return best
 
 
 _BASES: dict = {}  # the template's Laplacian basis, computed once per process

@@ -226,3 +226,13 @@ def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path)
     # one candidate only: the medoid, holes and all
     stage2.choose_template(Run(run), dict(cfg, template_candidates=1))
     assert json.loads((run / "stage2" / "template.json").read_text())["source"] == medoid
+
+
+def test_a_rigid_restart_must_win_by_the_margin():
+    from gencorres.stage2 import pick
+
+    close = {"path": 1.569, "direct": 1.793, "turn1": 1.613, "turn2": 1.564}
+    assert pick(close, 0.0) == "turn2"
+    assert pick(close, 0.05) == "path"  # 0.3 % better is no reason to turn the body
+    assert pick({"path": 2.0, "direct": 1.9, "turn1": 1.5}, 0.05) == "turn1"
+    assert pick({"turn1": 1.0, "turn2": 0.9}, 0.05) == "turn2"  # nothing else to keep
