@@ -91,13 +91,14 @@ def score_pairs(meshes: dict, gt: dict, maps: dict, method: str = "heat",
     """Geodesic errors of every map, computing the distance rows of each target once.
 
     meshes: name -> (V (n,3), F (m,3)); gt: name -> (K,) 0-based vertex of each template
-    sample; maps: (Y, X) -> (n_Y,) predicted vertex of X for each vertex of Y.
-    Returns (Y, X) -> dict(err=(K,) geodesic error / sqrt(area(X)), dist=(K,) geodesic
+    sample; maps: (Y, X) -> (n_Y,) predicted vertex of X for each vertex of Y (keys
+    (Y, X, tag) score several maps of one pair against the same rows).
+    Returns key -> dict(err=(K,) geodesic error / sqrt(area(X)), dist=(K,) geodesic
     error in the mesh's units); NaN at the samples the map says have no counterpart on X
     (-1: a partial X), which the summaries skip and count in "coverage"."""
     by_target: dict[str, list] = {}
-    for (Y, X) in maps:
-        by_target.setdefault(X, []).append(Y)
+    for key in maps:  # (Y, X), or (Y, X, tag) for several maps of one pair
+        by_target.setdefault(key[1], []).append(key)
     out = {}
     for X in sorted(by_target):
         V, F = meshes[X]
@@ -105,10 +106,10 @@ def score_pairs(meshes: dict, gt: dict, maps: dict, method: str = "heat",
         sources, row_of = np.unique(gt_X, return_inverse=True)  # only the rows needed
         D = geodesic_rows(V, F, sources, method=method)  # (s, n_X)
         sqrt_area = np.sqrt(surface_area(V, F))
-        for Y in by_target[X]:
-            pred = maps[(Y, X)][gt[Y]]  # (K,) vertex of X hit by sample k, -1: none
+        for key in by_target[X]:
+            pred = maps[key][gt[key[0]]]  # (K,) vertex of X hit by sample k, -1: none
             dist = np.where(pred >= 0, D[row_of, np.maximum(pred, 0)], np.nan)
-            out[(Y, X)] = {"err": dist / sqrt_area, "dist": dist}
+            out[key] = {"err": dist / sqrt_area, "dist": dist}
         if progress:
             progress(X)
     return out

@@ -308,37 +308,56 @@ def score(data, mapdir, pair_list: list, geodesics: str = "heat", out=None,
     curve.png and worst_pairs.png there. Returns the summary (mean_x100, median_x100, ...);
     where ``failed`` names shapes of the pairs (fits that failed), also the same numbers
     over the pairs without them (summary["without_failed"])."""
+    return score_sets(data, [(mapdir, out, label, extra)], pair_list, geodesics, failed)[0]
+
+
+def score_sets(data, sets: list, pair_list: list, geodesics: str = "heat",
+               failed=()) -> list[dict]:
+    """``score`` for several folders of maps of the same pairs at once: sets [(mapdir,
+    out, label, extra)], each scored and written as ``score`` does, with every target's
+    geodesic rows computed once for all of them (they are most of the time of an eval;
+    the final maps and the generator's share them). -> [summary] in the order of sets."""
     from gencorres.dataset import load_gt, load_maps, read_meta, unit_to_cm
     from gencorres.eval.protocol import score_pairs, summarize
     from gencorres.eval.report import curve_png, pairs_csv
 
-    data, mapdir = Path(data), Path(mapdir)
+    data = Path(data)
     t0 = time.perf_counter()
     needed = sorted({n for p in pair_list for n in p})
     meshes, gt = load_gt(data, needed)
-    maps = load_maps(mapdir, pair_list, meshes)
+    every = {}  # (Y, X, set index) -> (n_Y,) map
+    for i, (mapdir, *_rest) in enumerate(sets):
+        every.update({(*p, i): T for p, T in load_maps(Path(mapdir), pair_list, meshes).items()})
     targets = sorted({X for _, X in pair_list})
     with progress.bar(len(targets), "geodesics", unit="shape") as bar:
-        errors = score_pairs(meshes, gt, maps, geodesics, progress=lambda _: bar.update(1))
+        errors_all = score_pairs(meshes, gt, every, geodesics,
+                                 progress=lambda _: bar.update(1))
+    seconds = round(time.perf_counter() - t0, 2)
     to_cm = unit_to_cm(read_meta(data))
-    summary = summarize(errors, pair_list, to_cm)
     bad = sorted(set(failed) & set(needed))
-    if bad:
-        rest = [p for p in pair_list if not set(p) & set(bad)]
-        summary["failed_shapes"] = bad
-        summary["without_failed"] = summarize(errors, rest, to_cm) if rest else {"pairs": 0}
-    summary.update(geodesics=geodesics, shapes=needed, data=str(data), maps=str(mapdir),
-                   seconds=round(time.perf_counter() - t0, 2), **(extra or {}))
-    if out is not None:
-        out = Path(out)
-        summary["out"] = str(out)
-        write_json(out / "report.json", summary)
-        write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
-        all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
-        with atomic_path(out / "curve.png") as tmp:
-            tmp.write_bytes(curve_png({label: all_err}, f"{data.name}: {len(pair_list)} pairs"))
-        _worst_pairs_png(out / "worst_pairs.png", errors, pair_list, meshes, gt)
-    return summary
+    summaries = []
+    for i, (mapdir, out, label, extra) in enumerate(sets):
+        errors = {p: errors_all[(*p, i)] for p in pair_list}
+        summary = summarize(errors, pair_list, to_cm)
+        if bad:
+            rest = [p for p in pair_list if not set(p) & set(bad)]
+            summary["failed_shapes"] = bad
+            summary["without_failed"] = (summarize(errors, rest, to_cm) if rest
+                                         else {"pairs": 0})
+        summary.update(geodesics=geodesics, shapes=needed, data=str(data), maps=str(mapdir),
+                       seconds=seconds, **(extra or {}))
+        if out is not None:
+            out = Path(out)
+            summary["out"] = str(out)
+            write_json(out / "report.json", summary)
+            write_text(out / "pairs.csv", pairs_csv(errors, pair_list))
+            all_err = np.concatenate([errors[p]["err"] for p in pair_list]) * 100
+            with atomic_path(out / "curve.png") as tmp:
+                tmp.write_bytes(curve_png({label: all_err},
+                                          f"{data.name}: {len(pair_list)} pairs"))
+            _worst_pairs_png(out / "worst_pairs.png", errors, pair_list, meshes, gt)
+        summaries.append(summary)
+    return summaries
 
 
 def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt: dict,
@@ -399,10 +418,14 @@ def _score_run_maps(run: Run, gt, made: tuple, pair_list: list, geodesics: str, 
     mapdir, done, raw_dir = made
     failed = set(run.failed())
     extra = {"refinement": refinement_summary(done), **extra}
+    sets = [(mapdir, out, run.path.name, extra)]
     if raw_dir is not None:
-        extra["generator"] = score(gt, raw_dir, pair_list, geodesics, out / "generator",
-                                   f"{run.path.name} (generator)", failed=failed)
-    return score(gt, mapdir, pair_list, geodesics, out, run.path.name, extra, failed=failed)
+        sets.append((raw_dir, out / "generator", f"{run.path.name} (generator)", None))
+    found = score_sets(gt, sets, pair_list, geodesics, failed=failed)
+    if raw_dir is not None:  # the generator's summary inside the final one's report
+        found[0]["generator"] = found[1]
+        write_json(out / "report.json", found[0])
+    return found[0]
 
 
 def evaluate(run, gt, *, geodesics: str = "heat", refine: str | None = None,
