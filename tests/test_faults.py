@@ -153,6 +153,8 @@ def test_a_failing_disk_stops_cleanly_and_the_run_resumes(scans, tmp_path, monke
     assert err[0] in (errno.ENOSPC, errno.EACCES)
     _check_whole(run)
     assert not [p for p in run.rglob(".*.part*")]  # the failed temporary was removed
+    if err[0] != errno.ENOSPC:
+        return  # the resume is the same for both errors (and a whole fit): once is enough
     res = CliRunner().invoke(cli, ["-q", *args, "--resume"])
     assert res.exit_code == 0, res.output
     assert len(list((run / "maps").glob("*.txt"))) == 4

@@ -74,19 +74,19 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
     # does not know (the run aligns a new file onto its reference as it did its inputs)
     from scipy.spatial.transform import Rotation
 
-    for src, dst in ((a, "new_a"), (b, "new_b")):
-        s = read_shape(synth_set / "off" / f"{src}.off")
-        Q = Rotation.from_euler("zx", [120, 40], degrees=True).as_matrix()
-        write_off(tmp_path / f"{dst}.off", 1.5 * (s.V + rng.normal(0, 1e-4, s.V.shape))
-                  @ Q.T + 0.01, s.F)
+    s = read_shape(synth_set / "off" / f"{a}.off")
+    Q = Rotation.from_euler("zx", [120, 40], degrees=True).as_matrix()
+    write_off(tmp_path / "new_a.off", 1.5 * (s.V + rng.normal(0, 1e-4, s.V.shape)) @ Q.T
+              + 0.01, s.F)
     out2 = tmp_path / "new.npy"
-    res = invoke("-q", "match", tmp_path / "new_a.off", tmp_path / "new_b.off", out2,
-                 "--model", fitted)
+    res = invoke("-q", "match", tmp_path / "new_a.off", b, out2, "--model", fitted)
     assert res.exit_code == 0, res.output
     m2 = np.load(out2)
     assert m2.shape == (len(SA.V),) and m2.min() >= 0 and m2.max() < len(VB)
-    # a new shape given as arrays, mapped to a run shape
-    m3 = gencorres.match(fitted, (SA.V + 0.01, SA.F), b)
+    # a new shape given as arrays, on the other side: run shape A -> arrays of B (each new
+    # shape is fitted to the run first, minutes for a user: one as a file, one as arrays)
+    SB = read_shape(synth_set / "off" / f"{b}.off")
+    m3 = gencorres.match(fitted, a, (SB.V @ Q.T + 0.01, SB.F))
     # scored against the ground truth, the new shapes' maps are as good as the run
     # shapes' (the tiny profile's generator is coarse, so they are not the same map)
     from gencorres.dataset import load_gt
@@ -169,16 +169,17 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     # the generator's own maps are scored beside the refined ones
     gen = ours["generator"]
     assert gen["pairs"] == 15 and (run / "eval" / "all_pairs" / "generator" / "maps").is_dir()
-    res = invoke("-q", "eval", run, "--gt", synth_set, "--refine", "none",
-                 "--out", run / "eval_raw")
+    # `--refine none` scores exactly those maps (on the template-to-all pairs, the cheaper)
+    res = invoke("-q", "eval", run, "--gt", synth_set, "--refine", "none", "--pairs",
+                 "template", "--out", run / "eval_raw")
     assert res.exit_code == 0, res.output
-    raw = json.loads((run / "eval_raw" / "all_pairs" / "report.json").read_text())
-    assert not (run / "eval_raw" / "all_pairs" / "refine.csv").exists()
-    assert abs(raw["mean_x100"] - gen["mean_x100"]) < 1e-9  # the same maps
-    print("all pairs, refined vs generator's maps:", ours["mean_x100"], raw["mean_x100"])
+    raw = json.loads((run / "eval_raw" / "template_to_all" / "report.json").read_text())
+    assert not (run / "eval_raw" / "template_to_all" / "refine.csv").exists()
+    assert abs(raw["mean_x100"] - t2a["generator"]["mean_x100"]) < 1e-9  # the same maps
+    print("all pairs, refined vs generator's maps:", ours["mean_x100"], gen["mean_x100"])
     # where the generator's maps are good already (2.5 on these aligned bodies), ZoomOut
     # and the consensus move them a little either way: no worse than 5 %
-    assert ours["mean_x100"] <= raw["mean_x100"] * 1.05, (ours["mean_x100"], raw["mean_x100"])
+    assert ours["mean_x100"] <= gen["mean_x100"] * 1.05, (ours["mean_x100"], gen["mean_x100"])
 
 
 def test_eval_run_scores_a_sample_of_pairs_or_only_template_to_all(fitted, synth_set,
