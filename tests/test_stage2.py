@@ -115,7 +115,8 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
         # orientation) the spectral start were all tried and scored
         tried = {"path", "direct", "turn1", "turn2"}
         assert tried <= set(s["scores"]) <= tried | {"spectral"}, s["scores"]
-        assert s["scores"][s["hypothesis"]] == min(s["scores"].values())
+        # the lowest score, where a rigid restart must win by the turn margin
+        assert s["hypothesis"] == stage2.pick(s["scores"], cfg["turn_margin"])
         assert s["geodesic"] >= 0 and s["passed"] == (not s["failures"])
     assert sum(report["hypotheses_kept"].values()) == 4
     assert set(report["failed"]) == {n for n, s in report["shapes"].items() if not s["passed"]}
@@ -153,7 +154,7 @@ def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
     z = encode_points(model, P, c1["enc_points"], dev)
     res, missing, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg, None)
     assert {"path", "direct", "turn1", "turn2"} <= set(info["scores"])
-    assert info["scores"][info["hypothesis"]] == min(info["scores"].values())
+    assert info["hypothesis"] == stage2.pick(info["scores"], cfg["turn_margin"])
     assert res.V.shape == V.shape and np.isfinite(res.V).all()
     assert all(np.isfinite(g) and g >= 0 for g in info["geodesics"].values())
 
