@@ -66,13 +66,18 @@ def orient_normals(P: np.ndarray, N: np.ndarray, k: int = 12, reach: float = 1.5
     nearest vertex of the outer offset sheet (:func:`outer_offset`) lies within ``reach`` x
     r points toward it; the others take, round by round, the sign on which their k nearest
     already oriented neighbours agree (each weighted by the cosine between the two
-    normals); any left (a cluster out of reach of all) keep theirs. -> (p, 3)."""
+    normals); any left (a cluster out of reach of all) keep theirs. Where the offset has no
+    surface (a cloud whose extent caps the grid's cells above r) N is returned as it is.
+    -> (p, 3)."""
     from gencorres.geometry.mesh import vertex_normals
 
     P, N = np.asarray(P, dtype=np.float64), np.asarray(N, dtype=np.float64)
     if len(P) < 8:
         return N
-    V, F, r = outer_offset(P)
+    try:
+        V, F, r = outer_offset(P)
+    except ValueError:  # no level r on the grid (a cloud spread so wide its cells exceed r)
+        return N
     if len(F) == 0:
         return N
     j, d = Nearest(V)(P)  # (p,) the nearest vertex of the outer sheet
