@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gencorres.geometry.mesh import components
-from gencorres.geometry.nearest import Nearest
+from gencorres.geometry.mesh import largest_component
+from gencorres.geometry.nearest import Nearest, capped_distance
 
 MAX_VOXELS = 4_000_000  # the distance grid's size cap (about 100 MB of float64 and queries)
 
@@ -36,9 +36,9 @@ def offset_radius(P: np.ndarray, k: int = 8, q: float = 0.9) -> float:
 def outer_offset(P: np.ndarray, r: float | None = None):
     """The outer sheet of the r-offset of the points P (p, 3): marching cubes of their
     unsigned distance at level r (default :func:`offset_radius`) on a grid of r/2 cells
-    (coarser where it would exceed ``MAX_VOXELS``), the component that spans the most.
-    Its vertex normals point outward by construction. -> (V (v, 3), F (m, 3), r)."""
-    from scipy.spatial import cKDTree
+    (coarser where it would exceed ``MAX_VOXELS``), its largest component (the sheets
+    inside it, around cavities and within thick parts, are smaller). Its vertex normals
+    point outward by construction. -> (V (v, 3), F (m, 3), r)."""
     from skimage.measure import marching_cubes
 
     P = np.asarray(P, dtype=np.float64)
@@ -48,16 +48,10 @@ def outer_offset(P: np.ndarray, r: float | None = None):
     n = np.ceil((hi - lo) / h).astype(np.int64) + 1  # (3,) grid points per axis
     axes = [lo[i] + h * np.arange(n[i]) for i in range(3)]
     X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)  # (g, 3)
-    D, _ = cKDTree(P).query(X, distance_upper_bound=2.0 * r, workers=-1)  # inf beyond
-    D = np.minimum(D, 2.0 * r).reshape(tuple(n))
+    D = capped_distance(X, P, 2.0 * r).reshape(tuple(n))
     V, F, _, _ = marching_cubes(D, level=r, spacing=(h, h, h))  # faces wound outward
-    V, F = V + lo, F.astype(np.int64)
-    label = components(len(V), F)  # (v,)
-    spans = np.array([np.ptp(V[label == c], axis=0).sum() for c in range(label.max() + 1)])
-    keep = label == int(np.argmax(spans))
-    F = F[keep[F[:, 0]]]
-    new = np.cumsum(keep) - 1
-    return V[keep], new[F], r
+    V, F, _ = largest_component(V + lo, F.astype(np.int64))
+    return V, F, r
 
 
 def orient_normals(P: np.ndarray, N: np.ndarray, k: int = 12, reach: float = 1.5,
