@@ -8,9 +8,11 @@ c_i is the closest target point of deformed vertex x_i, v(t) the closest deforme
 of target point t (Open3D KNN both ways); pairs farther than ``max_dist`` or whose normals
 disagree by more than ``max_angle`` are dropped. Minimized by alternation: per-vertex
 rotations R_i by Procrustes (batched SVD), then positions by one sparse SPD solve of
-(2 w_arap L (x) I_3 + D_data) x = b, with L the graph Laplacian. ``w_arap`` is relaxed
-along a schedule (stiff first, then more and more data-driven); each stage runs up to
-``iters`` iterations, fewer once no vertex moves more than ``tol`` mean edge lengths.
+(2 w_arap L (x) I_3 + D_data) x = b, with L the graph Laplacian (``solve_reusing``: one
+factorization per stage, CG preconditioned by it on the stage's later iterations).
+``w_arap`` is relaxed along a schedule (stiff first, then more and more data-driven); each
+stage runs up to ``iters`` iterations, fewer once no vertex moves more than ``tol`` mean
+edge lengths.
 """
 
 from __future__ import annotations
@@ -113,6 +115,24 @@ def edge_distortion(P: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
 ANCHOR = 1e-6  # see arap_icp's linear solve
 
 
+def solve_reusing(A: sp.csc_matrix, b: np.ndarray, x0: np.ndarray, lu=None,
+                  rtol: float = 1e-7, maxiter: int = 60):
+    """x with A x = b for the SPD A (N, N) of one ARAP-ICP iteration, and the
+    factorization to reuse. Within a stage of the schedule only the data term's blocks of
+    A change from one iteration to the next, so the factorization ``lu`` of the stage's
+    first A preconditions conjugate gradients on the later ones, warm-started at ``x0``
+    (a handful of triangular solves instead of a factorization: these were half of stage
+    II's time). Where CG does not reach ``rtol``, or no ``lu`` is given, A itself is
+    factorized (and returned for reuse). -> (x (N,), lu)."""
+    if lu is not None:
+        M = spla.LinearOperator(A.shape, matvec=lu.solve, dtype=np.float64)
+        x, info = spla.cg(A, b, x0=x0, rtol=rtol, maxiter=maxiter, M=M)
+        if info == 0:
+            return x, lu
+    lu = spla.splu(A)
+    return lu.solve(b), lu
+
+
 def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
@@ -142,6 +162,7 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
         X = rigid_align(X, to_target, max_dist, target_normals)
     history = []
     residual, coverage = np.inf, 0.0
+    lu = None
     for w_arap in schedule:
         for it in range(iters):
             NX = vertex_normals(X, F)
@@ -176,7 +197,9 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             # a vanishing pull to where each vertex is: a piece of the mesh with no data
             # pair at all (a loose vertex, a pinched-off bit) would make A singular
             A = (w_arap * L2 + D + ANCHOR * sp.identity(3 * n)).tocsc()
-            X_new = spla.splu(A).solve(b.reshape(-1) + ANCHOR * X.reshape(-1)).reshape(n, 3)
+            rhs = b.reshape(-1) + ANCHOR * X.reshape(-1)
+            X_new, lu = solve_reusing(A, rhs, X.reshape(-1), lu if it else None)
+            X_new = X_new.reshape(n, 3)
             step = float(np.abs(X_new - X).max()) / h
             X = X_new
             residual = float(cd[keep].mean()) if keep.any() else np.inf

@@ -193,3 +193,28 @@ def test_isometry_distortion_is_zero_for_isometries_and_sees_a_torn_map():
     d_pc, _, _ = isometry_distortion(V, F, moved, None, [ident, torn],
                                      area_B=surface_area(V, F))
     assert d_pc[0] < 0.03 and d_pc[1] > 3 * d_pc[0], d_pc
+
+
+def test_a_reused_factorization_solves_the_next_iterations_system():
+    """arap.solve_reusing: CG preconditioned by the stage's first factorization reaches the
+    exact solution of a changed data term; where CG is cut short, A is factorized."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from gencorres.geometry.mesh import graph_laplacian
+    from gencorres.registration.arap import solve_reusing
+
+    V, F = sphere()
+    n = len(V)
+    rng = np.random.default_rng(0)
+    L2 = sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3), format="csc")
+    A0 = (L2 + sp.diags(rng.uniform(0.0, 1.0, 3 * n))).tocsc()
+    A1 = (L2 + sp.diags(rng.uniform(0.0, 1.0, 3 * n))).tocsc()  # the next iteration's
+    b = rng.normal(size=3 * n)
+    _, lu0 = solve_reusing(A0, b, np.zeros(3 * n))
+    x, lu = solve_reusing(A1, b, np.zeros(3 * n), lu0)
+    exact = spla.spsolve(A1, b)
+    assert lu is lu0
+    assert np.abs(x - exact).max() < 1e-5 * np.abs(exact).max()
+    x, lu = solve_reusing(A1, b, np.zeros(3 * n), lu0, maxiter=1)
+    assert lu is not lu0 and np.allclose(x, exact)
