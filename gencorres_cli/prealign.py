@@ -30,16 +30,17 @@ log = logging.getLogger("gencorres")
 
 def shape_tuple(s, rotate_points: bool) -> tuple:
     """(V, F, N) for registration/align.frames. A point cloud that may turn is seen through
-    a Poisson mesh of its points (normals given, or estimated and signed from outside,
-    geometry/points.py): the mesh's intrinsic map and orientation test place it as a
-    mesh is placed, where the point cloud's own Laplacian is too rough to (measured in
-    docs/benchmarks.md, "Point clouds: normals oriented from the outside")."""
+    a Poisson mesh of its points (models/meshing.cloud_mesh: normals given, or estimated
+    and signed from outside by geometry/points.py; outliers left out): the mesh's
+    intrinsic map and orientation test place it as a mesh is placed, where the point
+    cloud's own Laplacian is too rough to (measured in docs/benchmarks.md, "Point clouds:
+    normals oriented from the outside")."""
     if s.F is not None or not rotate_points:
         return s.V, s.F, None
-    from gencorres.models.meshing import poisson
+    from gencorres.models.meshing import cloud_mesh
 
     N = s.N if s.N is not None else estimate_normals(s.V)
-    mesh = poisson(s.V, N)
+    mesh = cloud_mesh(s.V, N)
     if mesh is None:
         return s.V, None, N
     return mesh[0], mesh[1], None

@@ -415,25 +415,14 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):
     """A template mesh for a point cloud P (p, 3) (normalized frame): Poisson
     reconstruction of its own points (finer than the generator's surface, whose Chamfer to
-    the inputs is a few % of the height), statistical outliers left out, with its normals
-    (given, or estimated) turned to agree with those of the generator's surface (VD, FD)
-    at the nearest point, which is consistently oriented where an estimate may flip from
-    patch to patch. The generator's surface itself where Poisson gives nothing.
-    -> (V, F)."""
-    import open3d as o3d
+    the inputs is a few % of the height; models/meshing.cloud_mesh: statistical outliers
+    left out), with its normals (given, or estimated) turned to agree with those of the
+    generator's surface (VD, FD) at the nearest point, which is consistently oriented where
+    an estimate may flip from patch to patch. The generator's surface itself where Poisson
+    gives nothing. -> (V, F)."""
+    from gencorres.models.meshing import cloud_mesh
 
-    from gencorres.geometry.nearest import Nearest
-    from gencorres.models.meshing import poisson
-
-    N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
-    # stray points (a scanner's outliers) would grow blobs on the surface: drop them here
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
-    _, keep = pc.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.0)
-    P, N = P[np.asarray(keep, dtype=np.int64)], N[np.asarray(keep, dtype=np.int64)]
-    j, _ = Nearest(VD)(P)
-    N_D = vertex_normals(VD, FD)[j]  # (p, 3)
-    N = N * np.where(np.einsum("ij,ij->i", N, N_D) < 0, -1.0, 1.0)[:, None]
-    mesh = poisson(P, N)
+    mesh = cloud_mesh(P, N, toward=(VD, FD))
     if mesh is None:
         log.warning("template: Poisson reconstruction of the point cloud gave no surface; "
                     "using the generator's")

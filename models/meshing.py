@@ -245,7 +245,10 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
         depth = poisson_depth(P)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
     pc.normals = o3d.utility.Vector3dVector(np.asarray(N, np.float64))
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)
+    # one thread: Open3D's threaded solve differs from run to run in the last digits, and
+    # an intrinsic map on the mesh (the alignment's) can turn on them; no slower at 5k points
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        pc, depth=depth, n_threads=1)
     density = np.asarray(density)
     if trim > 0 and len(density):
         mesh.remove_vertices_by_mask(density < np.quantile(density, trim))
@@ -254,3 +257,37 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
         return None
     V, F, _ = largest_component(V, F)
     return V, F
+
+
+def inliers(P: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
+    """The points of a cloud P (p, 3) that are not statistical outliers (Open3D: mean
+    distance to the ``neighbours`` nearest within ``std_ratio`` standard deviations of
+    the cloud's): (q,) indices into P. Stray points of a scan would grow blobs on a Poisson
+    surface."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
+    _, keep = pc.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
+    """The mesh a raw point cloud P (p, 3) stands for: screened Poisson (:func:`poisson`)
+    through its :func:`inliers`, with its normals N (given, or estimated and signed from
+    outside: io.estimate_normals) turned, where ``toward`` (a mesh (V, F) near the
+    points, consistently oriented) is given, to agree with that mesh's at the nearest
+    point. -> (V, F), or None where Poisson gives nothing."""
+    from gencorres.geometry.mesh import vertex_normals
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.io import estimate_normals
+
+    P = np.asarray(P, dtype=np.float64)
+    N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
+    keep = inliers(P)
+    P, N = P[keep], N[keep]
+    if toward is not None:
+        VD, FD = toward
+        j, _ = Nearest(VD)(P)
+        N_D = vertex_normals(VD, FD)[j]  # (q, 3)
+        N = N * np.where(np.einsum("ij,ij->i", N, N_D) < 0, -1.0, 1.0)[:, None]
+    return poisson(P, N)

@@ -159,3 +159,22 @@ def test_poisson_depth_follows_the_spacing_of_the_points():
     V, F = poisson(noisy, sparse)
     assert handles_and_holes(V, F) == (0, 0)
     assert np.abs(np.linalg.norm(V, axis=1) - 1).mean() < 0.03
+
+
+def test_a_point_clouds_mesh_leaves_out_stray_points_and_is_reproducible():
+    """models/meshing.cloud_mesh on a sphere's points with 2 % strays around it: one
+    closed surface of the sphere's area (the strays would grow blobs), the same mesh to
+    the last digit on a second call (the alignment's intrinsic maps are computed on it)."""
+    from conftest import sphere
+
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.models.meshing import cloud_mesh
+
+    V, F = sphere(resolution=60)
+    rng = np.random.default_rng(2)
+    strays = rng.normal(size=(len(V) // 50, 3))
+    strays = 1.3 * strays / np.linalg.norm(strays, axis=1, keepdims=True)
+    P = np.vstack([V, strays])
+    M1, M2 = cloud_mesh(P), cloud_mesh(P)
+    assert abs(surface_area(*M1) / (4 * np.pi) - 1.0) < 0.05
+    assert np.array_equal(M1[0], M2[0]) and np.array_equal(M1[1], M2[1])
