@@ -74,6 +74,9 @@ _STAGE2 = {
     # fewest handles and holes wins (merged limbs carry into every fit), the nearest on a tie
     "template_candidates": 4,
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
+    # a failed fit is refitted from this many passed shapes (the last hop of its shortest
+    # path in that graph, then its nearest passed codes), the best score kept
+    "fallback_parents": 3,
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template

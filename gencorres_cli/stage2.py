@@ -527,13 +527,17 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         W.eliminate_zeros()
         allowed = np.array([True] + [stats[n]["passed"] for n in names])
         pred = shortest_path_parents(W, 0, allowed)
-        jobs = []
-        for n in failed:
-            path = path_to(pred, 1 + names.index(n))
-            if len(path) > 2:  # through other inputs
-                jobs.append((n, names[path[-2] - 1]))
-        for r in run_jobs(distributed.shard(jobs), "fallback paths"):
-            old = stats[r["name"]]
+        jobs = []  # each rank refits its share of the failed shapes, from every parent
+        for n in distributed.shard(failed):
+            jobs += [(n, p) for p in fallback_parents(names, mu, stats, n, path_to(
+                pred, 1 + names.index(n)), cfg.get("fallback_parents", 1))]
+        results = {}  # name -> the best refit (the lowest score of its kept hypothesis)
+        for r in run_jobs(jobs, "fallback paths"):
+            best = results.get(r["name"])
+            if best is None or r["scores"][r["hypothesis"]] < best["scores"][best["hypothesis"]]:
+                results[r["name"]] = r
+        for n, r in results.items():
+            old = stats[n]
             old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
             if not failures(r) or r["scores"][r["hypothesis"]] < old_score or old["missing"]:
                 save(r, f"graph via {r['parent']}")
@@ -547,6 +551,25 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         write_json(st / "report.json", report)
     distributed.barrier()
     return run.stage_report(2)
+
+
+def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: list,
+                     k: int) -> list:
+    """The passed shapes a failed fit of ``name`` is refitted from: the last hop of its
+    shortest path from the template in the latent kNN graph (``path``: node indices,
+    0 the template, i + 1 input i), then the passed inputs nearest its code in ``mu``
+    (S, d), up to ``k`` in all. The paper weighs each edge of that graph by the distortion
+    of its own registration and composes along the best path; here the last hop is
+    registered from each candidate and the best score kept (``register``)."""
+    i = names.index(name)
+    out = [names[path[-2] - 1]] if len(path) > 2 else []
+    order = np.argsort(np.linalg.norm(mu - mu[i], axis=1))
+    for j in order:
+        if len(out) >= k:
+            break
+        if j != i and stats[names[j]]["passed"] and names[j] not in out:
+            out.append(names[j])
+    return out[:max(k, 0)]
 
 
 def stage_done(run: Run) -> dict | None:

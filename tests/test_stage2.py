@@ -237,3 +237,16 @@ def test_a_rigid_restart_must_win_by_the_margin():
     assert pick(close, 0.05) == "path"  # 0.3 % better is no reason to turn the body
     assert pick({"path": 2.0, "direct": 1.9, "turn1": 1.5}, 0.05) == "turn1"
     assert pick({"turn1": 1.0, "turn2": 0.9}, 0.05) == "turn2"  # nothing else to keep
+
+
+def test_a_failed_fit_is_refitted_from_its_path_and_its_nearest_passed_codes():
+    from gencorres.stage2 import fallback_parents
+
+    names = ["a", "b", "c", "d", "e"]
+    mu = np.array([[0.0], [1.0], [1.2], [3.0], [5.0]])  # (S, d) latent codes
+    stats = {n: {"passed": n not in ("a", "c")} for n in names}
+    # the shortest path template -> d -> a: d first, then the nearest passed codes to a
+    assert fallback_parents(names, mu, stats, "a", [0, 4, 1], 3) == ["d", "b", "e"]
+    assert fallback_parents(names, mu, stats, "a", [0, 4, 1], 1) == ["d"]
+    # no path through other inputs: the nearest passed codes only, never a failed one
+    assert fallback_parents(names, mu, stats, "c", [0, 3], 2) == ["b", "d"]
