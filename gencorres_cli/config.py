@@ -144,10 +144,6 @@ _ALIGN = {
     # their input orientation
     "points": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
-    # each point cloud's placement checked through this many anchor shapes (the
-    # best-placed; registration/align.cross_check) and replaced where they agree on
-    # another; 0: off. Costs as many more placements per cloud
-    "anchors": 3,
 }
 
 # maps between shapes (`match`, `eval`): the generator's map refined by ZoomOut

@@ -7,8 +7,6 @@ shapes as an aligned one, without the user aligning anything.
             rescale = true    scale every shape to the same surface area
             points = true     turn point clouds too, each through a Poisson mesh of its
                               points (off: they keep their input orientation)
-            anchors = 3       a point cloud's placement is checked through this many
-                              other shapes (registration/align.cross_check)
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -71,8 +69,7 @@ def ensure(run, cfg: dict) -> dict | None:
         found, how = align.frames([shape_tuple(s, a["points"]) for s in shapes],
                                   max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
-                                  progress=bar.update, anchors=int(a.get("anchors", 0)),
-                                  checked=[s.F is None for s in shapes])
+                                  progress=bar.update)
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),

@@ -28,8 +28,7 @@ A shape's frame is the similarity x_ref = R (x - c) / s, with
     distance (``guided.two_sided``), and a spectral one is kept unless the screened
     rotation lies ``margin`` times closer. A point cloud's map has no orientation
     operators and its test reads estimated normals: nothing is vouched for. So a point
-    cloud is passed in as a Poisson mesh of its points (gencorres/prealign.py), and its
-    placement is then checked through a few anchor shapes (``cross_check``).
+    cloud is passed in as a Poisson mesh of its points (gencorres/prealign.py).
 
 The reference A is chosen from intrinsic quantities only (Laplacian spectra) and put in
 its own principal frame (``canonical``). Every step turns with the shape, so a collection
@@ -281,71 +280,9 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
     return chosen[2], chosen[3], info
 
 
-def rotation_angle(R: np.ndarray) -> float:
-    """The angle of a rotation (3, 3), in degrees."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def mean_rotation(Rs: list) -> np.ndarray:
-    """The chordal mean of rotations (each (3, 3)): the rotation nearest their sum."""
-    U, _, Wt = np.linalg.svd(np.sum(Rs, axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))])
-    return U @ D @ Wt
-
-
-def cross_check(light: list, bases: list, R: list, t: list, placed: dict, todo: list,
-                anchors: int = 3, agree: float = 45.0, off: float = 60.0) -> None:
-    """The placements on the reference r of the shapes ``todo`` checked against their
-    placements through ``anchors`` other shapes (a cycle: shape i placed on anchor j, then
-    j's own placement on r). The anchors are the shapes whose map to the reference kept
-    orientation best (``candidates``'s test, vouched for); a shape's placement is replaced
-    by the mean of the anchors' where at least two of them agree with each other (within ``agree``
-    degrees) and it lies more than ``off`` degrees from their mean. One intrinsic map can
-    go wrong (on the Poisson mesh of a point cloud, measured: one placement in eleven
-    turned 90 degrees), and the same error through several shapes is less likely (but
-    measured too: docs/benchmarks.md). In place: R, t (the placements on r, lightened
-    frames: x_r = R_i x + t_i) and placed (each shape's info, which gains "cross_check",
-    the angle to the anchors' mean). ``bases``: the shapes' Laplacian bases (None where
-    they have none). Costs ``anchors`` more placements per checked shape."""
-    by_orientation = sorted(
-        (i for i, p in placed.items() if p.get("chosen") == "spectral"
-         and p.get("orientation", 0.0) >= 0.2 and bases[i] is not None),
-        key=lambda i: -placed[i]["orientation"])
-    pool = by_orientation[:anchors + 1]  # one more: a shape is never its own anchor
-    if len(pool) < 2:
-        return
-    syms = {}
-    for i in todo:
-        mine = [j for j in pool if j != i][:anchors]
-        votes = []
-        for j in mine:
-            if j not in syms:
-                syms[j] = mirror_map(light[j], bases[j])
-            R_ij, t_ij, _ = place(light[j], light[i], bases[j], bases[i], syms[j])
-            votes.append((R[j] @ R_ij, R[j] @ t_ij + t[j]))  # i onto j, then j onto r
-        best = []
-        for Ra, _ in votes:
-            near = [b for b, (Rb, _) in enumerate(votes)
-                    if rotation_angle(Ra @ Rb.T) <= agree]
-            if len(near) > len(best):
-                best = near
-        if len(best) < 2:
-            continue
-        R_mean = mean_rotation([votes[b][0] for b in best])
-        gap = rotation_angle(R[i] @ R_mean.T)
-        placed[i]["cross_check"] = round(gap, 1)
-        if gap > off:
-            log.info("alignment: shape %d's placement lies %.0f degrees from the %d anchors' "
-                     "that agree; theirs is taken", i, gap, len(best))
-            R[i] = R_mean
-            t[i] = np.mean([votes[b][1] for b in best], axis=0)
-            placed[i]["chosen"] = "anchors"
-
-
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
-           progress=None, anchors: int = 3, checked: list | None = None
-           ) -> tuple[list, dict]:
+           progress=None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -353,9 +290,7 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     the origin in its principal frame (``canonical``). ``rotate`` False keeps every R the
     identity; ``turnable[i]`` False gives shape i the reference's frame turn only (it keeps
     its input orientation relative to the reference's); ``rescale`` False gives all shapes
-    the same scale (their median size). ``anchors``: how many of the best-placed shapes
-    vouch for the placements of the shapes that ``checked`` marks (``cross_check``; default
-    all; 0 anchors: none). ``progress(n)`` is called as work is done."""
+    the same scale (their median size). ``progress(n)`` is called as work is done."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -390,9 +325,6 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
                 R[i], t[i], info["placed"][i] = place(A, light[i], bases[r], bases[i], sym_A)
             if progress is not None:
                 progress(1)
-        todo = [i for i in info["placed"] if checked is None or checked[i]]
-        if anchors > 0 and todo:
-            cross_check(light, bases, R, t, info["placed"], todo, anchors)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
         t = [C @ ti for ti in t]

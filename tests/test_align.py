@@ -140,28 +140,3 @@ def test_point_clouds_keep_their_orientation_unless_asked(synth_set, with_normal
     assert np.allclose(f[2][2], C)
     assert 2 not in info["placed"]
 
-
-def test_a_placement_that_disagrees_with_the_anchors_is_replaced(synth_set):
-    """cross_check: one body's placement turned 150 degrees off is put back by the cycles
-    through the other bodies; placements they agree with are left alone."""
-    from gencorres.registration import spectral
-
-    shapes, _ = _bodies(synth_set, 5)
-    light = [align.lighten(s.V, s.F, max_vertices=1500) for s in shapes]
-    bases = [spectral.basis(L.V, L.F, 50) for L in light]
-    r = 0
-    sym = align.mirror_map(light[r], bases[r])
-    R, t, placed = [np.eye(3) for _ in range(5)], [np.zeros(3) for _ in range(5)], {}
-    for i in range(1, 5):
-        R[i], t[i], placed[i] = align.place(light[r], light[i], bases[r], bases[i], sym)
-    good = [Ri.copy() for Ri in R]
-    wrong = Rotation.from_rotvec([0.0, 0.0, np.radians(150)]).as_matrix()
-    # the worst-oriented body goes wrong, so that the anchors are the others
-    i = min(placed, key=lambda k: placed[k].get("orientation", 0.0))
-    R[i] = wrong @ R[i]
-    align.cross_check(light, bases, R, t, placed, todo=list(placed), anchors=2)
-    assert placed[i]["chosen"] == "anchors"
-    assert _angle(R[i] @ good[i].T) < 30.0
-    for k in placed:
-        if k != i:  # agreed with: kept as placed
-            assert np.allclose(R[k], good[k]) and placed[k]["chosen"] != "anchors", k
