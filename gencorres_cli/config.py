@@ -95,7 +95,8 @@ _STAGE2 = {
     # a rigid restart (turn1, turn2) is kept only where its score is this share below the
     # best of the others: the shapes are turned onto one reference before stage I, so a
     # large turn is the unlikely answer (on the hard set's point clouds a turn that won by
-    # 0.3 % put the body back to front, 73.5 against the path's 19.2)
+    # 0.3 % put the body back to front, 73.5 against the path's 19.2); 0 in a run that did
+    # not turn its shapes ([align] rotate = false)
     "turn_margin": 0.05,
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }

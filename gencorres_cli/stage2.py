@@ -438,6 +438,11 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     from gencorres.stage1 import load_model
 
     st = run.stage(2)
+    info = run.inputs()
+    if not ("frames" in info and info.get("align", {}).get("rotate", False)):
+        # the margin a rigid restart must win by rests on the shapes having been turned
+        # onto one reference before stage I; without that, a large turn is not unlikely
+        cfg = dict(cfg, turn_margin=0.0)
     if not (st / "template.json").is_file() and distributed.is_main():  # written last
         choose_template(run, cfg, template_file, device)
     distributed.barrier()

@@ -107,6 +107,9 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
     cfg = dict(config.resolve("quick")["stage2"], steps=2, hypotheses="always")
     report = stage2.register(Run(run), cfg, workers=1)
     template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    info = Run(run).inputs()
+    turned = "frames" in info and info.get("align", {}).get("rotate", False)
+    margin = cfg["turn_margin"] if turned else 0.0
     for name, s in report["shapes"].items():
         if name == template:
             assert s["hypothesis"] == "template" and s["passed"]
@@ -115,8 +118,10 @@ def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp
         # orientation) the spectral start were all tried and scored
         tried = {"path", "direct", "turn1", "turn2"}
         assert tried <= set(s["scores"]) <= tried | {"spectral"}, s["scores"]
-        # the lowest score, where a rigid restart must win by the turn margin
-        assert s["hypothesis"] == stage2.pick(s["scores"], cfg["turn_margin"])
+        # the lowest score, where a rigid restart must win by the turn margin (in a run
+        # that turned its shapes onto one reference; by nothing otherwise)
+        # (scores as reported, to 5 digits: an ellipsoid's two turns can tie)
+        assert s["scores"][s["hypothesis"]] == s["scores"][stage2.pick(s["scores"], margin)]
         assert s["geodesic"] >= 0 and s["passed"] == (not s["failures"])
     assert sum(report["hypotheses_kept"].values()) == 4
     assert set(report["failed"]) == {n for n, s in report["shapes"].items() if not s["passed"]}
