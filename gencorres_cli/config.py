@@ -83,6 +83,11 @@ _STAGE2 = {
     # quality test: geodesic distortion of the fit's map template -> input (sees a part of
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
     "max_geodesic": 0.10,
+    # quality test: a fit is in doubt where another hypothesis scores within this share of
+    # it (a rigid restart's score counted with the turn margin) yet lies `ambiguous_apart`
+    # x sqrt(area) away on average: the score cannot decide between two different fits
+    "ambiguous_margin": 0.10,
+    "ambiguous_apart": 0.05,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
     # more hypotheses (rigid restarts of the template, the spectral start): "doubt" where the
     # best fit's geodesic distortion is above `doubt`, "always", or "off"

@@ -145,12 +145,31 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         best = pick(scores, cfg.get("turn_margin", 0.0))
     info = {"hypothesis": best, "geodesic": round(float(geo[best]), 5),
             "scores": {k: round(float(v), 5) for k, v in scores.items()},
-            "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits}
+            "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits,
+            "rivals": rivals(fits, scores, best, np.sqrt(surface_area(V, F)),
+                             cfg.get("turn_margin", 0.0))}
     if best != "path":  # the undecodable path shapes did not matter
         missing = 0
         log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
                  scores["path"])
     return fits[best], missing, info
+
+
+def rivals(fits: dict, scores: dict, best: str, size: float, turn_margin: float = 0.0) -> list:
+    """The hypotheses other than ``best``, each with how much worse it scored (a share of the
+    best score; a rigid restart's as ``pick`` counts it, divided by 1 - ``turn_margin``)
+    and how far its fit lies from the kept one (mean vertex distance / ``size``), the
+    closest score first: what ``Quality.failures`` reads as ambiguity."""
+    out = []
+    b = max(scores[best], 1e-12)
+    for k, fit in fits.items():
+        if k == best:
+            continue
+        s = scores[k] / (1.0 - turn_margin) if k.startswith("turn") else scores[k]
+        out.append({"hypothesis": k, "margin": round(float((s - b) / b), 4),
+                    "apart": round(float(np.linalg.norm(fit.V - fits[best].V, axis=1).mean()
+                                         / size), 4)})
+    return sorted(out, key=lambda c: c["margin"])
 
 
 def pick(scores: dict, turn_margin: float = 0.0) -> str:
@@ -282,7 +301,8 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
             "hypothesis": info["hypothesis"], "geodesic": info["geodesic"],
-            "scores": info["scores"], "seconds": time.perf_counter() - t0}
+            "scores": info["scores"], "rivals": info["rivals"],
+            "seconds": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -461,7 +481,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         return (fits / f"{name}.npz").is_file()
 
     def failures(r: dict) -> list[str]:  # a path with undecodable shapes fails too
-        out = quality.failures(_as_result(r), edge, r["geodesic"])
+        out = quality.failures(_as_result(r), edge, r["geodesic"], r.get("rivals"))
         return out + ([f"{r['missing']} path shape(s) undecodable"] if r["missing"] else [])
 
     def save(r: dict, route: str):
@@ -611,7 +631,8 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
         s = stats[n]
         per[n] = {k: s.get(k) for k in ("residual", "coverage", "distortion", "geodesic",
                                         "missing", "waypoints", "seconds", "route",
-                                        "hypothesis", "scores", "passed", "failures")}
+                                        "hypothesis", "scores", "rivals", "passed",
+                                        "failures")}
     hyp = [s["hypothesis"] for s in per.values() if s["hypothesis"]]
     return {"shapes": per, "passed": sum(s["passed"] for s in per.values()),
             "total": len(per), "failed": {n: s["failures"] for n, s in per.items()

@@ -35,16 +35,30 @@ class Quality:
     min_coverage: float = 0.5
     max_distortion: float = 0.25
     max_geodesic: float = 0.10
+    ambiguous_margin: float = 0.10
+    ambiguous_apart: float = 0.05
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Quality":
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
-                   cfg["max_geodesic"])
+                   cfg["max_geodesic"], cfg.get("ambiguous_margin", 0.10),
+                   cfg.get("ambiguous_apart", 0.05))
 
-    def failures(self, r: ArapResult, edge: float, geodesic: float) -> list[str]:
-        """What the fit fails, in words ([] when it passes)."""
+    def failures(self, r: ArapResult, edge: float, geodesic: float,
+                 rivals: list | None = None) -> list[str]:
+        """What the fit fails, in words ([] when it passes). ``rivals``: the other
+        hypotheses as stage II's ``carry`` reports them ({"hypothesis", "margin": how much
+        worse its score is, as a share, "apart": its mean distance from the kept fit, in
+        sqrt(area) of the template}); one within ``ambiguous_margin`` that lies farther than
+        ``ambiguous_apart`` makes the fit ambiguous (measured on the merged-limb scans: the
+        three fits that were wrong, 7.8-20.3, and no right one)."""
         out = []
+        for c in rivals or []:
+            if c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart:
+                out.append(f"ambiguous: {c['hypothesis']} scores within {100 * c['margin']:.0f} "
+                           f"% of it but lies {c['apart']:.2f} sqrt(area) away")
+                break
         if r.residual / edge > self.max_residual:
             out.append(f"residual {r.residual / edge:.2f} > {self.max_residual} edge lengths")
         if r.coverage < self.min_coverage:

@@ -255,3 +255,33 @@ def test_a_failed_fit_is_refitted_from_its_path_and_its_nearest_passed_codes():
     assert fallback_parents(names, mu, stats, "a", [0, 4, 1], 1) == ["d"]
     # no path through other inputs: the nearest passed codes only, never a failed one
     assert fallback_parents(names, mu, stats, "c", [0, 3], 2) == ["b", "d"]
+
+
+def test_a_fit_the_score_cannot_tell_from_a_different_one_is_ambiguous():
+    """stage2.rivals and Quality.failures: a rival hypothesis within the margin that lies
+    far from the kept fit fails it; one that lies on it (the same fit reached another
+    way), or scores clearly worse, does not; a rigid restart counts with the turn margin."""
+    from gencorres.registration.arap import ArapResult
+    from gencorres.registration.guided import Quality
+    from gencorres.stage2 import rivals
+
+    V = np.random.default_rng(0).normal(size=(200, 3))
+
+    def fit(shift):
+        return ArapResult(V + shift, 0.0, 1.0, 0.0)
+
+    fits = {"spectral": fit(0.0), "path": fit(0.01), "direct": fit(0.5), "turn1": fit(0.5)}
+    scores = {"spectral": 1.00, "path": 1.02, "direct": 1.50, "turn1": 1.04}
+    quality = Quality()
+    ok = ArapResult(V, 0.0, 1.0, 0.0)
+    found = {c["hypothesis"]: c for c in rivals(fits, scores, "spectral", 1.0, 0.05)}
+    assert found["path"]["margin"] == 0.02 and found["path"]["apart"] < 0.05
+    assert found["turn1"]["margin"] == round(1.04 / 0.95 - 1.0, 4)  # 9.5 %: within 10 %
+    assert quality.failures(ok, 1.0, 0.0, list(found.values())) == [
+        "ambiguous: turn1 scores within 9 % of it but lies 0.87 sqrt(area) away"]
+    # the turn a little further off, or no turn margin given to it: not ambiguous / ambiguous
+    scores["turn1"] = 1.06
+    assert quality.failures(ok, 1.0, 0.0, rivals(fits, scores, "spectral", 1.0, 0.05)) == []
+    scores["direct"] = 1.05  # a fit far away, 5 % worse
+    assert quality.failures(ok, 1.0, 0.0, rivals(fits, scores, "spectral", 1.0, 0.05))[0] \
+        .startswith("ambiguous: direct")
