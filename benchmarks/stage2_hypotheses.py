@@ -3,7 +3,12 @@ is trained, each hypothesis of `stage2.carry` (path, direct, turn1, turn2), its 
 ground truth), its geodesic distortion, and the true error of the map template -> input that
 it gives; which one the score keeps, and which one the truth would have kept.
 
-    python benchmarks/stage2_hypotheses.py RUN DATA [--out FILE.csv] [--shapes A,B]
+    python benchmarks/stage2_hypotheses.py RUN DATA [--out FILE.csv] [--shapes A,B] [--as-run]
+
+``--as-run``: the hypotheses the run itself tried (its [stage2] hypotheses mode, "doubt"
+by default) instead of all of them; each kept fit's rivals (`stage2.rivals`: how much
+worse each other hypothesis scored, how far its fit lies) are printed as the quality test
+reads them.
 
 DATA is the FAUST_r-layout set the run was made from (corres/NAME.vts). The template must
 be one of the inputs (the default medoid template is). Errors x100 as `eval` reports them
@@ -33,9 +38,12 @@ def main():
     ap.add_argument("data", type=Path)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--shapes", default=None)
+    ap.add_argument("--as-run", action="store_true")
     args = ap.parse_args()
     run = Run(args.run)
-    cfg = dict(config_mod.for_run(run)["stage2"], hypotheses="always")
+    cfg = config_mod.for_run(run)["stage2"]
+    if not args.as_run:
+        cfg = dict(cfg, hypotheses="always")
     model, names, mu, _, dev = load_model(run, "cpu")
     norms = run.normalizations()
     with np.load(run.stage(2) / "template.npz") as t:
@@ -78,7 +86,9 @@ def main():
                         f"{errs[k]:.2f},{int(k == kept)},{int(k == oracle)}")
         print(f"{n}: kept {kept} {errs[kept]:.2f} (oracle {oracle} {errs[oracle]:.2f}); " +
               ", ".join(f"{k} {errs[k]:.1f}/{info['geodesics'][k]:.3f}/{info['scores'][k]:.3f}"
-                        for k in info["fits"]), flush=True)
+                        for k in info["fits"]) + "; rivals: " +
+              ", ".join(f"{c['hypothesis']} {100 * c['margin']:.1f} % / {c['apart']:.3f}"
+                        for c in info["rivals"]), flush=True)
     print(f"kept: mean {np.mean(chosen_err):.2f}; oracle: mean {np.mean(oracle_err):.2f}; "
           f"hypotheses kept: {counts}")
     if args.out:
