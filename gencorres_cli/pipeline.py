@@ -425,11 +425,12 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
         V, F, z_t = t["V"], t["F"], t["z"]
     P, N = stage2.target_of(shape, norm)
     z = encode_points(model, P, c1["enc_points"], dev)
-    c2 = cfg["stage2"]
+    c2 = stage2.for_this_run(run, cfg["stage2"])
     res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
                                 unoriented=stage2.normals_estimated(shape))
     X = res.V
-    failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"])
+    failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"],
+                                                info["rivals"])
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F, failures
     from gencorres.models.mesh_generator import chamfer, generate_all

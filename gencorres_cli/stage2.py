@@ -450,6 +450,16 @@ def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.
     return mesh
 
 
+def for_this_run(run: Run, cfg: dict) -> dict:
+    """The [stage2] section ``cfg`` as it applies to ``run``: the margin a rigid restart
+    must win by (``turn_margin``) rests on the shapes having been turned onto one
+    reference before stage I; in a run that did not turn them it is 0."""
+    info = run.inputs()
+    if "frames" in info and info.get("align", {}).get("rotate", False):
+        return cfg
+    return dict(cfg, turn_margin=0.0)
+
+
 def register(run: Run, cfg: dict, template_file=None, workers: int | None = None,
              device: str = "auto") -> dict:
     """Stage II with the [stage2] section ``cfg`` of the configuration. Each shape's fit is
@@ -458,11 +468,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     from gencorres.stage1 import load_model
 
     st = run.stage(2)
-    info = run.inputs()
-    if not ("frames" in info and info.get("align", {}).get("rotate", False)):
-        # the margin a rigid restart must win by rests on the shapes having been turned
-        # onto one reference before stage I; without that, a large turn is not unlikely
-        cfg = dict(cfg, turn_margin=0.0)
+    cfg = for_this_run(run, cfg)
     if not (st / "template.json").is_file() and distributed.is_main():  # written last
         choose_template(run, cfg, template_file, device)
     distributed.barrier()
