@@ -155,33 +155,37 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     return fits[best], missing, info
 
 
+def counted(scores: dict, turn_margin: float = 0.0) -> dict:
+    """The scores as the choice between hypotheses counts them: a rigid restart ("turn1",
+    "turn2") must be ``turn_margin`` (a share) below the others to win, so its score is
+    divided by 1 - ``turn_margin``; the inputs are turned onto one reference before stage
+    I, so a large turn is the unlikely answer."""
+    keep = max(1.0 - turn_margin, 1e-12)
+    return {k: v / keep if k.startswith("turn") else v for k, v in scores.items()}
+
+
 def rivals(fits: dict, scores: dict, best: str, size: float, turn_margin: float = 0.0) -> list:
     """The hypotheses other than ``best``, each with how much worse it scored (a share of the
-    best score; a rigid restart's as ``pick`` counts it, divided by 1 - ``turn_margin``)
-    and how far its fit lies from the kept one (mean vertex distance / ``size``), the
-    closest score first: what ``Quality.failures`` reads as ambiguity."""
+    best score, as ``counted``) and how far its fit lies from the kept one (mean vertex
+    distance / ``size``), the closest score first: what ``Quality.failures`` reads as
+    ambiguity."""
     out = []
-    b = max(scores[best], 1e-12)
+    c = counted(scores, turn_margin)
+    b = max(c[best], 1e-12)
     for k, fit in fits.items():
         if k == best:
             continue
-        s = scores[k] / (1.0 - turn_margin) if k.startswith("turn") else scores[k]
-        out.append({"hypothesis": k, "margin": round(float((s - b) / b), 4),
+        out.append({"hypothesis": k, "margin": round(float((c[k] - b) / b), 4),
                     "apart": round(float(np.linalg.norm(fit.V - fits[best].V, axis=1).mean()
                                          / size), 4)})
-    return sorted(out, key=lambda c: c["margin"])
+    return sorted(out, key=lambda r: r["margin"])
 
 
 def pick(scores: dict, turn_margin: float = 0.0) -> str:
-    """The hypothesis with the lowest score, where a rigid restart ("turn1", "turn2") must
-    be ``turn_margin`` (a share) below the best of the others to be kept: the inputs are
-    turned onto one reference before stage I, so a large turn is the unlikely answer."""
-    best = min(scores, key=scores.get)
-    rest = {k: v for k, v in scores.items() if not k.startswith("turn")}
-    if best.startswith("turn") and rest and scores[best] > (1.0 - turn_margin) * min(
-            rest.values()):
-        return min(rest, key=rest.get)
-    return best
+    """The hypothesis with the lowest score as ``counted`` (a rigid restart must win by
+    ``turn_margin``; on a tie it wins)."""
+    c = counted(scores, turn_margin)
+    return min(c, key=lambda k: (c[k], not k.startswith("turn")))
 
 
 _BASES: dict = {}  # the template's Laplacian basis, computed once per process
@@ -561,7 +565,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         jobs = []  # each rank refits its share of the failed shapes, from every parent
         for n in distributed.shard(failed):
             jobs += [(n, p) for p in fallback_parents(names, mu, stats, n, path_to(
-                pred, 1 + names.index(n)), cfg.get("fallback_parents", 1))]
+                pred, 1 + names.index(n)), cfg["fallback_parents"])]
         results = {}  # name -> the best refit (the lowest score of its kept hypothesis)
         for r in run_jobs(jobs, "fallback paths"):
             best = results.get(r["name"])

@@ -42,8 +42,7 @@ class Quality:
     def from_config(cls, cfg: dict) -> "Quality":
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
-                   cfg["max_geodesic"], cfg.get("ambiguous_margin", 0.10),
-                   cfg.get("ambiguous_apart", 0.05))
+                   cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"])
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None) -> list[str]:

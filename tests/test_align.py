@@ -139,4 +139,3 @@ def test_point_clouds_keep_their_orientation_unless_asked(synth_set, with_normal
     C = f[info["reference"]][2]  # the reference's principal frame, which every shape shares
     assert np.allclose(f[2][2], C)
     assert 2 not in info["placed"]
-
