@@ -206,7 +206,7 @@ PROFILES = {
                         "reg_start": 0.3, "reg_every": 1, "reg_grid": 16, "reg_faces": 300,
                         "grid": 24, "checkpoint_every": 2},
              "stage2": {**_STAGE2, "steps": 2, "grid": 32, "path_faces": 3000,
-                        "template_faces": 3000},
+                        "template_faces": 3000, "fallback_parents": 1},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},

@@ -426,11 +426,11 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     P, N = stage2.target_of(shape, norm)
     z = encode_points(model, P, c1["enc_points"], dev)
     c2 = stage2.for_this_run(run, cfg["stage2"])
-    res, _, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
-                                unoriented=stage2.normals_estimated(shape))
+    res, missing, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
+                                      unoriented=stage2.normals_estimated(shape))
     X = res.V
-    failures = Quality.from_config(c2).failures(res, mean_edge_length(V, F), info["geodesic"],
-                                                info["rivals"])
+    failures = stage2.fit_failures(Quality.from_config(c2), res, mean_edge_length(V, F),
+                                   info["geodesic"], info["rivals"], missing)
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F, failures
     from gencorres.models.mesh_generator import chamfer, generate_all

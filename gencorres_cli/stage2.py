@@ -490,9 +490,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     def done(name):
         return (fits / f"{name}.npz").is_file()
 
-    def failures(r: dict) -> list[str]:  # a path with undecodable shapes fails too
-        out = quality.failures(_as_result(r), edge, r["geodesic"], r.get("rivals"))
-        return out + ([f"{r['missing']} path shape(s) undecodable"] if r["missing"] else [])
+    def failures(r: dict) -> list[str]:
+        return fit_failures(quality, _as_result(r), edge, r["geodesic"], r.get("rivals"),
+                            r["missing"])
 
     def save(r: dict, route: str):
         r["failures"] = failures(r)
@@ -566,9 +566,25 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         for n in distributed.shard(failed):
             jobs += [(n, p) for p in fallback_parents(names, mu, stats, n, path_to(
                 pred, 1 + names.index(n)), cfg["fallback_parents"])]
-        results = {}  # name -> the best refit (the lowest score of its kept hypothesis)
-        for r in run_jobs(jobs, "fallback paths"):
-            best = results.get(r["name"])
+        tried = st / "fallback"  # each refit as it ends: a resumed run redoes none
+        tried.mkdir(exist_ok=True)
+
+        def kept(n, p):
+            return tried / f"{n}__{p}.npz"
+
+        def refits():
+            for n, p in jobs:
+                if kept(n, p).is_file():
+                    with np.load(kept(n, p)) as f:
+                        yield json.loads(str(f["stats"])) | {"X": f["X"]}
+            for r in run_jobs([j for j in jobs if not kept(*j).is_file()], "fallback paths"):
+                write_npz(kept(r["name"], r["parent"]), X=r["X"],
+                          stats=json.dumps({k: v for k, v in r.items() if k != "X"}))
+                yield r
+
+        results = {}  # name -> the best refit (the lowest score of its kept hypothesis;
+        for r in sorted(refits(), key=lambda r: jobs.index((r["name"], r["parent"]))):
+            best = results.get(r["name"])  # a tie goes to the first parent in job order)
             if best is None or r["scores"][r["hypothesis"]] < best["scores"][best["hypothesis"]]:
                 results[r["name"]] = r
         for n, r in results.items():
@@ -609,6 +625,15 @@ def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: 
 
 def stage_done(run: Run) -> dict | None:
     return run.stage_report(2)
+
+
+def fit_failures(quality, res, edge: float, geodesic: float, rivals, missing: int) -> list:
+    """What a fit fails of the run's quality test, in words ([] when it passed): the
+    ``Quality`` tests of ``res`` (coverage, stretch, residual, geodesic distortion, a rival
+    hypothesis too close), and a path with ``missing`` undecodable shapes. Stage II's fits
+    and ``match``'s new shapes are judged by this one function."""
+    out = quality.failures(res, edge, geodesic, rivals)
+    return out + ([f"{missing} path shape(s) undecodable"] if missing else [])
 
 
 def _as_result(r: dict):

@@ -97,6 +97,24 @@ def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
     assert report["fallback_tried"] >= 1
     assert report["shapes"][victim]["route"].startswith("graph via ")
     assert report["shapes"][victim]["missing"] == 0
+    # every refit is kept as it ends: a resumed run (here: the victim's fit lost) reads them
+    # back instead of fitting again, and keeps the same one
+    refits = sorted((run / "stage2" / "fallback").glob(f"{victim}__*.npz"))
+    assert len(refits) >= 1
+    with np.load(run / "stage2" / "fits" / f"{victim}.npz") as f:
+        X = f["X"].copy()
+    (run / "stage2" / "fits" / f"{victim}.npz").unlink()
+    (run / "stage2" / "report.json").unlink()
+
+    def no_refit(name, parent, cfg):
+        assert parent is None, "a kept refit was fitted again"
+        return fit_with_a_hole(name, parent, cfg)
+
+    monkeypatch.setattr(stage2, "_fit_job", no_refit)
+    again = stage2.register(Run(run), cfg, workers=1)
+    assert again["shapes"][victim]["route"] == report["shapes"][victim]["route"]
+    with np.load(run / "stage2" / "fits" / f"{victim}.npz") as f:
+        assert np.array_equal(f["X"], X)
 
 
 def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp_path):
