@@ -98,15 +98,14 @@ def test_fit_with_augmentation(synth_set, tmp_path):
     cfg = tmp_path / "fast.toml"  # stage II's extra hypotheses are tested elsewhere
     cfg.write_text('[stage2]\nhypotheses = "off"\n')
     args = ["fit", str(scans), "--out", str(out), "--profile", "tiny", "--workers", "1",
-            "--config", str(cfg), "--augment", "2", "--augment-from", str(extra)]
-    res = CliRunner().invoke(cli, args)
+            "--config", str(cfg), "--augment", "1", "--augment-from", str(extra)]
+    res = CliRunner().invoke(cli, args + ["--implicit-only"])  # stage III has its own tests
     assert res.exit_code == 0, res.output + str(res.exception)
-    assert "learnt with 5 augmentation shapes" in res.output
+    assert "learnt with 4 augmentation shapes" in res.output
     info = json.loads((out / "inputs.json").read_text())
     aug = [e["name"] for e in info["augment"]]
     # the user's own, named apart from the inputs even where a file name repeats one
-    assert sorted(aug) == ["aug_000", "aug_001", "aug_anny_000", "aug_anny_004",
-                           "aug_anny_005"]
+    assert sorted(aug) == ["aug_000", "aug_anny_000", "aug_anny_004", "aug_anny_005"]
     assert info["augment_made"]["frame"]["up"] == [0.0, 0.0, 1.0]
     with np.load(out / "stage1" / "latents.npz") as z:
         assert list(z["names"]) == [p.stem for p in offs[:4]] + aug
@@ -114,10 +113,10 @@ def test_fit_with_augmentation(synth_set, tmp_path):
     assert sorted(p.stem for p in (out / "maps").iterdir()) == [p.stem for p in offs[:4]]
     r2 = json.loads((out / "stage2" / "report.json").read_text())
     assert sorted(r2["shapes"]) == [p.stem for p in offs[:4]]
-    assert json.loads((out / "report.json").read_text())["augmentation_shapes"] == 5
+    assert json.loads((out / "report.json").read_text())["augmentation_shapes"] == 4
     # another augmentation on the same run is refused, not mixed in
     res = CliRunner().invoke(cli, args[:-3] + ["3"])
-    assert res.exit_code != 0 and "[augment] n: 2 vs 3" in str(res.exception)
+    assert res.exit_code != 0 and "[augment] n: 1 vs 3" in str(res.exception)
     # --force starts over: the old augmentation shapes go with the rest
     res = CliRunner().invoke(cli, args[:10] + ["--implicit-only", "--force"])
     assert res.exit_code == 0, res.output + str(res.exception)

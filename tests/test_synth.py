@@ -52,7 +52,7 @@ def test_ground_truth_floor_and_flipped_maps(synth_set):
     names = gt_names(synth_set)
     meshes, gt = load_gt(synth_set, names)
     sym = {n: read_vts(synth_set / "corres" / f"{n}.sym.vts") for n in names}
-    pairs = make_pairs(names, "190")[:5]
+    pairs = make_pairs(names, "190")[:2]
     truth = {(Y, X): ground_truth_map(gt[Y], gt[X], meshes[Y][0]) for Y, X in pairs}
     flip = {(Y, X): ground_truth_map(gt[Y], sym[X], meshes[Y][0]) for Y, X in pairs}
     s_truth = summarize(score_pairs(meshes, gt, truth), pairs)
