@@ -64,10 +64,14 @@ def ensure(run, cfg: dict) -> dict | None:
                      + (", turned onto one reference" if rotate else "")
                      + (", each scaled to the same area" if a["rescale"] else ""))
     turnable = [s.F is not None or a["points"] for s in shapes]
-    with progress.bar(len(shapes) + sum(turnable) if rotate else 0, "align",
+    meshed = [s.F is None and bool(a["points"]) for s in shapes]  # a Poisson mesh each
+    with progress.bar((len(shapes) + sum(turnable) if rotate else 0) + sum(meshed), "align",
                       unit="step") as bar:
-        found, how = align.frames([shape_tuple(s, a["points"]) for s in shapes],
-                                  max_vertices=a["max_vertices"], rotate=rotate,
+        seen = []
+        for s, m in zip(shapes, meshed, strict=True):
+            seen.append(shape_tuple(s, a["points"]))
+            bar.update(int(m))
+        found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
                                   progress=bar.update)
     names = [s.name for s in shapes]
