@@ -4,7 +4,13 @@ where the package looks up nearest points.
 ``Nearest(R)`` indexes a fixed point set once and answers many queries. The search behind
 it depends on the dimension d of the rows: Open3D's KNN (nanoflann) for 3-D points, scipy's
 k-d tree up to 12 dimensions, and blocked float32 matrix products above (spectral
-embeddings, where a tree no longer prunes).
+embeddings, where a tree no longer prunes: 5k x 5k rows of 20-100 dimensions, 0.1-0.3 s
+against 0.5-1.5 s for the tree).
+
+The products rank the rows of R for a query q by |r|^2 / 2 - q.r (|q - r|^2 / 2 less a
+term of q alone), read off one product of the augmented rows [q, 1] and [-r, |r|^2 / 2]:
+no (q, n) temporaries besides the product itself (measured 1.5-2x faster than forming
+|r|^2 - 2 q.r; docs/benchmarks.md, "Map refinement's nearest neighbours").
 """
 
 from __future__ import annotations
@@ -17,13 +23,14 @@ _TREE_MAX_DIM = 12
 class Nearest:
     """Nearest neighbours in a fixed point set R (n, d)."""
 
-    def __init__(self, R: np.ndarray, chunk: int = 2048):
+    def __init__(self, R: np.ndarray, chunk: int | None = None):
         R = np.asarray(R)
         if R.ndim != 2 or len(R) == 0:
             raise ValueError(f"Nearest needs a non-empty (n, d) array, got shape {R.shape}")
         self.R = R
         self.d = R.shape[1]
-        self.chunk = chunk
+        # query rows per block of the matrix products: blocks of about 16M entries (64 MB)
+        self.chunk = chunk or max(256, (1 << 24) // max(len(R), 1))
         if self.d == 3:
             import open3d as o3d
 
@@ -36,8 +43,9 @@ class Nearest:
 
             self._tree = cKDTree(R)
         else:
-            self._R32 = np.ascontiguousarray(R, dtype=np.float32)  # (n, d)
-            self._r2 = (self._R32 * self._R32).sum(1)  # (n,)
+            R64 = R.astype(np.float64)
+            self._RA = np.ascontiguousarray(np.hstack(  # [-r, |r|^2 / 2]^T: (d + 1, n)
+                [-R64, 0.5 * (R64 * R64).sum(1, keepdims=True)]).T, dtype=np.float32)
 
     def knn(self, Q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest rows of R for each row of Q (q, d), nearest first:
@@ -52,10 +60,11 @@ class Nearest:
             dist, idx = self._tree.query(Q, k=k, workers=-1)
             return (np.asarray(idx, np.int64).reshape(len(Q), k),
                     np.asarray(dist, np.float64).reshape(len(Q), k))
-        Q32 = np.ascontiguousarray(Q, dtype=np.float32)
+        QA = np.ones((len(Q), self.d + 1), dtype=np.float32)  # [q, 1]: (q, d + 1)
+        QA[:, :-1] = Q
         idx = np.empty((len(Q), k), dtype=np.int64)
         for s in range(0, len(Q), self.chunk):
-            D = self._r2[None] - 2.0 * Q32[s:s + self.chunk] @ self._R32.T  # (c, n), + |q|^2
+            D = QA[s:s + self.chunk] @ self._RA  # (c, n): (|q - r|^2 - |q|^2) / 2
             if k == 1:
                 idx[s:s + self.chunk, 0] = np.argmin(D, axis=1)
                 continue

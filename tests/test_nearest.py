@@ -19,6 +19,8 @@ def test_nearest_and_knn_match_brute_force(d):
     assert (idx == truth).mean() > 0.99
     np.testing.assert_allclose(dist, np.take_along_axis(D, idx, 1), rtol=1e-6, atol=1e-9)
     assert (np.diff(dist, axis=1) >= -1e-9).all()  # nearest first
+    blocked = Nearest(R, chunk=64).knn(Q, 5)  # queries in several blocks: the same answer
+    assert np.array_equal(blocked[0], idx) and np.array_equal(blocked[1], dist)
 
 
 def test_chamfer_known_answers():
