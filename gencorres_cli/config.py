@@ -83,6 +83,10 @@ _STAGE2 = {
     # quality test: geodesic distortion of the fit's map template -> input (sees a part of
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
     "max_geodesic": 0.10,
+    # ... and on point clouds (their kNN-graph geodesics), where it named right fits and
+    # missed wrong ones in every run measured (docs/benchmarks.md, "Point clouds: geodesic
+    # quality tests that do not work"): off, the ambiguity test below judges them
+    "geodesic_on_points": False,
     # quality test: a fit is in doubt where another hypothesis scores within this share of
     # it (a rigid restart's score counted with the turn margin) yet lies `ambiguous_apart`
     # x sqrt(area) away on average: the score cannot decide between two different fits

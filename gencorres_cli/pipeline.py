@@ -430,7 +430,8 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
                                       unoriented=stage2.normals_estimated(shape))
     X = res.V
     failures = stage2.fit_failures(Quality.from_config(c2), res, mean_edge_length(V, F),
-                                   info["geodesic"], info["rivals"], missing)
+                                   info["geodesic"], info["rivals"], missing,
+                                   points=shape.F is None)
     if stage3.stage_done(run) is None:
         return norm.to_input(X), F, failures
     from gencorres.models.mesh_generator import chamfer, generate_all

@@ -305,6 +305,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
             "hypothesis": info["hypothesis"], "geodesic": info["geodesic"],
+            "points": shape.F is None,
             "scores": info["scores"], "rivals": info["rivals"],
             "seconds": time.perf_counter() - t0}
 
@@ -492,7 +493,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
     def failures(r: dict) -> list[str]:
         return fit_failures(quality, _as_result(r), edge, r["geodesic"], r.get("rivals"),
-                            r["missing"])
+                            r["missing"], r.get("points", False))
 
     def save(r: dict, route: str):
         r["failures"] = failures(r)
@@ -627,12 +628,14 @@ def stage_done(run: Run) -> dict | None:
     return run.stage_report(2)
 
 
-def fit_failures(quality, res, edge: float, geodesic: float, rivals, missing: int) -> list:
+def fit_failures(quality, res, edge: float, geodesic: float, rivals, missing: int,
+                 points: bool = False) -> list:
     """What a fit fails of the run's quality test, in words ([] when it passed): the
     ``Quality`` tests of ``res`` (coverage, stretch, residual, geodesic distortion, a rival
-    hypothesis too close), and a path with ``missing`` undecodable shapes. Stage II's fits
-    and ``match``'s new shapes are judged by this one function."""
-    out = quality.failures(res, edge, geodesic, rivals)
+    hypothesis too close; ``points``: the target is a point cloud), and a path with
+    ``missing`` undecodable shapes. Stage II's fits and ``match``'s new shapes are judged
+    by this one function."""
+    out = quality.failures(res, edge, geodesic, rivals, points)
     return out + ([f"{missing} path shape(s) undecodable"] if missing else [])
 
 

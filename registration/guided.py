@@ -37,16 +37,20 @@ class Quality:
     max_geodesic: float = 0.10
     ambiguous_margin: float = 0.10
     ambiguous_apart: float = 0.05
+    geodesic_on_points: bool = False
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Quality":
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
-                   cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"])
+                   cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
+                   cfg["geodesic_on_points"])
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
-                 rivals: list | None = None) -> list[str]:
-        """What the fit fails, in words ([] when it passes). ``rivals``: the other
+                 rivals: list | None = None, points: bool = False) -> list[str]:
+        """What the fit fails, in words ([] when it passes). ``points``: the target is a
+        point cloud, whose geodesic distortion is judged only with ``geodesic_on_points``
+        (on clouds it did not tell right fits from wrong ones). ``rivals``: the other
         hypotheses as stage II's ``carry`` reports them ({"hypothesis", "margin": how much
         worse its score is, as a share, "apart": its mean distance from the kept fit, in
         sqrt(area) of the template}); one within ``ambiguous_margin`` that lies farther than
@@ -64,7 +68,7 @@ class Quality:
             out.append(f"coverage {r.coverage:.2f} < {self.min_coverage}")
         if r.distortion > self.max_distortion:
             out.append(f"stretch {r.distortion:.3f} > {self.max_distortion}")
-        if geodesic > self.max_geodesic:
+        if geodesic > self.max_geodesic and (self.geodesic_on_points or not points):
             out.append(f"geodesic distortion {geodesic:.3f} > {self.max_geodesic}")
         return out
 

@@ -303,3 +303,17 @@ def test_a_fit_the_score_cannot_tell_from_a_different_one_is_ambiguous():
     scores["direct"] = 1.05  # a fit far away, 5 % worse
     assert quality.failures(ok, 1.0, 0.0, rivals(fits, scores, "spectral", 1.0, 0.05))[0] \
         .startswith("ambiguous: direct")
+
+
+def test_the_geodesic_test_judges_meshes_and_on_point_clouds_only_when_asked():
+    from gencorres import config
+    from gencorres.registration.arap import ArapResult
+    from gencorres.registration.guided import Quality
+
+    ok = ArapResult(np.zeros((4, 3)), 0.0, 1.0, 0.0)
+    quality = Quality.from_config(config.resolve("quick")["stage2"])
+    assert quality.failures(ok, 1.0, 0.2) == ["geodesic distortion 0.200 > 0.1"]
+    assert quality.failures(ok, 1.0, 0.2, points=True) == []  # a cloud: off by default
+    strict = Quality.from_config(dict(config.resolve("quick")["stage2"],
+                                      geodesic_on_points=True))
+    assert strict.failures(ok, 1.0, 0.2, points=True) == ["geodesic distortion 0.200 > 0.1"]
