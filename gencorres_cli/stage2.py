@@ -498,8 +498,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     def save(r: dict, route: str):
         r["failures"] = failures(r)
         r["passed"] = not r["failures"]
-        stats = {k: v for k, v in r.items() if k != "X"} | {"route": route}
-        write_npz(fits / f"{r['name']}.npz", X=r["X"], stats=json.dumps(stats))
+        _write_fit(fits / f"{r['name']}.npz", r | {"route": route})
 
     def stopped(bar, left):
         bar.close()
@@ -576,11 +575,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         def refits():
             for n, p in jobs:
                 if kept(n, p).is_file():
-                    with np.load(kept(n, p)) as f:
-                        yield json.loads(str(f["stats"])) | {"X": f["X"]}
+                    yield _read_fit(kept(n, p))
             for r in run_jobs([j for j in jobs if not kept(*j).is_file()], "fallback paths"):
-                write_npz(kept(r["name"], r["parent"]), X=r["X"],
-                          stats=json.dumps({k: v for k, v in r.items() if k != "X"}))
+                _write_fit(kept(r["name"], r["parent"]), r)
                 yield r
 
         results = {}  # name -> the best refit (the lowest score of its kept hypothesis;
@@ -645,9 +642,21 @@ def _as_result(r: dict):
     return ArapResult(r["X"], r["residual"], r["coverage"], r["distortion"])
 
 
+def _write_fit(path, r: dict) -> None:
+    """A fit as stage II keeps it: its vertices X and every other entry of ``r`` (JSON)."""
+    write_npz(path, X=r["X"], stats=json.dumps({k: v for k, v in r.items() if k != "X"}))
+
+
 def _stats(path) -> dict:
+    """The entries of a kept fit but its vertices."""
     with np.load(path) as f:
         return json.loads(str(f["stats"]))
+
+
+def _read_fit(path) -> dict:
+    """A kept fit whole, as ``_write_fit`` wrote it."""
+    with np.load(path) as f:
+        return json.loads(str(f["stats"])) | {"X": f["X"]}
 
 
 def write_outputs(run: Run, names, V, F, stats) -> dict:

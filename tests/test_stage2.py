@@ -306,7 +306,6 @@ def test_a_fit_the_score_cannot_tell_from_a_different_one_is_ambiguous():
 
 
 def test_the_geodesic_test_judges_meshes_and_on_point_clouds_only_when_asked():
-    from gencorres import config
     from gencorres.registration.arap import ArapResult
     from gencorres.registration.guided import Quality
 
