@@ -441,7 +441,9 @@ def interpolate(run_dir, a, b, steps, out, grid, device):
 @run_argument
 @click.option("--template", "template_file", type=click.Path(exists=True, dir_okay=False,
                                                               path_type=Path),
-              help="Template mesh [default: the input nearest the medoid of the latents].")
+              help="Template mesh, in any orientation and size (placed on the inputs' "
+                   "reference like an input) [default: the cleanest input near the "
+                   "medoid of the latents].")
 @click.option("--workers", type=click.IntRange(1), default=None,
               help="Parallel shape fits [default: the number of cores].")
 @click.option("--steps", type=click.IntRange(0), default=None,
@@ -501,7 +503,9 @@ def refine(run_dir, resume, force, device):
 @_config_option
 @click.option("--template", "template_file", type=click.Path(exists=True, dir_okay=False,
                                                              path_type=Path),
-              help="Template mesh [default: the input nearest the medoid of the latents].")
+              help="Template mesh, in any orientation and size (placed on the inputs' "
+                   "reference like an input) [default: the cleanest input near the "
+                   "medoid of the latents].")
 @click.option("--resume", is_flag=True, help="Continue a stage that was cut off from its last "
                                              "checkpoint (harmless on a new run).")
 @click.option("--force", is_flag=True, help="Start the run over (deletes only what gencorres "

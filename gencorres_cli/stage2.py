@@ -331,10 +331,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     norm, norms = run.normalization(), run.normalizations()  # the run's frame; each shape's
     tried = []
     if template_file is not None:
-        shape = read_shape(template_file)
-        if shape.F is None:
-            raise GencorresError(f"{template_file}: the template must be a mesh")
-        V, F = norm.to_unit(shape.V), shape.F
+        V, F, norm = template_from_file(run, template_file)
         z = encode_points(model, V, c["enc_points"], dev)
         source = str(template_file)
     else:
@@ -407,6 +404,21 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     write_json(st / "template.json", {"source": source, "vertices": int(len(V)),
                                       "faces": int(len(F)), "candidates": tried})
     return {"V": V, "F": F, "z": z, "source": source}
+
+
+def template_from_file(run: Run, path):
+    """A template file (``fit --template``) in the generators' frame, found as an input's
+    would be (``prealign.frame_for``): centred, scaled like the inputs and, where the run
+    turned its inputs onto one reference, turned onto it too, so that the file may come in
+    any orientation and size. -> (V (n, 3) normalized frame, F (m, 3), its Normalization)."""
+    from gencorres import config as config_mod
+    from gencorres import prealign
+
+    shape = read_shape(path)
+    if shape.F is None:
+        raise GencorresError(f"{path}: the template must be a mesh (this file has no faces)")
+    norm = prealign.frame_for(run, shape, config_mod.for_run(run))
+    return norm.to_unit(shape.V), shape.F, norm
 
 
 def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev):

@@ -139,3 +139,32 @@ def test_point_clouds_keep_their_orientation_unless_asked(synth_set, with_normal
     C = f[info["reference"]][2]  # the reference's principal frame, which every shape shares
     assert np.allclose(f[2][2], C)
     assert 2 not in info["placed"]
+
+
+def test_a_template_file_in_any_orientation_is_turned_onto_the_reference(synth_set, tmp_path):
+    """`fit --template FILE`: the file is placed as an input would be, so a turned, scaled and
+    shifted copy of an input lands where that input lies in the generators' frame."""
+    from gencorres import config, prealign
+    from gencorres.io import write_off
+    from gencorres.run import Run
+    from gencorres.stage2 import template_from_file
+
+    shapes, _ = _bodies(synth_set, 4)
+    run = Run(tmp_path / "run")
+    run.initialize(shapes)
+    cfg = config.resolve("tiny")
+    cfg["align"]["max_vertices"] = 1500
+    (tmp_path / "run" / "config.toml").write_text(config.to_toml(cfg))
+    prealign.ensure(run, cfg)
+    s = shapes[2]
+    q = Rotation.from_euler("xyz", [70, -140, 25], degrees=True).as_matrix()
+    write_off(tmp_path / "turned.off", 1.7 * s.V @ q.T + np.array([3.0, -1.0, 0.5]), s.F)
+    V, F, norm = template_from_file(run, tmp_path / "turned.off")
+    U = run.normalization(s.name).to_unit(s.V)  # the input itself, as stage I saw it
+    assert np.array_equal(F, s.F)
+    assert np.sqrt(((V - U) ** 2).sum(1).mean()) < 0.02
+    back = norm.to_input(V)  # the template's own frame round-trips to the file
+    assert np.allclose(back, 1.7 * s.V @ q.T + np.array([3.0, -1.0, 0.5]), atol=1e-6)
+    with pytest.raises(Exception, match="must be a mesh"):
+        np.savetxt(tmp_path / "cloud.xyz", s.V)
+        template_from_file(run, tmp_path / "cloud.xyz")
