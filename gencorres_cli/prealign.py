@@ -21,18 +21,21 @@ import time
 import numpy as np
 
 from gencorres import progress
-from gencorres.io import Normalization, estimate_normals
+from gencorres.io import Normalization, Shape, estimate_normals
 
 log = logging.getLogger("gencorres")
 
 
-def shape_tuple(s, rotate_points: bool) -> tuple:
+def shape_tuple(s, rotate_points: bool, as_points: bool = False) -> tuple:
     """(V, F, N) for registration/align.frames. A point cloud that may turn is seen through
     a Poisson mesh of its points (models/meshing.cloud_mesh: normals given, or estimated
     and signed from outside by geometry/points.py; outliers left out): the mesh's
     intrinsic map and orientation test place it as a mesh is placed, where the point
     cloud's own Laplacian is too rough to (measured in docs/benchmarks.md, "Point clouds:
-    normals oriented from the outside")."""
+    normals oriented from the outside"). ``as_points``: a mesh seen as the point cloud of
+    its vertices (no normals), so that it is placed as the clouds it is aligned with are."""
+    if as_points and rotate_points and s.F is not None:
+        s = Shape(s.name, s.path, s.V)
     if s.F is not None or not rotate_points:
         return s.V, s.F, None
     from gencorres.models.meshing import cloud_mesh
@@ -64,16 +67,25 @@ def ensure(run, cfg: dict) -> dict | None:
                      + (", turned onto one reference" if rotate else "")
                      + (", each scaled to the same area" if a["rescale"] else ""))
     turnable = [s.F is not None or a["points"] for s in shapes]
-    meshed = [s.F is None and bool(a["points"]) for s in shapes]  # a Poisson mesh each
+    # where the inputs are point clouds, the augmentation meshes are aligned as point
+    # clouds too, onto an input: a mesh and a cloud's Poisson mesh give no intrinsic map
+    # to place one on the other by (an augmentation mesh as the reference left 8 of 12
+    # clouds 55-165 degrees off; docs/benchmarks.md, "Point clouds with augmentation")
+    n_in = len(run.names())
+    clouds = bool(a["points"]) and any(s.F is None for s in shapes[:n_in])
+    as_points = [clouds and i >= n_in for i in range(len(shapes))]
+    meshed = [(s.F is None or p) and bool(a["points"]) for s, p in
+              zip(shapes, as_points, strict=True)]  # a Poisson mesh each
     with progress.bar((len(shapes) + sum(turnable) if rotate else 0) + sum(meshed), "align",
                       unit="step") as bar:
         seen = []
-        for s, m in zip(shapes, meshed, strict=True):
-            seen.append(shape_tuple(s, a["points"]))
+        for s, m, p in zip(shapes, meshed, as_points, strict=True):
+            seen.append(shape_tuple(s, a["points"], p))
             bar.update(int(m))
         found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
-                                  progress=bar.update)
+                                  progress=bar.update,
+                                  may_lead=[not p for p in as_points] if clouds else None)
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),

@@ -282,7 +282,7 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
-           progress=None) -> tuple[list, dict]:
+           progress=None, may_lead: list | None = None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -290,7 +290,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     the origin in its principal frame (``canonical``). ``rotate`` False keeps every R the
     identity; ``turnable[i]`` False gives shape i the reference's frame turn only (it keeps
     its input orientation relative to the reference's); ``rescale`` False gives all shapes
-    the same scale (their median size). ``progress(n)`` is called as work is done."""
+    the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
+    reference (default: any may). ``progress(n)`` is called as work is done."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -314,8 +315,9 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
                 progress(1)
     ok = [i for i, b in enumerate(bases) if b is not None]
     if len(ok) > 1:
-        r = ok[reference([spectrum(bases[i]) for i in ok],
-                         [shapes[i][1] is not None for i in ok])]
+        lead = [i for i in ok if may_lead is None or may_lead[i]] or ok
+        r = lead[reference([spectrum(bases[i]) for i in lead],
+                           [shapes[i][1] is not None for i in lead])]
         A = light[r]
         sym_A = mirror_map(A, bases[r])
         info["reference"] = r

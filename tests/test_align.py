@@ -168,3 +168,37 @@ def test_a_template_file_in_any_orientation_is_turned_onto_the_reference(synth_s
     with pytest.raises(Exception, match="must be a mesh"):
         np.savetxt(tmp_path / "cloud.xyz", s.V)
         template_from_file(run, tmp_path / "cloud.xyz")
+
+
+def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_set,
+                                                                          tmp_path):
+    """A collection of point clouds with `--augment` meshes: the reference is one of the
+    inputs and the meshes are aligned through the Poisson meshes of their vertices, as the
+    clouds are (a mesh as the reference misplaced most clouds)."""
+    from gencorres import config, prealign
+    from gencorres.run import Run
+
+    shapes, _ = _bodies(synth_set, 5)
+    for s in shapes[:3]:
+        np.savetxt(tmp_path / f"{s.name}.xyz", s.V)
+    clouds = [read_shape(tmp_path / f"{s.name}.xyz") for s in shapes[:3]]
+    run = Run(tmp_path / "run")
+    run.initialize(clouds)
+    run.set_augment([read_shape(s.path, f"aug_{k}") for k, s in enumerate(shapes[3:])], {})
+    cfg = config.resolve("tiny")
+    cfg["align"]["max_vertices"] = 1500
+    (tmp_path / "run" / "config.toml").write_text(config.to_toml(cfg))
+    seen = []
+    real = prealign.shape_tuple
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(prealign, "shape_tuple",
+                   lambda s, r, p=False: seen.append((s.name, p)) or real(s, r, p))
+    try:
+        record = prealign.ensure(run, cfg)
+    finally:
+        monkey.undo()
+    assert record["reference"] in {s.name for s in clouds}
+    assert dict(seen) == {**{s.name: False for s in clouds}, "aug_0": True, "aug_1": True}
+    V, F, _ = real(shapes[3], True, True)  # a mesh seen as a cloud: a Poisson mesh
+    assert F is not None and len(V) != len(shapes[3].V)
+    assert set(run.normalizations()) == {s.name for s in clouds} | {"aug_0", "aug_1"}
