@@ -47,6 +47,13 @@ def shape_tuple(s, rotate_points: bool, as_points: bool = False) -> tuple:
     return mesh[0], mesh[1], None
 
 
+def of_clouds(info: dict, a: dict) -> bool:
+    """Whether a run (its inputs.json ``info``, its [align] section ``a``) aligns point
+    clouds: then every mesh it places (augmentation, a template file, a new shape for
+    ``match``) is seen as the point cloud of its vertices, and the reference is an input."""
+    return bool(a["points"]) and any(e.get("kind") == "points" for e in info["shapes"])
+
+
 def ensure(run, cfg: dict) -> dict | None:
     """Compute and record the frames once, before stage I; None where they exist already
     or stage I has started without them (its samples are in the collection's frame)."""
@@ -72,7 +79,7 @@ def ensure(run, cfg: dict) -> dict | None:
     # to place one on the other by (an augmentation mesh as the reference left 8 of 12
     # clouds 55-165 degrees off; docs/benchmarks.md, "Point clouds with augmentation")
     n_in = len(run.names())
-    clouds = bool(a["points"]) and any(s.F is None for s in shapes[:n_in])
+    clouds = of_clouds(info, a)
     as_points = [clouds and i >= n_in for i in range(len(shapes))]
     meshed = [(s.F is None or p) and bool(a["points"]) for s, p in
               zip(shapes, as_points, strict=True)]  # a Poisson mesh each
@@ -116,7 +123,7 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
     V, F, N = shape_tuple(ref, a["points"])
     A = align.lighten(V, F, N, a["max_vertices"])
     g = ref_frame.scale / A.s  # the collection's scale, in the reference's sizes
-    V, F, N = shape_tuple(shape, a["points"])
+    V, F, N = shape_tuple(shape, a["points"], of_clouds(info, a))
     B = align.lighten(V, F, N, a["max_vertices"])
     if not how.get("rescale", True):  # every frame has the reference's scale
         B = align.Light(B.V * B.s / A.s, B.F, B.c, A.s, B.N)
