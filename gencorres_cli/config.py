@@ -83,9 +83,12 @@ _STAGE2 = {
     # quality test: geodesic distortion of the fit's map template -> input (sees a part of
     # the template on the wrong part of the input; geometry/geodesic.isometry_distortion)
     "max_geodesic": 0.10,
-    # ... and on point clouds (their kNN-graph geodesics), where it named right fits and
-    # missed wrong ones in every run measured (docs/benchmarks.md, "Point clouds: geodesic
-    # quality tests that do not work"): off, the ambiguity test below judges them
+    # ... and on point clouds (their kNN-graph geodesics run higher: at 0.10 it named right
+    # clouds, 0.11-0.14), a limit of their own: right clouds measured at 0.05-0.16, wrong
+    # ones at 0.16-0.17, one of them passed in silence without it (docs/benchmarks.md,
+    # "Point clouds with augmentation"); geodesic_on_points = true holds clouds to
+    # max_geodesic instead
+    "max_geodesic_points": 0.15,
     "geodesic_on_points": False,
     # quality test: a fit is in doubt where another hypothesis scores within this share of
     # it (a rigid restart's score counted with the turn margin) yet lies `ambiguous_apart`

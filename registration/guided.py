@@ -38,19 +38,21 @@ class Quality:
     ambiguous_margin: float = 0.10
     ambiguous_apart: float = 0.05
     geodesic_on_points: bool = False
+    max_geodesic_points: float = 0.15
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Quality":
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
                    cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
-                   cfg["geodesic_on_points"])
+                   cfg["geodesic_on_points"], cfg.get("max_geodesic_points", 0.15))
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None, points: bool = False) -> list[str]:
         """What the fit fails, in words ([] when it passes). ``points``: the target is a
-        point cloud, whose geodesic distortion is judged only with ``geodesic_on_points``
-        (on clouds it did not tell right fits from wrong ones). ``rivals``: the other
+        point cloud, whose geodesic distortion (on its kNN graph, which runs higher) is held
+        to ``max_geodesic_points`` instead, or to ``max_geodesic`` with
+        ``geodesic_on_points`` (at 0.10 it named right clouds). ``rivals``: the other
         hypotheses as stage II's ``carry`` reports them ({"hypothesis", "margin": how much
         worse its score is, as a share, "apart": its mean distance from the kept fit, in
         sqrt(area) of the template}); one within ``ambiguous_margin`` that lies farther than
@@ -68,8 +70,10 @@ class Quality:
             out.append(f"coverage {r.coverage:.2f} < {self.min_coverage}")
         if r.distortion > self.max_distortion:
             out.append(f"stretch {r.distortion:.3f} > {self.max_distortion}")
-        if geodesic > self.max_geodesic and (self.geodesic_on_points or not points):
-            out.append(f"geodesic distortion {geodesic:.3f} > {self.max_geodesic}")
+        limit = self.max_geodesic if self.geodesic_on_points or not points \
+            else self.max_geodesic_points
+        if geodesic > limit:
+            out.append(f"geodesic distortion {geodesic:.3f} > {limit}")
         return out
 
 

@@ -305,14 +305,16 @@ def test_a_fit_the_score_cannot_tell_from_a_different_one_is_ambiguous():
         .startswith("ambiguous: direct")
 
 
-def test_the_geodesic_test_judges_meshes_and_on_point_clouds_only_when_asked():
+def test_the_geodesic_test_holds_point_clouds_to_their_own_limit():
     from gencorres.registration.arap import ArapResult
     from gencorres.registration.guided import Quality
 
     ok = ArapResult(np.zeros((4, 3)), 0.0, 1.0, 0.0)
     quality = Quality.from_config(config.resolve("quick")["stage2"])
     assert quality.failures(ok, 1.0, 0.2) == ["geodesic distortion 0.200 > 0.1"]
-    assert quality.failures(ok, 1.0, 0.2, points=True) == []  # a cloud: off by default
+    # a cloud: its own, higher limit (kNN-graph geodesics), unless held to the meshes'
+    assert quality.failures(ok, 1.0, 0.12, points=True) == []
+    assert quality.failures(ok, 1.0, 0.17, points=True) == ["geodesic distortion 0.170 > 0.15"]
     strict = Quality.from_config(dict(config.resolve("quick")["stage2"],
                                       geodesic_on_points=True))
     assert strict.failures(ok, 1.0, 0.2, points=True) == ["geodesic distortion 0.200 > 0.1"]
