@@ -45,7 +45,7 @@ class Quality:
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
                    cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
-                   cfg["geodesic_on_points"], cfg.get("max_geodesic_points", 0.15))
+                   cfg["geodesic_on_points"], cfg["max_geodesic_points"])
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None, points: bool = False) -> list[str]:
