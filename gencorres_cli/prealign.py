@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from gencorres import progress
-from gencorres.io import Normalization, Shape, estimate_normals
+from gencorres.io import Normalization, estimate_normals
 
 log = logging.getLogger("gencorres")
 
@@ -34,17 +34,21 @@ def shape_tuple(s, rotate_points: bool, as_points: bool = False) -> tuple:
     cloud's own Laplacian is too rough to (measured in docs/benchmarks.md, "Point clouds:
     normals oriented from the outside"). ``as_points``: a mesh seen as the point cloud of
     its vertices (no normals), so that it is placed as the clouds it is aligned with are."""
-    if as_points and rotate_points and s.F is not None:
-        s = Shape(s.name, s.path, s.V)
-    if s.F is not None or not rotate_points:
+    if not through_poisson(s, rotate_points, as_points):
         return s.V, s.F, None
     from gencorres.models.meshing import cloud_mesh
 
-    N = s.N if s.N is not None else estimate_normals(s.V)
+    N = s.N if s.F is None and s.N is not None else estimate_normals(s.V)
     mesh = cloud_mesh(s.V, N)
     if mesh is None:
         return s.V, None, N
     return mesh[0], mesh[1], None
+
+
+def through_poisson(s, rotate_points: bool, as_points: bool = False) -> bool:
+    """Whether ``shape_tuple`` sees shape ``s`` through a Poisson mesh of its points: a
+    point cloud that may turn, or a mesh seen ``as_points``."""
+    return rotate_points and (s.F is None or as_points)
 
 
 def of_clouds(info: dict, a: dict) -> bool:
@@ -81,8 +85,8 @@ def ensure(run, cfg: dict) -> dict | None:
     n_in = len(run.names())
     clouds = of_clouds(info, a)
     as_points = [clouds and i >= n_in for i in range(len(shapes))]
-    meshed = [(s.F is None or p) and bool(a["points"]) for s, p in
-              zip(shapes, as_points, strict=True)]  # a Poisson mesh each
+    meshed = [through_poisson(s, bool(a["points"]), p)
+              for s, p in zip(shapes, as_points, strict=True)]
     with progress.bar((len(shapes) + sum(turnable) if rotate else 0) + sum(meshed), "align",
                       unit="step") as bar:
         seen = []

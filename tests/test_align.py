@@ -171,7 +171,8 @@ def test_a_template_file_in_any_orientation_is_turned_onto_the_reference(synth_s
 
 
 def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_set,
-                                                                          tmp_path):
+                                                                          tmp_path,
+                                                                          monkeypatch):
     """A collection of point clouds with `--augment` meshes: the reference is one of the
     inputs and the meshes are aligned through the Poisson meshes of their vertices, as the
     clouds are (a mesh as the reference misplaced most clouds)."""
@@ -190,13 +191,10 @@ def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_
     (tmp_path / "run" / "config.toml").write_text(config.to_toml(cfg))
     seen = []
     real = prealign.shape_tuple
-    monkey = pytest.MonkeyPatch()
-    monkey.setattr(prealign, "shape_tuple",
-                   lambda s, r, p=False: seen.append((s.name, p)) or real(s, r, p))
-    try:
-        record = prealign.ensure(run, cfg)
-    finally:
-        monkey.undo()
+    monkeypatch.setattr(prealign, "shape_tuple",
+                        lambda s, r, p=False: seen.append((s.name, p)) or real(s, r, p))
+    record = prealign.ensure(run, cfg)
+    monkeypatch.undo()
     assert record["reference"] in {s.name for s in clouds}
     assert dict(seen) == {**{s.name: False for s in clouds}, "aug_0": True, "aug_1": True}
     V, F, _ = real(shapes[3], True, True)  # a mesh seen as a cloud: a Poisson mesh
