@@ -259,16 +259,32 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
     return V, F
 
 
-def inliers(P: np.ndarray, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
-    """The points of a cloud P (p, 3) that are not statistical outliers (Open3D: mean
-    distance to the ``neighbours`` nearest within ``std_ratio`` standard deviations of
-    the cloud's): (q,) indices into P. Stray points of a scan would grow blobs on a Poisson
-    surface."""
-    import open3d as o3d
+def inliers(P: np.ndarray, neighbours: int = 20, ratio: float = 3.0, spacing: int = 4,
+            spread: float = 10.0) -> np.ndarray:
+    """The points of a cloud P (p, 3) that are not outliers: (q,) indices into P. Stray
+    points of a scan would grow blobs on a Poisson surface.
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
-    _, keep = pc.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
-    return np.asarray(keep, dtype=np.int64)
+    A point is an outlier where its spacing r_i (the mean distance to its ``spacing``
+    nearest others) is more than ``ratio`` times the median r_j of its ``neighbours``
+    nearest (a stray beside a surface), or more than ``spread`` times the cloud's median
+    spacing (strays far from the surface, whose nearest are other strays). A body's
+    vertices are sampled unevenly, denser at the face and hands: their r_i reach 6-8.5x
+    the median and 1.5x the local one (measured on the hard synthetic set as clouds of 2k,
+    5k and 50k points); outliers spread through the bounding box, 14-24x the median.
+    (Open3D's statistical filter, r_i against the mean and standard deviation of all,
+    dropped 5 % of those clean points, whole patches of the torso and legs where the
+    sampling is sparse, and the Poisson surface fell apart into 4-9 pieces of which the
+    largest kept 45-60 % of the body.)"""
+    from gencorres.geometry.nearest import Nearest
+
+    P = np.asarray(P, dtype=np.float64)
+    k = int(min(neighbours, len(P) - 1))
+    if k < 2:
+        return np.arange(len(P), dtype=np.int64)
+    nb, d = Nearest(P).knn(P, k + 1)  # (p, k + 1), the point itself first
+    r = d[:, 1:1 + spacing].mean(1)  # (p,)
+    local = np.median(r[nb[:, 1:]], axis=1)  # (p,) the neighbours' own spacing
+    return np.flatnonzero((r <= ratio * local) & (r <= spread * np.median(r))).astype(np.int64)
 
 
 def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):

@@ -178,3 +178,33 @@ def test_a_point_clouds_mesh_leaves_out_stray_points_and_is_reproducible():
     M1, M2 = cloud_mesh(P), cloud_mesh(P)
     assert abs(surface_area(*M1) / (4 * np.pi) - 1.0) < 0.05
     assert np.array_equal(M1[0], M2[0]) and np.array_equal(M1[1], M2[1])
+
+
+def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays():
+    """models/meshing.inliers tests each point against its local spacing: on a sphere
+    sampled 11x denser at one pole than at the other (a body's vertices are denser at the
+    face and hands) every surface point stays (Open3D's statistical filter dropped 2 %,
+    all at the sparse pole), strays beside the surface and strays far off in the box go,
+    and the Poisson mesh has the sphere's area. (The normals are given: signing estimated
+    ones from outside fails at such a sparse pole, where the offset sheet has holes: noted
+    in docs/benchmarks.md.)"""
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.models.meshing import cloud_mesh, inliers
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(40000, 3))
+    X /= np.linalg.norm(X, axis=1, keepdims=True)
+    density = np.exp(1.2 * (X[:, 2] - 1.0))  # 1 at the north pole, e^-2.4 at the south
+    P = X[rng.random(len(X)) < density][:4000]  # (4000, 3)
+    near = rng.normal(size=(80, 3))
+    near = 1.3 * near / np.linalg.norm(near, axis=1, keepdims=True)
+    far = rng.uniform(-3.0, 3.0, size=(400, 3))
+    far = far[np.linalg.norm(far, axis=1) > 1.6][:80]
+    Q = np.vstack([P, near, far])
+    keep = inliers(Q)
+    assert (keep < len(P)).sum() == len(P)
+    assert (keep >= len(P) + len(near)).sum() == 0
+    assert (keep >= len(P)).sum() <= 0.2 * len(near)
+    N = np.vstack([P, rng.normal(size=(len(near) + len(far), 3))])  # strays: any normal
+    V, F = cloud_mesh(Q, N / np.linalg.norm(N, axis=1, keepdims=True))
+    assert abs(surface_area(V, F) / (4 * np.pi) - 1.0) < 0.05
