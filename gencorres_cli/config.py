@@ -115,6 +115,10 @@ _STAGE2 = {
 
 _STAGE3_QUICK = {
     "latent": 32,  # auto-decoder code dimension
+    # the inputs' codes: 'free' (an auto-decoder's, started at the PCA of the stage II
+    # results and learned) or 'encoder' (stage I's encoder codes mu_i = h^psi(S_i), held
+    # fixed, as in the paper; `latent` is then stage I's)
+    "codes": "free",
     "width": 32,  # Chebyshev channels (coarse to fine: 2w, w, w, w/2)
     "levels": 4,  # coarser levels of the template (the paper: 4)
     "regress_epochs": 100,  # regression onto the stage II results (the paper's init)

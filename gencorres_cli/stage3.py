@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from gencorres import distributed, progress, training
+from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
 from gencorres.io import read_shape, write_map, write_ply
@@ -99,10 +100,24 @@ def _r_d_between(gen, Z, a, b, t, L_acap: list, c: dict, dirs):
     return r_d(gen, z, gen(z), L, c["n_dirs"], c["fd_step"], c["norm"], directions=dirs)
 
 
+def encoder_codes(run: Run, names: list) -> np.ndarray:
+    """The stage I encoder's codes mu_i = h^psi(S_i) of the inputs ``names``: (S, d)."""
+    with np.load(run.stage(1) / "latents.npz") as z:
+        every, mu = [str(x) for x in z["names"]], z["mu"]
+    return np.stack([mu[every.index(n)] for n in names]).astype(np.float64)
+
+
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
     from gencorres.geometry.nearest import Nearest
-    from gencorres.models.mesh_generator import MeshGenerator, chamfer, generate_all, pca_init, r_d
+    from gencorres.models.mesh_generator import (
+        MeshGenerator,
+        chamfer,
+        codes_init,
+        generate_all,
+        pca_init,
+        r_d,
+    )
 
     c = cfg["stage3"]
     st = run.stage(3)
@@ -110,11 +125,20 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     names, X_init, P, V, F = _inputs(run)
     S = len(names)
     h = hierarchy(run, V, F, c["levels"])
-    Z0, mean, basis = pca_init(X_init, c["latent"])
+    if c["codes"] not in ("free", "encoder"):
+        raise GencorresError(f"[stage3] codes = {c['codes']!r}: choose 'free' or 'encoder'")
+    tied = c["codes"] == "encoder"
+    if tied:  # the inputs' own codes from stage I's encoder, held fixed
+        Z0, mean, basis = codes_init(X_init, encoder_codes(run, names))
+        c = dict(c, latent=int(Z0.shape[1]))  # the generator is built (and loaded) with it
+    else:
+        Z0, mean, basis = pca_init(X_init, c["latent"])
     gen = MeshGenerator(h, c["latent"], channels(c), mean, basis).to(dev)
-    Z = torch.nn.Parameter(torch.as_tensor(Z0, device=dev))
-    opt = torch.optim.Adam([{"params": gen.parameters(), "lr": c["lr"]},
-                            {"params": [Z], "lr": c["latent_lr"]}])
+    Z = torch.nn.Parameter(torch.as_tensor(Z0, device=dev), requires_grad=not tied)
+    groups = [{"params": gen.parameters(), "lr": c["lr"]}]
+    if not tied:
+        groups.append({"params": [Z], "lr": c["latent_lr"]})
+    opt = torch.optim.Adam(groups)
     epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
     if resume and ckpt_path.exists():
         state = training.load_checkpoint(ckpt_path, dev, rng, tgen)

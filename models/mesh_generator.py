@@ -217,6 +217,23 @@ def pca_init(X: np.ndarray, d: int):
     return Z, mean.astype(np.float32), basis
 
 
+def codes_init(X: np.ndarray, M: np.ndarray):
+    """The start from given codes M (S, d) of the stage II results X (S, n, 3) (the
+    implicit generator's encoder codes mu_i = h^psi(S_i), so that the mesh generator's
+    m(z_i) sits at the input's own latent, as in the paper's stage III): codes Z (S, d) =
+    M centred and scaled to unit mean variance per coordinate, the mean shape (n, 3), and
+    the least-norm basis (d, n, 3) with mean + Z @ basis = X (exact where the centred codes
+    have rank S - 1, as S codes in d >= S dimensions generically do)."""
+    S, n, _ = X.shape
+    mean = X.mean(axis=0)
+    Zc = M - M.mean(axis=0)
+    Z = (Zc / max(float(np.sqrt((Zc ** 2).mean())), 1e-12)).astype(np.float64)  # (S, d)
+    A = (X - mean).reshape(S, -1)  # (S, 3n)
+    basis = np.linalg.lstsq(Z, A, rcond=None)[0]  # (d, 3n), least norm
+    return (Z.astype(np.float32), mean.astype(np.float32),
+            basis.reshape(-1, n, 3).astype(np.float32))
+
+
 # ----------------------------------------------------------------------------- losses
 
 def chamfer(Y: torch.Tensor, P: torch.Tensor, nearest_P, normals_Y=None) -> torch.Tensor:

@@ -45,6 +45,34 @@ def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
     assert (fitted / "stage3" / "generator.pt").stat().st_mtime_ns == before
 
 
+def test_stage3_tied_to_the_encoders_codes_keeps_them(fitted, tmp_path):
+    """[stage3] codes = "encoder": the mesh generator is trained at the inputs' own stage I
+    codes (centred and scaled), which stay fixed, and a run loads it with that latent."""
+    import torch
+
+    from gencorres import config, stage3
+    from gencorres.models.mesh_generator import codes_init
+    from gencorres.run import Run
+
+    run = Run(shutil.copytree(fitted, tmp_path / "run"))
+    shutil.rmtree(run.stage(3))
+    cfg = config.for_run(run)
+    cfg["stage3"] = dict(cfg["stage3"], codes="encoder")
+    stage3.refine(run, cfg)
+    gen, names, Z, _, c = stage3.load_generator(run)
+    mu = stage3.encoder_codes(run, names)
+    X = np.stack([np.load(run.stage(2) / "fits" / f"{n}.npz")["X"] for n in names])
+    assert Z.shape == mu.shape and c["latent"] == mu.shape[1]
+    assert np.allclose(Z.cpu().numpy(), codes_init(X, mu)[0], atol=1e-6)
+    with torch.no_grad():
+        Y = gen(Z).cpu().numpy()
+    assert np.sqrt(((Y - X) ** 2).sum(-1).mean()) < 0.05  # near the fits (unit frame)
+    cfg["stage3"]["codes"] = "learned"
+    shutil.rmtree(run.stage(3))
+    with pytest.raises(Exception, match="choose 'free' or 'encoder'"):
+        stage3.refine(run, cfg)
+
+
 def test_fit_refuses_another_configuration(fitted, synth_set):
     res = CliRunner().invoke(cli, ["fit", str(synth_set / "off"), "--out", str(fitted),
                                    "--profile", "quick"])

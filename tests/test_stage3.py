@@ -13,6 +13,7 @@ from gencorres.models.mesh_generator import (
     MeshGenerator,
     build_hierarchy,
     chamfer,
+    codes_init,
     hierarchy_arrays,
     load_hierarchy,
     pca_init,
@@ -83,6 +84,21 @@ def test_pca_start_reproduces_the_targets():
     with torch.no_grad():
         Y = gen(torch.as_tensor(Z)).numpy()
     assert np.abs(Y - X).max() < 0.02  # the convolution head starts near zero
+
+
+def test_the_start_from_given_codes_reproduces_the_targets_at_those_codes():
+    """models/mesh_generator.codes_init (stage III's codes tied to stage I's encoder): the
+    linear part alone maps each given code, centred and scaled, to its target."""
+    V, _ = sphere(resolution=16)
+    rng = np.random.default_rng(2)
+    X = np.stack([V * rng.uniform(0.8, 1.2, 3) for _ in range(5)])  # (5, n, 3)
+    M = rng.normal(3.0, 0.1, size=(5, 8))  # codes off the origin and small, as mu are
+    Z, mean, basis = codes_init(X, M)
+    assert Z.shape == (5, 8) and np.allclose(Z.mean(0), 0, atol=1e-6)
+    assert np.isclose((Z ** 2).mean(), 1.0, atol=1e-5)
+    Zc = M - M.mean(0)
+    assert np.allclose(Z, Zc / np.sqrt((Zc ** 2).mean()), atol=1e-5)  # the codes, not others
+    assert np.allclose(mean + np.einsum("sd,dnc->snc", Z, basis), X, atol=1e-4)
 
 
 def test_chamfer_is_zero_on_identical_sets_and_carries_gradients():
