@@ -117,7 +117,9 @@ _STAGE3_QUICK = {
     "latent": 32,  # auto-decoder code dimension
     # the inputs' codes: 'free' (an auto-decoder's, started at the PCA of the stage II
     # results and learned) or 'encoder' (stage I's encoder codes mu_i = h^psi(S_i), held
-    # fixed, as in the paper; `latent` is then stage I's)
+    # fixed, as in the paper; `latent` is then stage I's). 'encoder' on hardB: generator's
+    # maps 2.44 -> 3.73, final 1.79 -> 1.78 (docs/benchmarks.md, "Stage III tied to the
+    # encoder's codes")
     "codes": "free",
     "width": 32,  # Chebyshev channels (coarse to fine: 2w, w, w, w/2)
     "levels": 4,  # coarser levels of the template (the paper: 4)
