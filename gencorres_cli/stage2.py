@@ -374,7 +374,6 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                     best = (j, mesh, defects)
                     break
         i, (V, F), defects = best
-        rebuilt = i < n_in and not info["shapes"][i].get("faces")  # a cloud's Poisson mesh
         if defects[1] > 0 and i < n_in and info["shapes"][i].get("faces"):
             closed = closed_template(V, F)
             if closed is not None:
@@ -382,8 +381,9 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                          names[i], defects[1])
                 tried.append({"name": names[i], "closed": True,
                               "handles_and_holes": handles_and_holes(*closed)})
-                (V, F), defects, rebuilt = closed, handles_and_holes(*closed), True
-        if rebuilt and len(F) < cfg["template_faces"] // 2:
+                (V, F), defects = closed, handles_and_holes(*closed)
+        if i < n_in and not info["shapes"][i].get("faces") and \
+                len(F) < cfg["template_faces"] // 2:
             # a Poisson mesh at the depth sparse points support is coarser than the points
             # (3k vertices for 5k points): every map through the template would be quantized
             # to it. One Loop subdivision (smooth, so that simplification back to
@@ -428,19 +428,15 @@ def closed_template(V: np.ndarray, F: np.ndarray):
     again as the vertices, where a missing hand or foot can close), largest piece. A hole in the
     template is a hole in every fit: the parts of the other shapes there have nothing to
     map to, and the geodesics that cross it detour. A missing hand or foot comes back as a
-    smooth stump. -> (V, F), or None where Poisson gives nothing closed without adding
-    handles."""
+    smooth stump. -> (V, F), or None where Poisson gives nothing or adds handles."""
     from gencorres.models.meshing import poisson, poisson_depth
 
     used = np.unique(F)  # a scan's loose vertices (its holes' faces removed) carry no normal
     P, N = V[used], vertex_normals(V, F)[used]
-    d = poisson_depth(P)
-    g = handles_and_holes(V, F)[0]
-    for depth in (min(d + 1, 10), d):  # the finer first; a handle at one level can be
-        mesh = poisson(P, N, depth=depth, scale=1.5)  # absent at the other
-        if mesh is not None and handles_and_holes(*mesh) == (g, 0):
-            return mesh
-    return None
+    mesh = poisson(P, N, depth=min(poisson_depth(P) + 1, 10), scale=1.5)
+    if mesh is None or handles_and_holes(*mesh)[0] > handles_and_holes(V, F)[0]:
+        return None
+    return mesh
 
 
 def template_from_file(run: Run, path):
