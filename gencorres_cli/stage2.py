@@ -22,12 +22,7 @@ import numpy as np
 from gencorres import distributed, progress
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
-from gencorres.geometry.mesh import (
-    handles_and_holes,
-    mean_edge_length,
-    surface_area,
-    vertex_normals,
-)
+from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
 from gencorres.io import estimate_normals, read_shape, write_map, write_ply
 from gencorres.run import Run
 from gencorres.training import Interrupted, stop_requested
@@ -325,8 +320,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     handles and holes wins (:func:`handles_and_holes`), the nearest on a tie. A scan whose
     arm merged with its torso would carry that merge into every fit. Where no candidate
     is a clean closed surface (or the medoid is a point cloud) and the run has
-    augmentation meshes, the clean one nearest the medoid is the template instead; with
-    none, a mesh candidate's holes are closed (:func:`closed_template`).
+    augmentation meshes, the clean one nearest the medoid is the template instead.
     Written to stage2/template.npz, template.ply and template.json (its source, and
     the candidates' handles and holes)."""
     from gencorres.geometry.mesh import largest_component
@@ -374,14 +368,6 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                     best = (j, mesh, defects)
                     break
         i, (V, F), defects = best
-        if defects[1] > 0 and i < n_in and info["shapes"][i].get("faces"):
-            closed = closed_template(V, F)
-            if closed is not None:
-                log.info("template: %s's %d hole(s) closed by Poisson reconstruction",
-                         names[i], defects[1])
-                tried.append({"name": names[i], "closed": True,
-                              "handles_and_holes": handles_and_holes(*closed)})
-                (V, F), defects = closed, handles_and_holes(*closed)
         if i < n_in and not info["shapes"][i].get("faces") and \
                 len(F) < cfg["template_faces"] // 2:
             # a Poisson mesh at the depth sparse points support is coarser than the points
@@ -420,25 +406,6 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     return {"V": V, "F": F, "z": z, "source": source}
 
 
-def closed_template(V: np.ndarray, F: np.ndarray):
-    """A template candidate with holes (every scan near the medoid has some, and no clean
-    augmentation body is there to stand in), closed: screened Poisson through its own
-    vertices and vertex normals (consistent, the mesh's own, so one octree level finer than
-    for a raw cloud's estimated ones; models/meshing.poisson, in an octree half as wide
-    again as the vertices, where a missing hand or foot can close), largest piece. A hole in the
-    template is a hole in every fit: the parts of the other shapes there have nothing to
-    map to, and the geodesics that cross it detour. A missing hand or foot comes back as a
-    smooth stump. -> (V, F), or None where Poisson gives nothing or adds handles."""
-    from gencorres.models.meshing import poisson, poisson_depth
-
-    used = np.unique(F)  # a scan's loose vertices (its holes' faces removed) carry no normal
-    P, N = V[used], vertex_normals(V, F)[used]
-    mesh = poisson(P, N, depth=min(poisson_depth(P) + 1, 10), scale=1.5)
-    if mesh is None or handles_and_holes(*mesh)[0] > handles_and_holes(V, F)[0]:
-        return None
-    return mesh
-
-
 def template_from_file(run: Run, path):
     """A template file (``fit --template``) in the generators' frame, found as an input's
     would be (``prealign.frame_for``): centred, scaled like the inputs and, where the run
@@ -460,6 +427,7 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
     generator's surface at z on a fine grid. -> ((V, F) or None, (g, b))."""
     import torch
 
+    from gencorres.geometry.mesh import handles_and_holes
     from gencorres.models.meshing import extract_surface
     from gencorres.models.regularizers import decoder_as_numpy
 

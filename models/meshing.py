@@ -232,17 +232,13 @@ def poisson_depth(P: np.ndarray) -> int:
     return int(np.clip(np.floor(np.log2(extent / (2.0 * s))), 5, 10))
 
 
-def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0,
-            scale: float = 1.1):
+def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0):
     """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
     reconstruction (Open3D) at octree ``depth`` (default :func:`poisson_depth`, matched to
     the points' spacing), the ``trim`` share of vertices with the lowest sample density
     (the shell Poisson closes far from the points; it also opens holes where the samples
     are sparse, so 0 unless the points leave whole regions open) removed, largest
-    component kept. ``scale``: the octree's width over the points' extent (Open3D's; the
-    surface is cut open where it reaches the octree, so a hole at the points' outer extent,
-    a missing hand or foot, needs room to close). -> (V (v, 3), F (m, 3)), or None when
-    nothing is left."""
+    component kept. -> (V (v, 3), F (m, 3)), or None when nothing is left."""
     import open3d as o3d
 
     if depth is None:
@@ -252,7 +248,7 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
     # one thread: Open3D's threaded solve differs from run to run in the last digits, and
     # an intrinsic map on the mesh (the alignment's) can turn on them; no slower at 5k points
     mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=depth, scale=scale, n_threads=1)
+        pc, depth=depth, n_threads=1)
     density = np.asarray(density)
     if trim > 0 and len(density):
         mesh.remove_vertices_by_mask(density < np.quantile(density, trim))

@@ -318,24 +318,3 @@ def test_the_geodesic_test_holds_point_clouds_to_their_own_limit():
     strict = Quality.from_config(dict(config.resolve("quick")["stage2"],
                                       geodesic_on_points=True))
     assert strict.failures(ok, 1.0, 0.2, points=True) == ["geodesic distortion 0.200 > 0.1"]
-
-
-def test_a_template_with_holes_is_closed_and_keeps_its_surface():
-    """stage2.closed_template: a sphere with three holes cut out (their faces removed, the
-    vertices left loose, as the holes condition leaves them) comes back closed, (0, 0),
-    with the sphere's area and on its surface."""
-    from conftest import sphere
-
-    from gencorres.geometry.mesh import handles_and_holes, surface_area
-    from gencorres.stage2 import closed_template
-
-    V, F = sphere(resolution=40)
-    keep = np.ones(len(F), bool)
-    for c in ([1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]):
-        keep &= np.linalg.norm(V[F].mean(1) - np.array(c), axis=1) > 0.3
-    F_holes = F[keep]
-    assert handles_and_holes(V, F_holes) == (0, 3)
-    Vc, Fc = closed_template(V, F_holes)
-    assert handles_and_holes(Vc, Fc) == (0, 0)
-    assert abs(surface_area(Vc, Fc) / (4 * np.pi) - 1.0) < 0.05
-    assert np.abs(np.linalg.norm(Vc, axis=1) - 1.0).max() < 0.05
