@@ -284,7 +284,11 @@ def inliers(P: np.ndarray, neighbours: int = 20, ratio: float = 3.0, spacing: in
     nb, d = Nearest(P).knn(P, k + 1)  # (p, k + 1), the point itself first
     r = d[:, 1:1 + spacing].mean(1)  # (p,)
     local = np.median(r[nb[:, 1:]], axis=1)  # (p,) the neighbours' own spacing
-    return np.flatnonzero((r <= ratio * local) & (r <= spread * np.median(r))).astype(np.int64)
+    near = r <= ratio * local
+    med = float(np.median(r))
+    if med > 0:  # (a cloud of stacked duplicates has none to compare with)
+        near &= r <= spread * med
+    return np.flatnonzero(near).astype(np.int64)
 
 
 def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
