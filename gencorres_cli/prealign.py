@@ -95,8 +95,7 @@ def ensure(run, cfg: dict) -> dict | None:
             bar.update(int(m))
         found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
-                                  progress=bar.update,
-                                  may_lead=[not p for p in as_points] if clouds else None)
+                                  progress=bar.update, may_lead=[not p for p in as_points])
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),

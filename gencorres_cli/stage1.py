@@ -334,9 +334,15 @@ def load_model(run: Run, device: str = "auto"):
     model = build_model(c).to(dev)
     model.load_state_dict(state["model"])
     model.eval()
-    with np.load(st / "latents.npz") as z:
-        names, mu = [str(x) for x in z["names"]], z["mu"]
+    names, mu = latents(run)
     return model, names, mu, c, dev
+
+
+def latents(run: Run) -> tuple[list, np.ndarray]:
+    """Stage I's encoder codes mu_i = h^psi(S_i): (names, mu (S, d)), the inputs' names,
+    then the augmentation shapes' (``Run.training_names``)."""
+    with np.load(run.stage(1) / "latents.npz") as z:
+        return [str(x) for x in z["names"]], z["mu"]
 
 
 def stage_done(run: Run) -> dict | None:

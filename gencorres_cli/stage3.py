@@ -102,8 +102,9 @@ def _r_d_between(gen, Z, a, b, t, L_acap: list, c: dict, dirs):
 
 def encoder_codes(run: Run, names: list) -> np.ndarray:
     """The stage I encoder's codes mu_i = h^psi(S_i) of the inputs ``names``: (S, d)."""
-    with np.load(run.stage(1) / "latents.npz") as z:
-        every, mu = [str(x) for x in z["names"]], z["mu"]
+    from gencorres.stage1 import latents
+
+    every, mu = latents(run)
     return np.stack([mu[every.index(n)] for n in names]).astype(np.float64)
 
 
@@ -120,13 +121,13 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     )
 
     c = cfg["stage3"]
+    if c["codes"] not in ("free", "encoder"):
+        raise GencorresError(f"[stage3] codes = {c['codes']!r}: choose 'free' or 'encoder'")
     st = run.stage(3)
     dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
     names, X_init, P, V, F = _inputs(run)
     S = len(names)
     h = hierarchy(run, V, F, c["levels"])
-    if c["codes"] not in ("free", "encoder"):
-        raise GencorresError(f"[stage3] codes = {c['codes']!r}: choose 'free' or 'encoder'")
     tied = c["codes"] == "encoder"
     if tied:  # the inputs' own codes from stage I's encoder, held fixed
         Z0, mean, basis = codes_init(X_init, encoder_codes(run, names))
