@@ -110,6 +110,10 @@ _STAGE2 = {
     # 0.3 % put the body back to front, 73.5 against the path's 19.2); 0 in a run that did
     # not turn its shapes ([align] rotate = false)
     "turn_margin": 0.05,
+    # partial scans (a mesh with a boundary: holes, a missing hand): no template vertex is
+    # pulled onto the input's rim (the hole's edge, where the closest point of everything
+    # over the gap lands), and the geodesic test leaves out the pairs that land there
+    "partial": True,
     "workers": 0,  # parallel shape fits; 0 = the number of cores
 }
 

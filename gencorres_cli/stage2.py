@@ -100,34 +100,40 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     Returns (ArapResult, number of undecodable path shapes, info: the hypothesis kept, the
     score and geodesic distortion of each one tried, and the fits themselves under
     "fits")."""
+    from gencorres.geometry.mesh import rim as rim_of
     from gencorres.registration.arap import arap_icp
     from gencorres.registration.guided import FINAL_SCHEDULE, guided_fit, rigid_starts
 
     T = cfg["steps"]
     free = target_faces is None if unoriented is None else unoriented
+    # a partial scan (holes, a missing hand): nothing is pulled onto its rim
+    rim = rim_of(len(target[0]), target_faces) if target_faces is not None else None
+    rim = rim if rim is not None and rim.any() and cfg.get("partial", True) else None
 
     def decoded(Z):  # the shapes at latents Z (k, d), None where one has no surface
         return [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in Z]
 
     path = decoded([z0 + (j / (T + 1)) * (z1 - z0) for j in range(1, T + 1)])
-    res, missing = guided_fit(V, F, start, path, target, unoriented=free)
+    res, missing = guided_fit(V, F, start, path, target, unoriented=free, rim=rim)
     fits = {"path": res}
     if cfg.get("direct", True):
         fits["direct"] = arap_icp(V, F, *target, init=start, schedule=FINAL_SCHEDULE,
-                                  unoriented=free)
+                                  unoriented=free, rim=rim)
     if waypoints is not None and len(waypoints):
         from gencorres.registration.guided import polyline_points
 
         line = polyline_points(np.vstack([z0[None], waypoints, z1[None]]), T + len(waypoints))
-        fits["graph"], _ = guided_fit(V, F, start, decoded(line), target, unoriented=free)
-    # a point cloud's geodesics are scaled by the area of the path-guided fit, for all
-    area = None if target_faces is not None else surface_area(res.V, F)
-    scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area)
+        fits["graph"], _ = guided_fit(V, F, start, decoded(line), target, unoriented=free,
+                                      rim=rim)
+    # a point cloud's geodesics, and a partial scan's, are scaled by the area of the
+    # path-guided fit, for all
+    area = None if target_faces is not None and rim is None else surface_area(res.V, F)
+    scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area, rim)
     best = min(scores, key=scores.get)
     mode = cfg.get("hypotheses", "doubt")
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         more = {f"turn{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                     rigid=False, unoriented=free)
+                                     rigid=False, unoriented=free, rim=rim)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
             if target_faces is not None:
@@ -139,8 +145,8 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
             X0 = spectral_start(V, F, *on) if on is not None else None
             if X0 is not None:
                 more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
-                                            rigid=False, unoriented=free)
-        s_more, g_more = hypothesis_scores(V, F, more, target, target_faces, cfg, area)
+                                            rigid=False, unoriented=free, rim=rim)
+        s_more, g_more = hypothesis_scores(V, F, more, target, target_faces, cfg, area, rim)
         fits, scores, geo = {**fits, **more}, {**scores, **s_more}, {**geo, **g_more}
         best = pick(scores, cfg.get("turn_margin", 0.0))
     info = {"hypothesis": best, "geodesic": round(float(geo[best]), 5),
@@ -213,12 +219,13 @@ def spectral_start(V, F, P, PF, k: int = 100):
 
 
 def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict,
-                      area: float | None = None):
+                      area: float | None = None, rim: np.ndarray | None = None):
     """Lower is better, no ground truth: registration/guided.fit_score (how closely the
     fit lies on the target, how much it stretched) plus cfg["geodesic_weight"] times the
     geodesic distortion of the map template -> target that the fit gives
     (geometry/geodesic.isometry_distortion: high where a part of the template landed on
-    the wrong part of the target). ``area``: the target's, where it is a point cloud.
+    the wrong part of the target). ``area``: the target's, where it is a point cloud or
+    partial; ``rim``: a partial target's rim (pairs mapped onto it are not counted).
     -> ({label: score}, {label: geodesic distortion})."""
     from gencorres.geometry.geodesic import isometry_distortion
     from gencorres.geometry.nearest import Nearest
@@ -229,7 +236,7 @@ def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict,
     labels = list(fits)
     near = Nearest(P)
     maps = [near(fits[k].V)[0] for k in labels]  # (n,) template vertex -> target vertex
-    geo, _, _ = isometry_distortion(V, F, P, target_faces, maps, area_B=area)
+    geo, _, _ = isometry_distortion(V, F, P, target_faces, maps, area_B=area, skip_B=rim)
     w = cfg.get("geodesic_weight", 5.0)
     scores = {k: fit_score(fits[k], edge) + w * g for k, g in zip(labels, geo, strict=True)}
     return scores, dict(zip(labels, geo, strict=True))

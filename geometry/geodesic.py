@@ -100,7 +100,8 @@ def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10) -> np.ndar
 
 
 def isometry_distortion(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.ndarray | None,
-                        maps: list, n_sources: int = 24, area_B: float | None = None):
+                        maps: list, n_sources: int = 24, area_B: float | None = None,
+                        skip_B: np.ndarray | None = None):
     """How far vertex maps A -> B are from isometries, from geodesics alone (no ground
     truth). From ``n_sources`` farthest-point vertices s of A, for each map T (n_A,):
 
@@ -110,7 +111,10 @@ def isometry_distortion(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.n
     A map that puts a part of A in the wrong place on B (an arm on the torso, the legs
     crossed) tears points that are close on A far apart on B, however well the surfaces
     overlap in space. B may be a point cloud (``FB`` None: geodesics on its kNN graph, and
-    ``area_B`` must be given, e.g. the area of a mesh fitted to it).
+    ``area_B`` must be given, e.g. the area of a mesh fitted to it). ``skip_B`` (bool
+    (n_B,)): points of B that stand for no point of A (the rim of a partial scan, where all
+    that B lacks lands): the pairs s, x that a map sends onto one are left out of its mean
+    (give ``area_B`` then too: a partial B's own area is too small).
     -> (distortion (c,), D_B (c, s, n_B): the rows d_B(T s, .) / sqrt(area_B),
     s (s,): the source vertices of A)."""
     from gencorres.geometry.mesh import farthest_points, surface_area
@@ -122,5 +126,12 @@ def isometry_distortion(VA: np.ndarray, FA: np.ndarray, VB: np.ndarray, FB: np.n
     rows = np.concatenate([T[s] for T in maps])
     D_B = (geodesic_rows(VB, FB, rows) if FB is not None else point_cloud_rows(VB, rows)) / a_B
     D_B = D_B.reshape(len(maps), len(s), -1)  # (c, s, n_B)
-    dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])  # (c,)
+    if skip_B is None:
+        dist = np.array([np.abs(D_A - D_B[c][:, T]).mean() for c, T in enumerate(maps)])
+    else:  # the mean over the pairs whose ends both land on points of B that A has
+        dist = np.empty(len(maps))  # (c,)
+        for c, T in enumerate(maps):
+            ok = ~skip_B[T]  # (n_A,)
+            w = ok[s][:, None] & ok[None, :]  # (s, n_A)
+            dist[c] = (np.abs(D_A - D_B[c][:, T]) * w).sum() / max(w.sum(), 1)
     return dist, D_B, s

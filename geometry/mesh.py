@@ -112,6 +112,17 @@ def handles_and_holes(V: np.ndarray, F: np.ndarray) -> tuple[int, int]:
     return max(0, (2 - chi - b) // 2), b
 
 
+def rim(n: int, F: np.ndarray) -> np.ndarray:
+    """Vertices of a mesh that are no surface data on their own: those on a boundary (an
+    edge used by one face: the rim of a hole or of a missing hand, where the closest point
+    of everything over the gap lands) and the loose ones (in no face). bool (n,)."""
+    edges, uses = unique_edges(F, return_counts=True)  # (e, 2), (e,)
+    out = np.ones(n, dtype=bool)
+    out[np.unique(F)] = False
+    out[edges[uses == 1].ravel()] = True
+    return out
+
+
 def remove_degenerate_faces(F: np.ndarray) -> np.ndarray:
     """Drop faces that repeat a vertex."""
     ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])

@@ -6,8 +6,12 @@
 
 c_i is the closest target point of deformed vertex x_i, v(t) the closest deformed vertex
 of target point t (Open3D KNN both ways); pairs farther than ``max_dist`` or whose normals
-disagree by more than ``max_angle`` are dropped. Minimized by alternation: per-vertex
-rotations R_i by Procrustes (batched SVD), then positions by one sparse SPD solve of
+disagree by more than ``max_angle`` are dropped, and so is every pair x_i -> c_i whose c_i
+is a ``rim`` point of the target (a partial scan: the source over a hole or a missing
+limb then follows ARAP alone instead of being dragged onto the hole's rim; the rim's own
+points still pull through the reverse term, as in Amberg et al.'s non-rigid ICP).
+Minimized by alternation: per-vertex rotations R_i by Procrustes (batched SVD), then
+positions by one sparse SPD solve of
 (2 w_arap L (x) I_3 + D_data) x = b, with L the graph Laplacian (``solve_reusing``: one
 factorization per stage, CG preconditioned by it on the stage's later iterations).
 ``w_arap`` is relaxed along a schedule (stiff first, then more and more data-driven); each
@@ -138,15 +142,16 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,
              w_plane: float = 1.0, w_reverse: float = 0.5, max_dist: float | None = None,
              max_angle: float = 60.0, tol: float = 0.05, rigid: bool = True,
-             unoriented: bool = False) -> ArapResult:
+             unoriented: bool = False, rim: np.ndarray | None = None) -> ArapResult:
     """Deform the source mesh (V (n,3), F (m,3)), starting from ``init`` (default V), onto
     target points (N, 3) with optional unit normals (N, 3). ``max_dist`` defaults to 10
     mean edge lengths of the source. With ``rigid``, a rigid ICP first moves the start onto
     the target. Pairs whose normals differ by more than ``max_angle`` are dropped; with
     ``unoriented`` (normals estimated on a point cloud, whose sign may flip from patch to
     patch) the angle between the lines is used, so a flipped normal drops nothing (the
-    point-to-plane term is sign-free already). Returns the deformed vertices and fit
-    statistics."""
+    point-to-plane term is sign-free already). ``rim`` (bool (N,), geometry/mesh.rim of a
+    target mesh): target points no source vertex is pulled onto. Returns the deformed
+    vertices and fit statistics."""
     P = np.asarray(V, dtype=np.float64)
     X = P.copy() if init is None else np.asarray(init, dtype=np.float64).copy()
     T = np.asarray(target, dtype=np.float64)
@@ -171,6 +176,8 @@ def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
             C = T[ci]
             Nn = target_normals[ci] if target_normals is not None else NX
             keep = cd < max_dist
+            if rim is not None:
+                keep &= ~rim[ci]
             if target_normals is not None:
                 keep &= agree(np.einsum("ij,ij->i", NX, target_normals[ci])) > cos_max
             # target -> source

@@ -177,7 +177,7 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
 
 def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
                target: tuple, rest: np.ndarray | None = None, step_iters: int = 5,
-               unoriented: bool = False):
+               unoriented: bool = False, rim: np.ndarray | None = None):
     """Carry the template (rest vertices ``V`` (n,3), faces F), currently at ``start`` (n,3),
     through ``path`` (a list of (points (p,3), normals (p,3)) or None where a shape could not
     be decoded) onto ``target`` (points, normals).
@@ -185,7 +185,8 @@ def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
     Returns (result of the last registration, number of missing path shapes). The ARAP rest
     state is the template itself (``rest``, default V), so distortion is measured from it.
     ``unoriented``: the target's normals may flip sign (``arap_icp``); the path shapes,
-    decoded surfaces, are oriented."""
+    decoded surfaces, are oriented. ``rim``: the target's points that pull nothing onto
+    them (``arap_icp``; a partial scan's boundary); the decoded path shapes are closed."""
     rest = V if rest is None else rest
     X = start
     missing = 0
@@ -197,7 +198,7 @@ def guided_fit(V: np.ndarray, F: np.ndarray, start: np.ndarray, path: list,
         X = arap_icp(rest, F, P, N, init=X, schedule=STEP_SCHEDULE, iters=step_iters).V
     P, N = target
     return arap_icp(rest, F, P, N, init=X, schedule=FINAL_SCHEDULE,
-                    unoriented=unoriented), missing
+                    unoriented=unoriented, rim=rim), missing
 
 
 def knn_graph(Z: np.ndarray, k: int) -> sp.csr_matrix:

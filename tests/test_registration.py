@@ -218,3 +218,57 @@ def test_a_reused_factorization_solves_the_next_iterations_system():
     assert np.abs(x - exact).max() < 1e-5 * np.abs(exact).max()
     x, lu = solve_reusing(A1, b, np.zeros(3 * n), lu0, maxiter=1)
     assert lu is not lu0 and np.allclose(x, exact)
+
+
+def test_a_scan_with_a_hole_pulls_nothing_onto_its_rim():
+    """The target: a body-like ellipsoid with its top cap cut away (a scan's hole), and the
+    template its whole surface. With the rim left out of the data term the template's dome
+    over the hole follows ARAP and stays on the true surface; with the rim as data, the
+    dome is dragged down onto its edge. Left loose in the file instead, the hole's vertices
+    count as rim too."""
+    from gencorres.geometry.mesh import rim, submesh
+
+    V, F = sphere(resolution=24)
+    V = V * np.array([0.5, 0.3, 1.2])
+    cap = V[:, 2] > 1.0  # the hole: the top 8 % of the height
+    F_loose = F[~cap[F].any(axis=1)]
+    assert rim(len(V), F_loose)[cap].all()
+    P, PF, _ = submesh(V, F_loose, ~cap)  # the scan as a scanner gives it
+    edge = rim(len(P), PF)
+    assert 0 < edge.sum() < 0.2 * len(P)
+    N = vertex_normals(P, PF)
+    with_rim = arap_icp(V, F, P, N, rim=edge)
+    without = arap_icp(V, F, P, N)
+    gap_with = np.linalg.norm(with_rim.V[cap] - V[cap], axis=1).max()
+    gap_without = np.linalg.norm(without.V[cap] - V[cap], axis=1).max()
+    assert gap_with < 0.01, gap_with
+    assert gap_without > 5 * gap_with and gap_without > 0.02, (gap_without, gap_with)
+    # a closed mesh has no rim
+    assert not rim(len(V), F).any()
+
+
+def test_geodesic_distortion_leaves_out_the_pairs_that_land_on_a_rim():
+    """A right map onto a scan with a hole reads as distorted where geodesics must go round
+    the hole, or where the template's dome lands on the hole's edge; left out, it is near
+    an isometry again, and a torn map still shows."""
+    pytest.importorskip("potpourri3d")
+    from gencorres.geometry.geodesic import isometry_distortion
+    from gencorres.geometry.mesh import rim, surface_area
+    from gencorres.geometry.nearest import nearest
+
+    V, F = sphere(resolution=24)
+    V = V * np.array([1.0, 0.7, 1.6])
+    cap = V[:, 2] > 1.3
+    F_hole = F[~cap[F].any(axis=1)]
+    edge = rim(len(V), F_hole)
+    on = np.flatnonzero(~cap)
+    # the template's vertices over the hole land on its rim (as a fit's closest points do)
+    ident = np.arange(len(V))
+    ident[cap] = on[nearest(V[cap], V[on])]
+    torn = np.where(V[:, 2] > 0, nearest(V * [-1, -1, 1], V), ident)
+    torn[cap] = ident[cap]
+    area = surface_area(V, F)
+    d_all, _, _ = isometry_distortion(V, F, V, F_hole, [ident, torn], area_B=area)
+    d_skip, _, _ = isometry_distortion(V, F, V, F_hole, [ident, torn], area_B=area, skip_B=edge)
+    assert d_skip[0] < 0.5 * d_all[0] and d_skip[0] < 0.01, (d_skip, d_all)
+    assert d_skip[1] > 0.05, d_skip
