@@ -459,11 +459,11 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):
     """A template mesh for a point cloud P (p, 3) (normalized frame): Poisson
     reconstruction of its own points (finer than the generator's surface, whose Chamfer to
-    the inputs is a few % of the height; models/meshing.cloud_mesh: statistical outliers
-    left out), with its normals (given, or estimated) turned to agree with those of the
-    generator's surface (VD, FD) at the nearest point, which is consistently oriented where
-    an estimate may flip from patch to patch. The generator's surface itself where Poisson
-    gives nothing. -> (V, F)."""
+    the inputs is a few % of the height; models/meshing.cloud_mesh: outliers left out),
+    with its normals (given, or estimated and signed from outside), or those turned to
+    agree with the generator's surface (VD, FD) at the nearest point, whichever Poisson
+    mesh stays on the points. The generator's surface itself where Poisson gives nothing.
+    -> (V, F)."""
     from gencorres.models.meshing import cloud_mesh
 
     mesh = cloud_mesh(P, N, toward=(VD, FD))

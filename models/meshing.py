@@ -294,9 +294,16 @@ def inliers(P: np.ndarray, neighbours: int = 20, ratio: float = 3.0, spacing: in
 def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     """The mesh a raw point cloud P (p, 3) stands for: screened Poisson (:func:`poisson`)
     through its :func:`inliers`, with its normals N (given, or estimated and signed from
-    outside: io.estimate_normals) turned, where ``toward`` (a mesh (V, F) near the
-    points, consistently oriented) is given, to agree with that mesh's at the nearest
-    point. -> (V, F), or None where Poisson gives nothing."""
+    outside: io.estimate_normals). Where ``toward`` (a mesh (V, F) near the points,
+    consistently oriented: the generator's surface) is given, the normals are also turned
+    to agree with that mesh's at the nearest point, and of the two Poisson meshes the one
+    that stays on the points (:func:`off_points`) is kept: a patch of normals signed the
+    wrong way grows a sheet of surface where there are no points. (Turned toward the
+    generator's surface always, as before, the template of a cloud run had 1.6-1.8x the
+    body's area with 25-47 % of its vertices off the body, because a generator trained on
+    clouds lies 3 % of the height off half of the body; signed from outside, 0.84-0.90
+    and 1-9 %: docs/benchmarks.md, "Point clouds: the template grew sheets".)
+    -> (V, F), or None where Poisson gives nothing."""
     from gencorres.geometry.mesh import vertex_normals
     from gencorres.geometry.nearest import Nearest
     from gencorres.io import estimate_normals
@@ -305,9 +312,27 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
     keep = inliers(P)
     P, N = P[keep], N[keep]
+    mesh = poisson(P, N)
     if toward is not None:
         VD, FD = toward
         j, _ = Nearest(VD)(P)
         N_D = vertex_normals(VD, FD)[j]  # (q, 3)
-        N = N * np.where(np.einsum("ij,ij->i", N, N_D) < 0, -1.0, 1.0)[:, None]
-    return poisson(P, N)
+        turn = np.einsum("ij,ij->i", N, N_D) < 0  # (q,)
+        if turn.any():
+            other = poisson(P, np.where(turn[:, None], -N, N))
+            if mesh is None or (other is not None and
+                                off_points(other, P) < off_points(mesh, P)):
+                mesh = other
+    return mesh
+
+
+def off_points(mesh: tuple, P: np.ndarray) -> float:
+    """How far a mesh (V (v, 3), F) made from the points P (p, 3) strays from them: the
+    mean distance from its vertices to the nearest point, in units of the points' median
+    spacing (distance to the nearest other point). Surface that Poisson grew where there
+    are no points (from normals signed the wrong way) raises it."""
+    from gencorres.geometry.nearest import Nearest
+
+    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
+    spacing = max(float(np.median(d[:, 1])), 1e-12)
+    return float(Nearest(P)(mesh[0])[1].mean()) / spacing

@@ -205,6 +205,32 @@ def test_a_point_cloud_template_is_a_poisson_mesh_oriented_by_the_generator():
     assert (np.einsum("ij,ij->i", vertex_normals(VT, FT), c) > 0).mean() > 0.95
 
 
+def test_a_point_cloud_template_keeps_right_normals_a_wrong_generator_would_turn():
+    """The other way round: the points' own normals are right and the "generator surface"
+    is inside out on half of it (as a generator trained on sparse clouds can be wrong in
+    places). Turning the normals toward it would grow a sheet of surface off the points;
+    the Poisson mesh that stays on them is kept."""
+    from gencorres.geometry.mesh import surface_area, vertex_normals
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.models.meshing import off_points, poisson
+    from gencorres.stage2 import points_template
+
+    axes = np.array([1.0, 0.6, 0.4]) * 0.8
+    V, F = sphere(resolution=60)
+    P = V * axes
+    N = vertex_normals(P, F)
+    VD, FD = sphere(resolution=8)
+    VD = VD * axes * 1.03
+    FD = np.where((VD[FD].mean(1)[:, 0] > 0)[:, None], FD[:, ::-1], FD)  # half inside out
+    VT, FT = points_template(P, N, VD, FD)
+    assert np.median(Nearest(P)(VT)[1]) < 0.01
+    assert abs(surface_area(VT, FT) / surface_area(P, F) - 1.0) < 0.1
+    # the mesh through the turned normals strays from the points: off_points sees it
+    turned = np.where((P[:, 0] > 0)[:, None], -N, N)
+    bad = poisson(P, turned)
+    assert bad is None or off_points(bad, P) > 2 * off_points((VT, FT), P)
+
+
 def test_handles_and_holes_count_what_a_template_should_not_have():
     from gencorres.geometry.mesh import handles_and_holes
 
