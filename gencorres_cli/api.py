@@ -285,8 +285,12 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
-    T, info = refiner(specs[0].key, src, specs[1].key, dst, pipeline.map_between(src, dst),
-                      doubt=bool(bad_A or bad_B))
+    from gencorres.geometry.mesh import surface_vertex
+
+    snap = surface_vertex(dst[0], dst[3])  # never onto a loose vertex of B
+    T, info = refiner(specs[0].key, src, specs[1].key, dst,
+                      snap[pipeline.map_between(src, dst)], doubt=bool(bad_A or bad_B))
+    T = snap[np.asarray(T, dtype=np.int64)]
     if refiner.partial:  # -1 where B lacks the part of A ([maps] partial)
         gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
         T = np.where(gone, -1, T)

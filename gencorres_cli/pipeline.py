@@ -360,7 +360,9 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
 
     pairs = list(dict.fromkeys(pairs))
     failed = set(run.failed())
-    cache, where, near, maps, infos, raw = {}, {}, {}, {}, {}, {}
+    from gencorres.geometry.mesh import surface_vertex
+
+    cache, where, near, maps, infos, raw, snap = {}, {}, {}, {}, {}, {}, {}
     with progress.bar(len(pairs), "maps", unit="pair") as bar:
         for Y, X in pairs:
             for n in (Y, X):
@@ -370,10 +372,12 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
                 where[Y] = Located(*cache[Y][:3])
             if X not in near:
                 near[X] = Nearest(cache[X][0])
-            raw[(Y, X)] = map_between(cache[Y], cache[X], where[Y], near[X])
+                # a map never points at a loose vertex of X (no surface there)
+                snap[X] = surface_vertex(cache[X][0], cache[X][3])
+            raw[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
             T, info = refiner(Y, cache[Y], X, cache[X], raw[(Y, X)],
                               doubt=Y in failed or X in failed)
-            maps[(Y, X)] = T
+            maps[(Y, X)] = snap[X][T]
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
     if refiner.sync:

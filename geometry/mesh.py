@@ -123,6 +123,25 @@ def rim(n: int, F: np.ndarray) -> np.ndarray:
     return out
 
 
+def surface_vertex(V: np.ndarray, F: np.ndarray | None) -> np.ndarray:
+    """For every vertex of a mesh (V (n, 3), F (m, 3)), itself where it is in a face, else
+    the nearest vertex that is (a scan's loose vertices: debris, or what a hole left), so
+    that a map indexed ``surface_vertex(V, F)[T]`` points at the surface only. F None (a
+    point cloud): every point itself. -> (n,) int64."""
+    from gencorres.geometry.nearest import Nearest
+
+    out = np.arange(len(V), dtype=np.int64)
+    if F is None or not len(F):
+        return out
+    used = np.zeros(len(V), dtype=bool)
+    used[np.unique(F)] = True
+    if used.all():
+        return out
+    on = np.flatnonzero(used)
+    out[~used] = on[Nearest(V[on])(V[~used])[0]]
+    return out
+
+
 def remove_degenerate_faces(F: np.ndarray) -> np.ndarray:
     """Drop faces that repeat a vertex."""
     ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])

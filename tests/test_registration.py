@@ -272,3 +272,24 @@ def test_geodesic_distortion_leaves_out_the_pairs_that_land_on_a_rim():
     d_skip, _, _ = isometry_distortion(V, F, V, F_hole, [ident, torn], area_B=area, skip_B=edge)
     assert d_skip[0] < 0.5 * d_all[0] and d_skip[0] < 0.01, (d_skip, d_all)
     assert d_skip[1] > 0.05, d_skip
+
+
+def test_a_map_is_never_sent_onto_a_loose_vertex():
+    """A scan's loose vertices (debris, what a hole left) are no surface: geometry/mesh.
+    surface_vertex sends each to the nearest vertex in a face, and leaves the rest (and a
+    point cloud's points) as they are."""
+    from gencorres.geometry.mesh import surface_vertex
+
+    V, F = sphere(resolution=12)
+    cap = V[:, 2] > 0.9
+    F_hole = F[~cap[F].any(axis=1)]
+    snap = surface_vertex(V, F_hole)
+    used = np.zeros(len(V), dtype=bool)
+    used[np.unique(F_hole)] = True
+    assert (snap[used] == np.flatnonzero(used)).all()  # surface vertices stay
+    assert used[snap].all()  # every vertex now names one in a face
+    d_snap = np.linalg.norm(V[snap[~used]] - V[~used], axis=1)
+    d_best = np.min(np.linalg.norm(V[~used][:, None] - V[used][None], axis=2), axis=1)
+    assert np.allclose(d_snap, d_best)  # the nearest of them
+    assert (surface_vertex(V, F) == np.arange(len(V))).all()
+    assert (surface_vertex(V, None) == np.arange(len(V))).all()
