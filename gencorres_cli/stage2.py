@@ -107,8 +107,10 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     T = cfg["steps"]
     free = target_faces is None if unoriented is None else unoriented
     # a partial scan (holes, a missing hand): nothing is pulled onto its rim
-    rim = rim_of(len(target[0]), target_faces) if target_faces is not None else None
-    rim = rim if rim is not None and rim.any() and cfg.get("partial", True) else None
+    rim = None
+    if target_faces is not None and cfg.get("partial", True):
+        rim = rim_of(len(target[0]), target_faces)
+        rim = rim if rim.any() else None
 
     def decoded(Z):  # the shapes at latents Z (k, d), None where one has no surface
         return [decode_points(model, z, cfg["grid"], cfg["path_faces"], dev) for z in Z]
