@@ -37,12 +37,20 @@ def area_of(V: np.ndarray, F: np.ndarray | None, k: int = 8) -> float:
     """A shape's surface area: exact for a mesh; for a point cloud (p, 3) the sum over its
     points of pi r_k^2 / k (r_k: the distance to the k-th nearest point), which a uniform
     sample of a surface makes its area. Pose changes area little, unlike height or radius."""
-    from gencorres.geometry.nearest import Nearest
-
     if F is not None:
         return surface_area(V, F)
-    _, d = Nearest(V).knn(V, k + 1)  # (p, k + 1), the point itself first
-    return float(np.pi * (d[:, -1] ** 2).sum() / k)
+    return float(point_areas(V, k).sum())
+
+
+def point_areas(P: np.ndarray, k: int = 8) -> np.ndarray:
+    """The surface each point of a sample P (p, 3) stands for: pi r_k^2 / k, r_k the
+    distance to its k-th nearest point (k points share the disc of radius r_k). Samples
+    are rarely uniform (a scanner's near side; anny's vertices are 10x denser on the hands
+    and face than on the torso): weighting by this makes a sum over the points an integral
+    over the surface. -> (p,) float64"""
+    from gencorres.geometry.nearest import kth_distance
+
+    return np.pi * kth_distance(P, k) ** 2 / k
 
 
 def unique_edges(F: np.ndarray, return_counts: bool = False):

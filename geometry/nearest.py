@@ -123,3 +123,11 @@ def medoid(Z: np.ndarray, chunk: int = 1024) -> int:
         d2 = z2[s:s + chunk, None] + z2[None] - 2.0 * Z[s:s + chunk] @ Z.T  # (c, S)
         sums[s:s + chunk] = np.sqrt(np.maximum(d2, 0.0)).sum(1)
     return int(sums.argmin())
+
+
+def kth_distance(P: np.ndarray, k: int) -> np.ndarray:
+    """Distance from every point of P (p, 3) to its k-th nearest other point (k capped at
+    p - 1): the local point spacing. -> (p,) float64"""
+    k = max(1, min(int(k), len(P) - 1))
+    _, d = Nearest(P).knn(P, k + 1)  # (p, k + 1), the point itself first
+    return d[:, k]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from gencorres.geometry.mesh import largest_component
-from gencorres.geometry.nearest import Nearest, capped_distance
+from gencorres.geometry.nearest import Nearest, capped_distance, kth_distance
 
 MAX_VOXELS = 4_000_000  # the distance grid's size cap (about 100 MB of float64 and queries)
 
@@ -28,9 +28,7 @@ def offset_radius(P: np.ndarray, k: int = 8, q: float = 0.9) -> float:
     """A radius that closes the sampling gaps of P (p, 3): the q-quantile of the distance
     to the k-th nearest other point, so that balls of it overlap even where the samples are
     sparse (the limbs of a scan whose face and hands are sampled densely). -> float."""
-    k = int(min(k, len(P) - 1))
-    _, d = Nearest(P).knn(P, k + 1)  # (p, k + 1), the point itself first
-    return float(np.quantile(d[:, k], q))
+    return float(np.quantile(kth_distance(P, k), q))
 
 
 def outer_offset(P: np.ndarray, r: float | None = None):

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gencorres.geometry.mesh import closest_points, face_areas
-from gencorres.geometry.nearest import Nearest
+from gencorres.geometry.mesh import closest_points, face_areas, point_areas
+from gencorres.geometry.nearest import Nearest, kth_distance
 
 
 def sample_mesh_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator):
@@ -33,12 +33,26 @@ def sample_mesh_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Gen
     return P, normals
 
 
-def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Generator):
-    """A random subset of a point cloud with its normals (without replacement when the cloud
-    has at least n points, with replacement otherwise).
+def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Generator,
+                       by_area: bool = True, k: int = 8):
+    """Points of a point cloud with their normals, drawn in proportion to the surface each
+    point stands for (``by_area``), so that the samples are uniform on the surface as a
+    mesh's are (:func:`sample_mesh_surface`).
+
+    A point's share of the surface is geometry/mesh.point_areas (its k-th neighbour's
+    distance, squared). A scanner's or a body model's points are far from uniform: on anny's vertex
+    clouds the spacing goes from 0.005 on the hands and face to 0.05 on the torso and legs,
+    and the densest 30 % of the points cover 2 % of the surface. Drawn uniformly, those
+    take most of SALD's samples and local queries; the sparse parts are under-fitted and
+    the generator's surface lies off the body there. ``by_area=False``: a uniform draw,
+    without replacement when the cloud has at least n points.
 
     V: (v, 3), N: (v, 3) normals -> (P (n, 3) float64, N (n, 3) unit float64)"""
-    idx = rng.choice(len(V), size=n, replace=n > len(V))
+    if by_area and len(V) > k:
+        share = point_areas(V, k)  # (v,)
+        idx = rng.choice(len(V), size=n, p=share / share.sum())
+    else:
+        idx = rng.choice(len(V), size=n, replace=n > len(V))
     P = np.asarray(V, dtype=np.float64)[idx]
     normals = np.asarray(N, dtype=np.float64)[idx]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -49,9 +63,7 @@ def local_sigmas(P: np.ndarray, k: int = 50) -> np.ndarray:
     """Distance from every point to its k-th nearest neighbour among P (itself excluded).
 
     (n, 3) -> (n,) float64; k is capped at n - 1."""
-    k = max(1, min(k, len(P) - 1))
-    _, d = Nearest(P).knn(P, k + 1)  # (n, k + 1); column 0 is the point itself
-    return d[:, -1]
+    return kth_distance(P, k)
 
 
 def sald_queries(P: np.ndarray, n: int, k_local: int = 50, sigma_global: float = 0.3,

@@ -11,6 +11,7 @@ from gencorres.models.sampling import (
     sald_queries,
     sald_samples,
     sample_mesh_surface,
+    sample_point_cloud,
 )
 
 R = 0.5
@@ -100,8 +101,24 @@ def test_point_cloud_branch_agrees_with_the_mesh(ball):
     diff = d["dist"] - dm
     assert diff.min() > -1e-5  # the cloud lies on the mesh: never closer than the mesh
     assert diff.max() <= 1.5 * gap
-    far = dm > 0.1
+    far = dm > 0.15  # the nearest point is off the foot of the normal by up to a gap
     assert ((d["grad"][far] * gm[far]).sum(axis=1) > np.cos(np.radians(8))).all()
+
+
+def test_a_cloud_ten_times_denser_on_one_half_is_sampled_evenly_by_area():
+    """The left half of a unit square holds 10x the points of the right half (a scanner's
+    near side, anny's hands): drawn by area, each half gets about half the samples;
+    drawn uniformly, the dense half takes 10 of 11."""
+    rng = np.random.default_rng(0)
+    left = np.c_[rng.uniform(0.0, 0.5, 5000), rng.uniform(0, 1, 5000), np.zeros(5000)]
+    right = np.c_[rng.uniform(0.5, 1.0, 500), rng.uniform(0, 1, 500), np.zeros(500)]
+    V = np.vstack([left, right])
+    N = np.tile([0.0, 0.0, 1.0], (len(V), 1))
+    P, normals = sample_point_cloud(V, N, 20000, np.random.default_rng(1))
+    assert abs(np.mean(P[:, 0] < 0.5) - 0.5) < 0.06
+    assert np.allclose(normals, [0.0, 0.0, 1.0])
+    P, _ = sample_point_cloud(V, N, 20000, np.random.default_rng(1), by_area=False)
+    assert np.mean(P[:, 0] < 0.5) > 0.88
 
 
 def test_point_cloud_needs_normals(ball):
