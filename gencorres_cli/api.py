@@ -291,7 +291,7 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     T, info = refiner(specs[0].key, src, specs[1].key, dst,
                       snap[pipeline.map_between(src, dst)], doubt=bool(bad_A or bad_B))
     T = snap[np.asarray(T, dtype=np.int64)]
-    if refiner.partial:  # -1 where B lacks the part of A ([maps] partial)
+    if refiner.partial_for(dst):  # -1 where B lacks the part of A ([maps] partial)
         gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
         T = np.where(gone, -1, T)
         info["no_counterpart"] = float(gone.mean())

@@ -194,8 +194,9 @@ _MAPS = {
     "sync": True,
     # partial scans: mark with -1 (map files, `eval` skips them and reports coverage) the
     # vertices of A whose point on B's generated mesh lies farther than partial_share x
-    # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch)
-    "partial": False,
+    # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch).
+    # "auto": where B is a mesh with a rim (a boundary or loose vertices), true, false
+    "partial": "auto",
     "partial_share": 0.04,
     # what ZoomOut's Laplacian bases are built on: each shape's own surface ("input"), its
     # generated mesh (template topology, fitted to the shape: "generated"), or the generated
@@ -249,6 +250,11 @@ def resolve(profile: str = "quick", config_file=None, overrides: dict | None = N
     return cfg
 
 
+# keys that take a bool or "auto" (the default "auto" is a string, so the type check of
+# the other keys would refuse true and false)
+BOOL_OR_AUTO = {("maps", "partial")}
+
+
 def _merge(cfg: dict, user: dict, where: str):
     for section, values in user.items():
         if section == "profile":
@@ -259,6 +265,12 @@ def _merge(cfg: dict, user: dict, where: str):
             if key not in cfg[section]:
                 raise GencorresError(f"{where}: unknown key {key!r} in [{section}]")
             default = cfg[section][key]
+            if (section, key) in BOOL_OR_AUTO:
+                if not (isinstance(value, bool) or value == "auto"):
+                    raise GencorresError(f"{where}: [{section}] {key} = {value!r} should be "
+                                         'true, false or "auto"')
+                cfg[section][key] = value
+                continue
             if isinstance(default, bool) != isinstance(value, bool) or (
                     isinstance(default, (int, float)) and not isinstance(value, (int, float))) or (
                     isinstance(default, str) and not isinstance(value, str)):

@@ -148,7 +148,10 @@ class Refiner:
         k0 = min(20, self.k_max)  # the map from scratch: fitted at 20, then ZoomOut
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
-        self.partial = bool(cfg_maps.get("partial", False))
+        self.partial = cfg_maps.get("partial", "auto")
+        if self.partial not in (True, False, "auto"):
+            raise GencorresError(f"[maps] partial = {self.partial!r}: choose true, false or "
+                                 "'auto'")
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
         self.domain = cfg_maps.get("domain", "input")
@@ -157,6 +160,20 @@ class Refiner:
                                  "'generated' or 'auto'")
         self.bases: dict = {}
         self.views: dict = {}
+
+    def partial_for(self, dst: tuple) -> bool:
+        """Whether maps onto B (``dst`` as from ``generated``) mark A's vertices that have
+        no counterpart: [maps] partial, where "auto" means B is a mesh with a rim (a
+        boundary edge or a loose vertex: holes, a missing hand). A point cloud has no rim
+        to tell, so "auto" leaves its maps whole."""
+        if self.partial != "auto":
+            return bool(self.partial)
+        VB, FB = dst[0], dst[3]
+        if FB is None or not len(FB):
+            return False
+        from gencorres.geometry.mesh import rim
+
+        return bool(rim(len(VB), FB).any())
 
     def basis(self, key, V, F):
         from gencorres.registration import spectral
@@ -390,8 +407,9 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
             maps[p] = r["T"]
             infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
                                                "consistency_after")})
-    if refiner.partial:  # last: -1 where B lacks the part (the maps above need all rows)
-        for (Y, X) in pairs:
+    partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}
+    if any(partial.values()):  # last: -1 where B lacks the part (the maps above need all rows)
+        for (Y, X) in (p for p in pairs if partial[p[1]]):
             gone = no_counterpart(cache[Y], cache[X], where[Y], refiner.partial_share)
             maps[(Y, X)] = np.where(gone, -1, maps[(Y, X)])
             raw[(Y, X)] = np.where(gone, -1, raw[(Y, X)])

@@ -383,3 +383,32 @@ def test_a_part_missing_from_b_is_marked_and_skipped_by_the_evaluator():
                       {("A", "B"): T}, "dijkstra")
     s = summarize(err, [("A", "B")])
     assert np.isclose(s["coverage"], 1 - gone[gt_A].mean()) and s["mean_x100"] < 1.0
+
+
+def test_partial_auto_marks_maps_onto_a_mesh_with_a_rim_only(tmp_path):
+    """[maps] partial = "auto" (the default): on where B is a mesh with a hole or a loose
+    vertex, off onto a closed mesh and onto a point cloud; true and false still force it,
+    and any other value is refused by name."""
+    from conftest import sphere
+
+    from gencorres.config import resolve
+    from gencorres.errors import GencorresError
+    from gencorres.geometry.mesh import submesh
+    from gencorres.pipeline import Refiner
+
+    V, F = sphere(1.0, 20)
+    VB, FB, _ = submesh(V, F, V[:, 2] < 0.6)
+    maps = resolve("tiny")["maps"]
+    assert maps["partial"] == "auto"
+    auto = Refiner(maps)
+    assert auto.partial_for((VB, V, F, FB))  # holed
+    assert not auto.partial_for((V, V, F, F))  # closed
+    assert not auto.partial_for((V, V, F, None))  # a cloud
+    assert Refiner({**maps, "partial": True}).partial_for((V, V, F, F))
+    assert not Refiner({**maps, "partial": False}).partial_for((VB, V, F, FB))
+    for text, ok in (("true", True), ('"auto"', "auto")):
+        (tmp_path / "c.toml").write_text(f"[maps]\npartial = {text}\n")
+        assert resolve("tiny", tmp_path / "c.toml")["maps"]["partial"] == ok
+    (tmp_path / "c.toml").write_text('[maps]\npartial = "sometimes"\n')
+    with pytest.raises(GencorresError, match=r"c\.toml: \[maps\] partial = 'sometimes'"):
+        resolve("tiny", tmp_path / "c.toml")
