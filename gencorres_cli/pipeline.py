@@ -446,7 +446,7 @@ def fit_new(run: Run, shape, device: str = "auto", label: str = "new shape"):
     with np.load(run.stage(2) / "template.npz") as t:
         V, F, z_t = t["V"], t["F"], t["z"]
     P, N = stage2.target_of(shape, norm)
-    z = encode_points(model, P, c1["enc_points"], dev)
+    z = encode_points(model, P, c1["enc_points"], dev, F=shape.F)
     c2 = stage2.for_this_run(run, cfg["stage2"])
     res, missing, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), c2, shape.F,
                                       unoriented=stage2.normals_estimated(shape))

@@ -274,12 +274,17 @@ def encode_all(model: ImplicitVAE, samples: dict, names: list[str], c: dict,
     return np.stack(mus)
 
 
-def encode_points(model: ImplicitVAE, P: np.ndarray, n_points: int, dev, seed: int = 0):
-    """mu (d,) of a point set P (p, 3) in the normalized frame, from a fixed random subset
-    of n_points of its points."""
-    pick = np.random.default_rng(seed).choice(len(P), min(len(P), n_points), replace=False)
+def encode_points(model: ImplicitVAE, P: np.ndarray, n_points: int, dev, seed: int = 0,
+                  F: np.ndarray | None = None):
+    """mu (d,) of a shape in the normalized frame: its vertices or points P (p, 3) and its
+    faces F (m, 3) or None, from n_points drawn uniformly over its surface with a fixed
+    seed (models/sampling.surface_points), as the encoder saw the shapes in training: a
+    mesh's or a scanner's vertices are far from uniform."""
+    from gencorres.models.sampling import surface_points
+
+    S = surface_points(P, F, n_points, np.random.default_rng(seed))  # (n_points, 3)
     with torch.no_grad():
-        _, mu, _ = model.encode(torch.as_tensor(P[pick][None], dtype=torch.float32,
+        _, mu, _ = model.encode(torch.as_tensor(S[None], dtype=torch.float32,
                                                 device=dev), sample=False)
     return mu[0].cpu().numpy()
 

@@ -341,7 +341,7 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     tried = []
     if template_file is not None:
         V, F, norm = template_from_file(run, template_file)
-        z = encode_points(model, V, c["enc_points"], dev)
+        z = encode_points(model, V, c["enc_points"], dev, F=F)
         source = str(template_file)
     else:
         from gencorres.geometry.nearest import medoid

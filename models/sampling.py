@@ -49,14 +49,31 @@ def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Gene
 
     V: (v, 3), N: (v, 3) normals -> (P (n, 3) float64, N (n, 3) unit float64)"""
     if by_area and len(V) > k:
-        share = point_areas(V, k)  # (v,)
-        idx = rng.choice(len(V), size=n, p=share / share.sum())
+        idx = draw_by_area(V, n, rng, k)
     else:
         idx = rng.choice(len(V), size=n, replace=n > len(V))
     P = np.asarray(V, dtype=np.float64)[idx]
     normals = np.asarray(N, dtype=np.float64)[idx]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     return P, normals
+
+
+def draw_by_area(V: np.ndarray, n: int, rng: np.random.Generator, k: int = 8) -> np.ndarray:
+    """n indices into the points V (v, 3), drawn with replacement in proportion to the
+    surface each stands for (geometry/mesh.point_areas). -> (n,) int64"""
+    share = point_areas(V, k)  # (v,)
+    return rng.choice(len(V), size=n, p=share / share.sum())
+
+
+def surface_points(V: np.ndarray, F: np.ndarray | None, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """n points spread uniformly over a shape's surface, as stage I's encoder sees it in
+    training: by area on a mesh (:func:`sample_mesh_surface`), by each point's share of
+    the surface on a point cloud (F None). -> (n, 3) float64"""
+    if F is not None and len(F):
+        return sample_mesh_surface(V, F, n, rng)[0]
+    V = np.asarray(V, dtype=np.float64)
+    return V[draw_by_area(V, n, rng)] if len(V) > 8 else V[rng.choice(len(V), size=n)]
 
 
 def local_sigmas(P: np.ndarray, k: int = 50) -> np.ndarray:
