@@ -10,10 +10,11 @@ import numpy as np
 import torch
 
 from gencorres import distributed, progress
+from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
-from gencorres.models.meshing import extract_surface
+from gencorres.models.meshing import cloud_mesh, extract_surface
 from gencorres.models.regularizers import decoder_as_numpy, induced_losses
 from gencorres.models.sampling import sald_samples
 from gencorres.run import Run
@@ -44,6 +45,9 @@ def ensure_samples(run: Run, c: dict) -> dict:
     """SALD samples of every input and augmentation shape in the normalized frame, cached
     in stage1/samples/."""
     folder = run.stage(1) / "samples"
+    if c.get("points_target", "poisson") not in ("poisson", "points"):
+        raise GencorresError(f"[stage1] points_target = {c['points_target']!r}: choose "
+                             "'poisson' or 'points'")
     names = run.training_names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
     if todo and distributed.is_main():
@@ -61,7 +65,12 @@ def ensure_samples(run: Run, c: dict) -> dict:
             if N is not None:
                 N = norms[name].normals_to_unit(N)
             rng = np.random.default_rng([c["seed"], names.index(name)])
-            data = sald_samples(V, s.F, N, c["n_surface"], c["n_query"], rng=rng)
+            F = s.F
+            if F is None and c.get("points_target", "poisson") == "poisson":
+                mesh = cloud_mesh(V, N)  # a surface between the points: no point-spacing
+                if mesh is not None:  # bumps in the distances, no noise across the surface
+                    V, F = mesh
+            data = sald_samples(V, F, N, c["n_surface"], c["n_query"], rng=rng)
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
             write_npz(folder / f"{name}.npz", **data)
             bar.update(1)

@@ -27,8 +27,14 @@ MAX_VOXELS = 4_000_000  # the distance grid's size cap (about 100 MB of float64 
 def offset_radius(P: np.ndarray, k: int = 8, q: float = 0.9) -> float:
     """A radius that closes the sampling gaps of P (p, 3): the q-quantile of the distance
     to the k-th nearest other point, so that balls of it overlap even where the samples are
-    sparse (the limbs of a scan whose face and hands are sampled densely). -> float."""
-    return float(np.quantile(kth_distance(P, k), q))
+    sparse (the limbs of a scan whose face and hands are sampled densely). The quantile is
+    over the surface, not over the points (each weighted by its share of the surface,
+    d_k^2): on anny's vertex clouds 90 % of the points cover well under half the body, and
+    a quantile over the points left the sparse torso and legs open, so the offset's inner
+    and outer sheets joined through them and the normals took both signs. -> float."""
+    d = np.sort(kth_distance(P, k))  # (p,)
+    share = np.cumsum(d * d)  # each point's share of the surface (geometry/mesh.point_areas)
+    return float(d[np.searchsorted(share, q * share[-1])])
 
 
 def outer_offset(P: np.ndarray, r: float | None = None):

@@ -18,6 +18,20 @@ def test_the_outer_sheet_of_a_sphere_is_a_closed_surface_wound_outward():
     assert (np.einsum("ij,ij->i", vertex_normals(W, F), W / radius[:, None]) > 0.9).all()
 
 
+def test_a_sphere_sampled_ten_times_more_densely_on_one_half_gets_outward_normals():
+    """A scanner's near side: the offset radius is a quantile over the surface, not over
+    the points, so the sparse half is closed too (a quantile over the points, which the
+    dense half outnumbers 10 to 1, left it open, the offset's inner and outer sheets
+    joined through it, and 45 % of the normals pointed inward)."""
+    rng = np.random.default_rng(0)
+    U = rng.normal(size=(12000, 3))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    U = U[(U[:, 0] < 0) | (rng.random(len(U)) < 0.1)]
+    P = 0.5 * U * (1 + 0.004 * rng.standard_normal((len(U), 1)))
+    N = estimate_normals(P)
+    assert np.mean(np.einsum("ij,ij->i", N, U) < 0) < 0.01
+
+
 def test_two_spheres_that_nearly_touch_get_outward_normals_on_both():
     V, _ = sphere(resolution=30)
     P = np.vstack([V, V + [2.05, 0.0, 0.0]])  # a gap of 0.05 radii, inside the offset

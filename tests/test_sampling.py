@@ -140,3 +140,26 @@ def test_query_counts_add_up():
     P = np.random.default_rng(0).normal(size=(200, 3))
     for n in (1, 7, 100):
         assert sald_queries(P, n, k_local=50, rng=0).shape == (n, 3)
+
+
+def test_a_clouds_poisson_surface_gives_truer_distances_than_its_points():
+    """[stage1] points_target = "poisson": on a sphere sampled 10x more densely on one half,
+    with noise across the surface, the distances near the surface to the cloud's Poisson
+    mesh are at least twice as close to the true ones as the distances to the nearest point
+    (which are half a spacing too far between the points, and carry the noise)."""
+    from gencorres.io import estimate_normals
+    from gencorres.models.meshing import cloud_mesh
+
+    rng = np.random.default_rng(0)
+    U = rng.normal(size=(12000, 3))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    U = U[(U[:, 0] < 0) | (rng.random(len(U)) < 0.1)]  # the +x half 10x sparser
+    P = R * U * (1 + 0.004 * rng.standard_normal((len(U), 1)))
+    N = estimate_normals(P)
+    V, F = cloud_mesh(P, N)
+    errs = []
+    for d in (sald_samples(P, None, N, 4096, 8192, rng=np.random.default_rng(1)),
+              sald_samples(V, F, None, 4096, 8192, rng=np.random.default_rng(1))):
+        q = d["query"][: len(d["query"]) // 2]  # the local queries
+        errs.append(np.abs(d["dist"][: len(q)] - np.abs(np.linalg.norm(q, axis=1) - R)).mean())
+    assert errs[1] < 0.5 * errs[0], errs
