@@ -29,9 +29,10 @@ def offset_radius(P: np.ndarray, k: int = 8, q: float = 0.9) -> float:
     to the k-th nearest other point, so that balls of it overlap even where the samples are
     sparse (the limbs of a scan whose face and hands are sampled densely). The quantile is
     over the surface, not over the points (each weighted by its share of the surface,
-    d_k^2): on anny's vertex clouds 90 % of the points cover well under half the body, and
-    a quantile over the points left the sparse torso and legs open, so the offset's inner
-    and outer sheets joined through them and the normals took both signs. -> float."""
+    d_k^2): on a sphere sampled 10x more densely on one half, a quantile over the points
+    left the sparse half open, the offset's inner and outer sheets joined through it, and
+    45 % of the normals pointed inward (on anny's vertex clouds it changes little).
+    -> float."""
     d = np.sort(kth_distance(P, k))  # (p,)
     share = np.cumsum(d * d)  # each point's share of the surface (geometry/mesh.point_areas)
     return float(d[np.searchsorted(share, q * share[-1])])
