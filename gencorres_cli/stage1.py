@@ -45,7 +45,8 @@ def ensure_samples(run: Run, c: dict) -> dict:
     """SALD samples of every input and augmentation shape in the normalized frame, cached
     in stage1/samples/."""
     folder = run.stage(1) / "samples"
-    if c.get("points_target", "poisson") not in ("poisson", "points"):
+    on_poisson = c.get("points_target", "poisson") == "poisson"
+    if not on_poisson and c["points_target"] != "points":
         raise GencorresError(f"[stage1] points_target = {c['points_target']!r}: choose "
                              "'poisson' or 'points'")
     names = run.training_names()
@@ -66,7 +67,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
                 N = norms[name].normals_to_unit(N)
             rng = np.random.default_rng([c["seed"], names.index(name)])
             F = s.F
-            if F is None and c.get("points_target", "poisson") == "poisson":
+            if F is None and on_poisson:
                 mesh = cloud_mesh(V, N)  # a surface between the points: no point-spacing
                 if mesh is not None:  # bumps in the distances, no noise across the surface
                     V, F = mesh

@@ -48,10 +48,8 @@ def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Gene
     without replacement when the cloud has at least n points.
 
     V: (v, 3), N: (v, 3) normals -> (P (n, 3) float64, N (n, 3) unit float64)"""
-    if by_area and len(V) > k:
-        idx = draw_by_area(V, n, rng, k)
-    else:
-        idx = rng.choice(len(V), size=n, replace=n > len(V))
+    idx = (draw_by_area(V, n, rng, k) if by_area
+           else rng.choice(len(V), size=n, replace=n > len(V)))
     P = np.asarray(V, dtype=np.float64)[idx]
     normals = np.asarray(N, dtype=np.float64)[idx]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -60,7 +58,11 @@ def sample_point_cloud(V: np.ndarray, N: np.ndarray, n: int, rng: np.random.Gene
 
 def draw_by_area(V: np.ndarray, n: int, rng: np.random.Generator, k: int = 8) -> np.ndarray:
     """n indices into the points V (v, 3), drawn with replacement in proportion to the
-    surface each stands for (geometry/mesh.point_areas). -> (n,) int64"""
+    surface each stands for (geometry/mesh.point_areas); uniformly where the cloud has no
+    k neighbours to tell (without replacement when it has at least n points).
+    -> (n,) int64"""
+    if len(V) <= k:
+        return rng.choice(len(V), size=n, replace=n > len(V))
     share = point_areas(V, k)  # (v,)
     return rng.choice(len(V), size=n, p=share / share.sum())
 
@@ -73,7 +75,7 @@ def surface_points(V: np.ndarray, F: np.ndarray | None, n: int,
     if F is not None and len(F):
         return sample_mesh_surface(V, F, n, rng)[0]
     V = np.asarray(V, dtype=np.float64)
-    return V[draw_by_area(V, n, rng)] if len(V) > 8 else V[rng.choice(len(V), size=n)]
+    return V[draw_by_area(V, n, rng)]
 
 
 def local_sigmas(P: np.ndarray, k: int = 50) -> np.ndarray:
