@@ -38,6 +38,12 @@ _STAGE1_QUICK = {
     "lambda_geo": 1e-3,
     "lambda_cyc": 1e-4,
     "eps_cyc": 1e-3,
+    # a regularizer evaluation above reg_cap x the median of its last reg_window values
+    # pulls only as hard as one at that cap (0 = off): r_geo is heavy-tailed (latents whose
+    # mesh is thin or torn give 10-100x the median), and those evaluations alone inflated a
+    # point cloud's generator (docs/benchmarks.md, "Stage I on clouds")
+    "reg_cap": 3.0,
+    "reg_window": 32,
     "alpha": 10.0,  # L_bar = alpha L_arap + L_acap
     "mu": 1e-4,  # damping of the quadratic program
     "norm": "trace",  # 'trace' (the paper) or 'nuclear' (the authors' code)

@@ -15,7 +15,7 @@ from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
 from gencorres.models.meshing import cloud_mesh, extract_surface
-from gencorres.models.regularizers import decoder_as_numpy, induced_losses
+from gencorres.models.regularizers import Capped, decoder_as_numpy, induced_losses
 from gencorres.models.sampling import sald_samples
 from gencorres.run import Run
 from gencorres.training import (
@@ -31,7 +31,7 @@ from gencorres.training import (
 log = logging.getLogger("gencorres")
 
 LOG_FIELDS = ["epoch", "step", "loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc",
-              "reg_evals", "reg_skipped", "seconds"]
+              "reg_evals", "reg_skipped", "reg_capped", "seconds"]
 
 
 def build_model(c: dict) -> ImplicitVAE:
@@ -135,6 +135,20 @@ def learning_rate(c: dict, epoch: int, epochs: int | None = None) -> float:
     return c["lr"] * c["lr_final"] ** ((epoch - start) / (E - 1 - start))
 
 
+def record_values(capped: Capped, seen: dict, n: int, dev) -> None:
+    """Every rank's regularizer values of this step (``seen``: "key k" -> value, this
+    rank's latents k of ``n``) into ``capped``'s windows, alike on every rank: summed over
+    the ranks with a count of each, in latent order."""
+    keys = [f"{key} {k}" for key in ("r_geo", "r_cyc") for k in range(n)]
+    both = {**{f"v {q}": seen.get(q, 0.0) for q in keys},
+            **{f"n {q}": float(q in seen) for q in keys}}
+    if distributed.world_size() > 1:
+        both = distributed.sum_dict(both, dev)
+    for key in ("r_geo", "r_cyc"):
+        capped.add(key, [both[f"v {key} {k}"] for k in range(n)
+                         if both[f"n {key} {k}"] > 0])
+
+
 def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
     """Train the implicit generator; returns the stage report. Resumes from the last
     checkpoint when ``resume``; refuses to overwrite one otherwise."""
@@ -148,12 +162,14 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
     epoch0, step, rows = 0, 0, []
     grad_mean = None  # running mean of the gradient norm (clip_grad)
+    cap_history = None  # the recent regularizer values ([stage1] reg_cap)
     if resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, dev, rng, gen)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         epoch0, step, rows = state["epoch"], state["step"], state["log"]
         grad_mean = state.get("grad_mean")
+        cap_history = state.get("reg_history")
         log.info("resuming stage I at epoch %d", epoch0)
 
     to_t = lambda a: torch.as_tensor(a, device=dev)  # noqa: E731
@@ -169,6 +185,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
     n_surf_q = c["batch_points"] // 4
     world, me = distributed.world_size(), distributed.rank()
     R = int(c.get("reg_latents", 1))  # regularizer latents per process and step
+    capped = Capped(c.get("reg_cap", 0.0), c.get("reg_window", 32), cap_history)
 
     t0 = time.perf_counter()
     bar = progress.bar(E, progress.stage_label(1, "implicit generator"), unit="epoch",
@@ -177,7 +194,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
         for group in opt.param_groups:
             group["lr"] = learning_rate(c, epoch, E)
         acc = {k: 0.0 for k in ("loss", "sald_value", "sald_grad", "latent", "r_geo", "r_cyc")}
-        n_steps, reg_evals, reg_skipped = 0, 0, 0
+        n_steps, reg_evals, reg_skipped, reg_capped = 0, 0, 0, 0
         for batch in epoch_batches(rng, S, n_in, B, c["input_share"]):
             idx = torch.as_tensor(batch, device=dev)
             # the draws the whole batch shares, alike on every rank
@@ -205,6 +222,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                     and step % c["reg_every"] == 0):
                 z_mine = z if len(pos) else torch.zeros(0, c["latent"], device=dev)
                 z_all = distributed.fill_batch(z_mine, pos, len(idx))  # (b, d), detached
+                seen = {}  # "key k" -> this rank's value of term key at latent k
                 for k in range(world * R):  # latent k is evaluated by rank k // R
                     a, b = rng.choice(len(idx), 2, replace=len(idx) < 2)
                     t = float(rng.random())
@@ -223,8 +241,13 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                     reg_evals += 1
                     for key, lam in (("r_geo", c["lambda_geo"]), ("r_cyc", c["lambda_cyc"])):
                         if key in reg:  # the mean over the step's world * R latents
-                            loss = loss + lam / (world * R) * reg[key].to(loss.dtype)
-                            acc[key] += float(reg[key].detach())
+                            value = float(reg[key].detach())
+                            w_cap = capped.weight(key, value)  # < 1 for an outlier
+                            reg_capped += w_cap < 1.0
+                            loss = loss + lam * w_cap / (world * R) * reg[key].to(loss.dtype)
+                            acc[key] += value
+                            seen[f"{key} {k}"] = value
+                record_values(capped, seen, world * R, dev)
             opt.zero_grad(set_to_none=True)
             if loss.requires_grad:
                 loss.backward()
@@ -239,10 +262,13 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             n_steps += 1
             acc["loss"] += float(loss.detach())
         if world > 1:  # the epoch's sums over the ranks
-            acc = distributed.sum_dict({**acc, "evals": reg_evals, "skipped": reg_skipped}, dev)
+            acc = distributed.sum_dict({**acc, "evals": reg_evals, "skipped": reg_skipped,
+                                        "capped": reg_capped}, dev)
             reg_evals, reg_skipped = int(acc.pop("evals")), int(acc.pop("skipped"))
+            reg_capped = int(acc.pop("capped"))
         row = {"epoch": epoch + 1, "step": step, "reg_evals": reg_evals,
-               "reg_skipped": reg_skipped, "seconds": round(time.perf_counter() - t0, 2)}
+               "reg_skipped": reg_skipped, "reg_capped": reg_capped,
+               "seconds": round(time.perf_counter() - t0, 2)}
         for k in ("loss", "sald_value", "sald_grad", "latent"):
             row[k] = round(acc[k] / max(n_steps, 1), 6)
         for k in ("r_geo", "r_cyc"):
@@ -256,7 +282,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
             save_checkpoint(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(),
                 "epoch": epoch + 1, "step": step, "log": rows, "grad_mean": grad_mean,
-                "config": c}, rng, gen)
+                "config": c, "reg_history": capped.state()}, rng, gen)
             write_log(st / "loss.csv", rows, LOG_FIELDS)
         if stop:
             bar.close()

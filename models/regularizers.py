@@ -306,3 +306,39 @@ def induced_losses(decoder, z: torch.Tensor, grid: int = 32, faces: int = 2000,
         nrm1, Fz1 = implicit_jacobians(decoder, gt, z + eps_cyc * e_i)
         out["r_cyc"] = r_cyc(nrm, Fz, nrm1, Fz1, system, eps_cyc, V)
     return out
+
+
+
+class Capped:
+    """The weight of each regularizer evaluation in the loss, so that a rare outlying one
+    pulls no harder than one at ``cap`` x the median of the last ``window`` values of its
+    term (0 = off: every weight is 1). r_geo is heavy-tailed: latents between codes whose
+    surface is thin or torn give 10-100x the median (measured in docs/benchmarks.md, "Stage
+    I on clouds"), and each of those steps is then the regularizer's alone (``clip_grad``
+    bounds the step, not its direction). The term's gradient is scaled by
+    min(1, tau / r), tau = cap x median: for r > tau it is the gradient of tau (1 + log(r /
+    tau)), a robust loss, while the logged value stays r. A step's weights come from the
+    values before it and its values join after it (``add``), in latent order, so N
+    processes weigh as one does. ``history`` (from ``state``) resumes a checkpoint."""
+
+    def __init__(self, cap: float, window: int = 32, history: dict | None = None):
+        self.cap, self.window = float(cap), max(int(window), 1)
+        self.history = {k: list(v) for k, v in (history or {}).items()}
+
+    def weight(self, key: str, value: float) -> float:
+        """The weight of this evaluation of term ``key``: 1.0 unless it is above the cap
+        (too few earlier values, or a cap of 0: 1.0)."""
+        past = self.history.get(key, [])
+        if self.cap <= 0 or len(past) < min(8, self.window) or not np.isfinite(value):
+            return 1.0
+        tau = self.cap * float(np.median(past))
+        return tau / value if value > tau > 0 else 1.0
+
+    def add(self, key: str, values) -> None:
+        """A step's values of term ``key`` (finite ones) join its window."""
+        past = self.history.setdefault(key, [])
+        past.extend(float(v) for v in values if np.isfinite(v))
+        del past[:-self.window]
+
+    def state(self) -> dict:
+        return {k: list(v) for k, v in self.history.items()}

@@ -44,12 +44,20 @@ def scans(ellipsoid_scans):
 
 
 def test_two_ranks_compute_what_one_process_computes(scans, tmp_path):
-    # stage I: 2 ranks x 1 regularizer latent against 1 process x 2 latents
-    (tmp_path / "two_latents.toml").write_text("[stage1]\nreg_latents = 2\n")
+    # stage I: 2 ranks x 1 regularizer latent against 1 process x 2 latents, the cap on
+    # outlying regularizer values at work (a window of 2: half of them are capped)
+    cap = "[stage1]\nreg_cap = 1.0\nreg_window = 2\n"
+    (tmp_path / "two_latents.toml").write_text(cap + "reg_latents = 2\n")
+    (tmp_path / "cap.toml").write_text(cap)
     one, two = tmp_path / "one", tmp_path / "two"
     gencorres("implicit", scans, "--out", one, "--profile", "tiny", "--config",
               tmp_path / "two_latents.toml")
-    gencorres("implicit", scans, "--out", two, "--profile", "tiny", ranks=2)
+    gencorres("implicit", scans, "--out", two, "--profile", "tiny", "--config",
+              tmp_path / "cap.toml", ranks=2)
+    import csv
+
+    capped = [int(r["reg_capped"]) for r in csv.DictReader(open(two / "stage1" / "loss.csv"))]
+    assert sum(capped) > 0, capped
     _assert_close(_weights(one / "stage1" / "checkpoint.pt", "model"),
                   _weights(two / "stage1" / "checkpoint.pt", "model"), "stage I")
     assert _weights(two / "stage1" / "checkpoint.pt", "world_size") == 2
@@ -73,8 +81,6 @@ def test_two_ranks_compute_what_one_process_computes(scans, tmp_path):
         (run / "config.toml").write_text(cfg)
     gencorres("refine", a)
     gencorres("refine", b, ranks=2)
-    import csv
-
     from gencorres.io import read_shape
 
     la = list(csv.DictReader(open(a / "stage3" / "loss.csv")))

@@ -6,6 +6,7 @@ import torch
 from conftest import sphere
 
 from gencorres.models.regularizers import (
+    Capped,
     InducedSystem,
     acap_hessian,
     arap_hessian,
@@ -154,3 +155,22 @@ def test_gradient_matches_finite_differences(which):
     fd = (up - down) / (2 * h)
     analytic = float(grad @ direction)
     assert analytic == pytest.approx(fd, rel=1e-4, abs=1e-8)
+
+
+def test_an_outlying_regularizer_value_pulls_only_as_hard_as_the_cap():
+    c = Capped(cap=3.0, window=32)
+    assert c.weight("r_geo", 1e6) == 1.0  # no history yet: nothing to call an outlier
+    c.add("r_geo", [10.0, 8.0, 12.0, 9.0, 11.0, 10.0, 10.0, 10.0])  # median 10
+    assert c.weight("r_geo", 25.0) == 1.0  # under 3 x the median
+    assert c.weight("r_geo", 300.0) == pytest.approx(30.0 / 300.0)
+    assert c.weight("r_cyc", 300.0) == 1.0  # each term has its own window
+    # the scaled term's gradient is the robust loss tau (1 + log(r / tau)) one's
+    r = torch.tensor(300.0, requires_grad=True)
+    (c.weight("r_geo", 300.0) * r).backward()
+    assert float(r.grad) == pytest.approx(30.0 / 300.0)
+    # the window keeps the last values only, and a run of large values becomes the norm
+    c.add("r_geo", [float("nan")] + [400.0] * 32)
+    assert c.history["r_geo"] == [400.0] * 32 and c.weight("r_geo", 1000.0) == 1.0
+    # off, and resumed from its state
+    assert Capped(0.0, 32, c.state()).weight("r_geo", 1e9) == 1.0
+    assert Capped(3.0, 32, c.state()).weight("r_geo", 2400.0) == pytest.approx(0.5)
