@@ -308,7 +308,6 @@ def induced_losses(decoder, z: torch.Tensor, grid: int = 32, faces: int = 2000,
     return out
 
 
-
 class Capped:
     """The weight of each regularizer evaluation in the loss, so that a rare outlying one
     pulls no harder than one at ``cap`` x the median of the last ``window`` values of its
