@@ -136,17 +136,16 @@ def learning_rate(c: dict, epoch: int, epochs: int | None = None) -> float:
 
 
 def record_values(capped: Capped, seen: dict, n: int, dev) -> None:
-    """Every rank's regularizer values of this step (``seen``: "key k" -> value, this
+    """Every rank's regularizer values of this step (``seen``: (key, k) -> value, this
     rank's latents k of ``n``) into ``capped``'s windows, alike on every rank: summed over
     the ranks with a count of each, in latent order."""
-    keys = [f"{key} {k}" for key in ("r_geo", "r_cyc") for k in range(n)]
-    both = {**{f"v {q}": seen.get(q, 0.0) for q in keys},
-            **{f"n {q}": float(q in seen) for q in keys}}
-    if distributed.world_size() > 1:
-        both = distributed.sum_dict(both, dev)
+    slots = [(key, k) for key in ("r_geo", "r_cyc") for k in range(n)]
+    sums = distributed.sum_values([seen.get(q, 0.0) for q in slots]
+                                  + [float(q in seen) for q in slots], dev)
+    values, counts = sums[:len(slots)], sums[len(slots):]
     for key in ("r_geo", "r_cyc"):
-        capped.add(key, [both[f"v {key} {k}"] for k in range(n)
-                         if both[f"n {key} {k}"] > 0])
+        capped.add(key, [v for q, v, m in zip(slots, values, counts, strict=True)
+                         if q[0] == key and m > 0])
 
 
 def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
@@ -222,7 +221,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                     and step % c["reg_every"] == 0):
                 z_mine = z if len(pos) else torch.zeros(0, c["latent"], device=dev)
                 z_all = distributed.fill_batch(z_mine, pos, len(idx))  # (b, d), detached
-                seen = {}  # "key k" -> this rank's value of term key at latent k
+                seen = {}  # (key, k) -> this rank's value of term key at latent k
                 for k in range(world * R):  # latent k is evaluated by rank k // R
                     a, b = rng.choice(len(idx), 2, replace=len(idx) < 2)
                     t = float(rng.random())
@@ -246,7 +245,7 @@ def train(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> di
                             reg_capped += w_cap < 1.0
                             loss = loss + lam * w_cap / (world * R) * reg[key].to(loss.dtype)
                             acc[key] += value
-                            seen[f"{key} {k}"] = value
+                            seen[key, k] = value
                 record_values(capped, seen, world * R, dev)
             opt.zero_grad(set_to_none=True)
             if loss.requires_grad:
