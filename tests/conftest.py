@@ -12,6 +12,16 @@ def sphere(radius=1.0, resolution=20):
     return np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64).copy()
 
 
+def lopsided_sphere(radius, rng, n=12000, noise=0.004):
+    """A point cloud of a sphere whose +x half is sampled 10x more sparsely (a scanner's
+    near side), with radial noise of ``noise`` x radius: (P (p, 3), U (p, 3) the unit
+    directions of the points)."""
+    U = rng.normal(size=(n, 3))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    U = U[(U[:, 0] < 0) | (rng.random(len(U)) < 0.1)]
+    return radius * U * (1 + noise * rng.standard_normal((len(U), 1))), U
+
+
 def grid(n=20, size=1.0):
     """A flat triangulated square in the z = 0 plane: V (n*n,3), F."""
     x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="ij")

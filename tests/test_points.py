@@ -3,7 +3,7 @@ shapes whose outside is known, and a body whose limbs come close."""
 
 import numpy as np
 import pytest
-from conftest import sphere
+from conftest import lopsided_sphere, sphere
 
 from gencorres.geometry.mesh import surface_area, vertex_normals
 from gencorres.geometry.points import orient_normals, outer_offset
@@ -23,11 +23,7 @@ def test_a_sphere_sampled_ten_times_more_densely_on_one_half_gets_outward_normal
     the points, so the sparse half is closed too (a quantile over the points, which the
     dense half outnumbers 10 to 1, left it open, the offset's inner and outer sheets
     joined through it, and 45 % of the normals pointed inward)."""
-    rng = np.random.default_rng(0)
-    U = rng.normal(size=(12000, 3))
-    U /= np.linalg.norm(U, axis=1, keepdims=True)
-    U = U[(U[:, 0] < 0) | (rng.random(len(U)) < 0.1)]
-    P = 0.5 * U * (1 + 0.004 * rng.standard_normal((len(U), 1)))
+    P, U = lopsided_sphere(0.5, np.random.default_rng(0))
     N = estimate_normals(P)
     assert np.mean(np.einsum("ij,ij->i", N, U) < 0) < 0.01
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import sphere
+from conftest import lopsided_sphere, sphere
 from scipy.spatial import cKDTree
 
 from gencorres.models.sampling import (
@@ -150,11 +150,7 @@ def test_a_clouds_poisson_surface_gives_truer_distances_than_its_points():
     from gencorres.io import estimate_normals
     from gencorres.models.meshing import cloud_mesh
 
-    rng = np.random.default_rng(0)
-    U = rng.normal(size=(12000, 3))
-    U /= np.linalg.norm(U, axis=1, keepdims=True)
-    U = U[(U[:, 0] < 0) | (rng.random(len(U)) < 0.1)]  # the +x half 10x sparser
-    P = R * U * (1 + 0.004 * rng.standard_normal((len(U), 1)))
+    P, _ = lopsided_sphere(R, np.random.default_rng(0))  # the +x half 10x sparser
     N = estimate_normals(P)
     V, F = cloud_mesh(P, N)
     errs = []
