@@ -177,6 +177,10 @@ _ALIGN = {
     # meshes, since normals are signed from outside, 10 of 11 within 48); off: they keep
     # their input orientation
     "points": True,
+    # point clouds and scans with holes (inputs only) placed by the deformed test: the
+    # reference fitted by ARAP onto each candidate placement, the best fit's placement
+    # kept (within 45 degrees on hard12: clouds 8 -> 10 of 11, holes 7 -> 10)
+    "deformed": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }
 

@@ -7,6 +7,8 @@ shapes as an aligned one, without the user aligning anything.
             rescale = true    scale every shape to the same surface area
             points = true     turn point clouds too, each through a Poisson mesh of its
                               points (off: they keep their input orientation)
+            deformed = true   place point clouds and scans with holes by the deformed
+                              test (the reference fitted onto each candidate placement)
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -51,6 +53,19 @@ def through_poisson(s, rotate_points: bool, as_points: bool = False) -> bool:
     return rotate_points and (s.F is None or as_points)
 
 
+def doubtful(s, rotate_points: bool) -> bool:
+    """Whether shape ``s`` is placed through the alignment's deformed test
+    (registration/align.place_deformed): a point cloud seen through its Poisson mesh, or a
+    mesh with a rim (holes, a missing hand). On those the intrinsic map and its
+    orientation test, trusted on whole meshes, turned 3-4 of 11 shapes 65-180 degrees
+    (docs/benchmarks.md, "The alignment's deformed test")."""
+    from gencorres.geometry.mesh import rim
+
+    if s.F is None:
+        return bool(rotate_points)
+    return bool(len(s.F)) and bool(rim(len(s.V), s.F).any())
+
+
 def of_clouds(info: dict, a: dict) -> bool:
     """Whether a run (its inputs.json ``info``, its [align] section ``a``) aligns point
     clouds: then every mesh it places (augmentation, a template file, a new shape for
@@ -93,9 +108,14 @@ def ensure(run, cfg: dict) -> dict | None:
         for s, m, p in zip(shapes, meshed, as_points, strict=True):
             seen.append(shape_tuple(s, a["points"], p))
             bar.update(int(m))
+        # the inputs only: an augmentation shape is a stepping stone, and the deformed
+        # test costs a few seconds a shape
+        doubt = [i < n_in and a["deformed"] and doubtful(s, bool(a["points"]))
+                 for i, s in enumerate(shapes)]
         found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
-                                  progress=bar.update, may_lead=[not p for p in as_points])
+                                  progress=bar.update, may_lead=[not p for p in as_points],
+                                  doubtful=doubt)
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),
@@ -140,7 +160,9 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
             log.warning("%s: no Laplacian basis (%s); it keeps its orientation", shape.path,
                         exc)
         else:
-            R, t, placed = align.place(A, B, bA, bB, align.mirror_map(A, bA))
+            deform = a.get("deformed", False) and doubtful(shape, bool(a["points"]))
+            R, t, placed = align.place(A, B, bA, bB, align.mirror_map(A, bA),
+                                       A_coarse=align.coarse(A) if deform else None)
             log.info("%s placed on the reference %s: %s", shape.path, ref_name,
                      placed.get("chosen"))
     C = np.eye(3) if ref_frame.R is None else ref_frame.R  # the reference's principal frame

@@ -222,26 +222,18 @@ def spectral_start(V, F, P, PF, k: int = 100):
 
 def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict,
                       area: float | None = None, rim: np.ndarray | None = None):
-    """Lower is better, no ground truth: registration/guided.fit_score (how closely the
-    fit lies on the target, how much it stretched) plus cfg["geodesic_weight"] times the
-    geodesic distortion of the map template -> target that the fit gives
-    (geometry/geodesic.isometry_distortion: high where a part of the template landed on
-    the wrong part of the target). ``area``: the target's, where it is a point cloud or
-    partial; ``rim``: a partial target's rim (pairs mapped onto it are not counted).
-    -> ({label: score}, {label: geodesic distortion})."""
-    from gencorres.geometry.geodesic import isometry_distortion
-    from gencorres.geometry.nearest import Nearest
-    from gencorres.registration.guided import fit_score
+    """Lower is better, no ground truth: registration/guided.fit_scores of each fit (how
+    closely it lies on the target, how much it stretched, plus cfg["geodesic_weight"] times
+    the geodesic distortion of the map template -> target that it gives). ``area``: the
+    target's, where it is a point cloud or partial; ``rim``: a partial target's rim (pairs
+    mapped onto it are not counted). -> ({label: score}, {label: geodesic distortion})."""
+    from gencorres.registration.guided import fit_scores
 
-    P = target[0]
-    edge = mean_edge_length(V, F)
     labels = list(fits)
-    near = Nearest(P)
-    maps = [near(fits[k].V)[0] for k in labels]  # (n,) template vertex -> target vertex
-    geo, _, _ = isometry_distortion(V, F, P, target_faces, maps, area_B=area, skip_B=rim)
-    w = cfg.get("geodesic_weight", 5.0)
-    scores = {k: fit_score(fits[k], edge) + w * g for k, g in zip(labels, geo, strict=True)}
-    return scores, dict(zip(labels, geo, strict=True))
+    scores, geo = fit_scores(V, F, [fits[k] for k in labels], target[0], target_faces,
+                             cfg.get("geodesic_weight", 5.0), area, rim)
+    return (dict(zip(labels, scores.tolist(), strict=True)),
+            dict(zip(labels, geo.tolist(), strict=True)))
 
 
 # ----------------------------------------------------------------------------- workers

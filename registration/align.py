@@ -233,23 +233,120 @@ def candidates(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
     return out, {"orientation": round(float(o), 3)}
 
 
+def coarse(L: Light, faces: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """A lightened mesh decimated further, for the deformed test (``deformed``): its largest
+    piece, about ``faces`` faces. -> (V (n, 3), F (m, 3))."""
+    from gencorres.geometry.mesh import largest_component
+    from gencorres.models.meshing import simplify
+
+    V, F = simplify(L.V, L.F, faces) if len(L.F) > faces else (L.V, L.F)
+    V, F, _ = largest_component(V, F)
+    return V, F
+
+
+def angle(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Degrees between two rotations (3, 3)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R1 @ R2.T) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+# the deformed test's ARAP weights: stiff to loose, fewer steps than a stage II fit
+DEFORMED_SCHEDULE = (50.0, 20.0, 8.0)
+
+
+def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.0):
+    """The deformed test of rigid placements of B on the reference A: for each (R, t) in
+    ``moves`` (B.V @ R.T + t on A), A's ``coarse`` mesh fitted by ARAP ICP onto B so placed,
+    scored as stage II scores its hypotheses (registration/guided.fit_scores: residual,
+    coverage, stretch and the geodesic distortion of the map A -> B that the fit gives).
+    Rigid scores cannot tell a body from the same body facing backwards or upside down
+    once the poses differ (measured on the hard set's clouds: the true rotation scored
+    worse than a wrong one for 3 of 11 shapes); a fit from a wrong placement must tear
+    the template apart or leave it off the surface. -> (scores (k,), [(R (3, 3), t (3,))]
+    the placements refitted by the fits' own pairs (``robust_kabsch``: a rigid screen's
+    rotation, moved by ICP to where the surfaces overlap most, lies 10-60 degrees from it))."""
+    from dataclasses import replace
+
+    from gencorres.geometry.mesh import vertex_normals
+    from gencorres.registration.arap import arap_icp
+    from gencorres.registration.guided import fit_scores
+
+    VA, FA = A_coarse
+    fits, refit = [], []
+    for R, t in moves:
+        X = B.V @ R.T + t  # (n, 3) B on A
+        r = arap_icp(VA, FA, X, vertex_normals(X, B.F), init=VA, schedule=DEFORMED_SCHEDULE)
+        Y = (r.V - t) @ R  # (n_A, 3) the fit in B's own frame: one set of geodesics for all
+        fits.append(replace(r, V=Y))
+        refit.append(robust_kabsch(Y, VA))
+    scores, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)
+    return scores, refit
+
+
+def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
+                   margin: float = 1.1, distinct: float = 40.0, screened: int = 5,
+                   screen_points: int = 1500) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``place`` for a shape whose intrinsic map is not to be trusted on its own (a point
+    cloud's Poisson mesh, a scan with holes): the spectral candidates ``spec``, the
+    ``screened`` best rigid screens that lie ``distinct`` degrees from every other
+    candidate, and the identity (moved by ICP) all go through the ``deformed`` test; the
+    lowest score wins, except that a candidate the orientation test vouched for is kept
+    unless another scores ``margin`` times lower. A spectral winner is placed by its own
+    rotation, any other by its fit's pairs.
+    (Measured on hard12's clouds and scans with holes, 11 shapes each placed on one
+    reference: within 45 degrees of the truth 8 -> 10 and 7 -> 10; docs/benchmarks.md.)"""
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration.arap import kabsch, rigid_align
+    from gencorres.registration.guided import screen_rotations
+
+    size = float(np.linalg.norm(np.ptp(A.V, axis=0)))
+    moves = [(name, R_AB.T, np.zeros(3), vouched) for name, R_AB, vouched in spec]
+    X = rigid_align(B.V, Nearest(A.V), 0.3 * size)  # the input orientation, moved by ICP
+    moves.append(("identity", *kabsch(B.V, X), False))
+    for _, R, t in screen_rotations(B.V, (A.V, None), screen_points, identity=True):
+        if sum(m[0].startswith("screened") for m in moves) == screened:
+            break
+        if all(angle(R, m[1]) > distinct for m in moves):
+            moves.append((f"screened{sum(m[0].startswith('screened') for m in moves)}", R,
+                          t, False))
+    scores, refit = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
+    best = int(np.argmin(scores))
+    vouched = [i for i, m in enumerate(moves) if m[3]]
+    if vouched and scores[vouched[0]] <= margin * scores[best]:
+        best = vouched[0]
+    name, R, t, _ = moves[best]
+    if not name.startswith("spectral"):
+        # a rigid screen's rotation, where the surfaces overlap most: placed by its fit's
+        # pairs instead (a spectral one keeps its own: refitted, it moved 27 -> 63 degrees
+        # from the truth on one cloud)
+        R, t = refit[best]
+    info.update({"chosen": name, "deformed": {m[0]: round(float(v), 4)
+                 for m, v in zip(moves, scores, strict=True)},
+                 "refit_degrees": round(angle(R, moves[best][1]), 1)})
+    return R, t, info
+
+
 def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
-          margin: float = 1.1, screen_points: int = 1500) -> tuple[np.ndarray, np.ndarray, dict]:
+          margin: float = 1.1, screen_points: int = 1500,
+          A_coarse: tuple | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The rigid motion that puts B on the reference A, both ``lighten``ed:
     -> (R (3, 3), t (3,), info) with B.V @ R.T + t on A, info saying which candidate won
     and the scores. A spectral candidate that the orientation test vouched for is taken;
     otherwise the spectral candidates and the best screened rotation are scored, and the
-    better spectral one is kept unless the screened one lies ``margin`` times closer."""
+    better spectral one is kept unless the screened one lies ``margin`` times closer.
+    With ``A_coarse`` (A's ``coarse`` mesh) and B a mesh, every candidate goes through the
+    deformed test instead (``place_deformed``)."""
     from gencorres.geometry.mesh import farthest_points
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import rigid_align
     from gencorres.registration.guided import screen_rotations, two_sided
 
+    spec, info = candidates(A, B, basis_A, basis_B, sym_A)
+    if A_coarse is not None and B.F is not None:
+        return place_deformed(A, B, spec, A_coarse, info, margin, screen_points=screen_points)
     to_A, size = Nearest(A.V), float(np.linalg.norm(np.ptp(A.V, axis=0)))
     cap = 0.1 * size
     sub = farthest_points(B.V, min(screen_points, len(B.V)))  # (q,)
     A_sub = A.V[farthest_points(A.V, min(screen_points, len(A.V)))]
-    spec, info = candidates(A, B, basis_A, basis_B, sym_A)
     found = []  # (score, name, R, t)
     for name, R_AB, vouched in spec:
         # scored after rigid ICP, but placed by the map's own rotation: ICP between two
@@ -282,7 +379,8 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
-           progress=None, may_lead: list | None = None) -> tuple[list, dict]:
+           progress=None, may_lead: list | None = None,
+           doubtful: list | None = None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -291,7 +389,9 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     identity; ``turnable[i]`` False gives shape i the reference's frame turn only (it keeps
     its input orientation relative to the reference's); ``rescale`` False gives all shapes
     the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
-    reference (default: any may). ``progress(n)`` is called as work is done."""
+    reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
+    deformed test (``place_deformed``; default: none). ``progress(n)`` is called as work
+    is done."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -320,11 +420,14 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
                            [shapes[i][1] is not None for i in lead])]
         A = light[r]
         sym_A = mirror_map(A, bases[r])
+        doubt = [False] * len(shapes) if doubtful is None else list(doubtful)
+        A_coarse = coarse(A) if A.F is not None and any(doubt[i] for i in ok) else None
         info["reference"] = r
         info["placed"] = {}
         for i in ok:
             if i != r:
-                R[i], t[i], info["placed"][i] = place(A, light[i], bases[r], bases[i], sym_A)
+                R[i], t[i], info["placed"][i] = place(A, light[i], bases[r], bases[i], sym_A,
+                                                      A_coarse=A_coarse if doubt[i] else None)
             if progress is not None:
                 progress(1)
         C = canonical(A)  # the reference's own principal frame, for every shape

@@ -84,6 +84,30 @@ def fit_score(r: ArapResult, edge: float) -> float:
     return r.residual / edge + (1.0 - r.coverage) + r.distortion
 
 
+def fit_scores(V: np.ndarray, F: np.ndarray, fits: list, P: np.ndarray, PF: np.ndarray | None,
+               geodesic_weight: float = 5.0, area: float | None = None,
+               skip: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Lower is better, no ground truth: ``fit_score`` (how closely each fit of the template
+    (V (n, 3), F) lies on the target P (p, 3), how much it stretched) plus
+    ``geodesic_weight`` times the geodesic distortion of the map template -> target that the
+    fit gives (geometry/geodesic.isometry_distortion: high where a part of the template
+    landed on the wrong part of the target, however well the surfaces overlap). ``PF``:
+    the target's faces (None: a point cloud, whose ``area`` must then be given); ``skip``
+    (bool (p,)): target points that stand for nothing (a partial scan's rim). -> (scores
+    (k,), geodesic distortions (k,)) for the k ``fits`` (ArapResult)."""
+    from gencorres.geometry.geodesic import isometry_distortion
+    from gencorres.geometry.mesh import mean_edge_length
+    from gencorres.geometry.nearest import Nearest
+
+    edge = mean_edge_length(V, F)
+    near = Nearest(P)
+    maps = [near(r.V)[0] for r in fits]  # (n,) template vertex -> target point
+    geo, _, _ = isometry_distortion(V, F, P, PF, maps, area_B=area, skip_B=skip)
+    geo = np.asarray(geo, dtype=np.float64)
+    fs = np.array([fit_score(r, edge) for r in fits])
+    return fs + geodesic_weight * geo, geo
+
+
 def box_rotations() -> np.ndarray:
     """The 24 rotations of a box onto itself (signed permutation matrices of determinant
     +1), identity first: (24, 3, 3)."""

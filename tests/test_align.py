@@ -200,3 +200,44 @@ def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_
     V, F, _ = real(shapes[3], True, True)  # a mesh seen as a cloud: a Poisson mesh
     assert F is not None and len(V) != len(shapes[3].V)
     assert set(run.normalizations()) == {s.name for s in clouds} | {"aug_0", "aug_1"}
+
+
+def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_set):
+    """Two bodies in different poses, the second turned 130 degrees: the reference fitted
+    onto the placement the true correspondences give scores lower than onto the body
+    facing backwards or upside down; a vouched candidate that is upside down loses to the
+    others, and a right one is kept."""
+    from gencorres.registration import spectral
+
+    shapes, gt = _bodies(synth_set, 2)
+    Q = Rotation.from_euler("zx", [130, 20], degrees=True).as_matrix()
+    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
+    L = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
+    XA = (shapes[0].V[gt[0]] - A.c) / A.s
+    XB = ((shapes[1].V @ Q.T)[gt[1]] - L.c) / L.s
+    R_true, _ = kabsch(XB, XA)  # B -> A
+    flip = Rotation.from_euler("z", 180, degrees=True).as_matrix()  # facing backwards
+    over = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # upside down
+    moves = [(R_true, np.zeros(3)), (flip @ R_true, np.zeros(3)), (over @ R_true, np.zeros(3))]
+    scores, _ = align.deformed(align.coarse(A), L, moves)
+    assert scores[0] < min(scores[1:]), scores
+    A_coarse = align.coarse(A)
+    # a vouched candidate upside down (candidates give R_AB, with B ~ R_AB A)
+    R, _, info = align.place_deformed(A, L, [("spectral", (over @ R_true).T, True)], A_coarse, {})
+    assert info["chosen"] != "spectral" and align.angle(R, over @ R_true) > 90.0, info
+    bA, bB = spectral.basis(A.V, A.F, 50), spectral.basis(L.V, L.F, 50)
+    R0, _, plain = align.place(A, L, bA, bB, align.mirror_map(A, bA))
+    R, _, info = align.place(A, L, bA, bB, align.mirror_map(A, bA), A_coarse=A_coarse)
+    assert plain["chosen"] == info["chosen"] == "spectral" and np.allclose(R, R0), info
+
+
+def test_clouds_and_scans_with_holes_are_doubtful_whole_meshes_are_not(sphere_mesh):
+    from gencorres.io import Shape
+    from gencorres.prealign import doubtful
+
+    V, F = sphere_mesh
+    assert not doubtful(Shape("whole", "whole.off", V, F), True)
+    assert doubtful(Shape("cloud", "cloud.xyz", V, None), True)
+    # clouds that keep their orientation ([align] points = false) are not placed at all
+    assert not doubtful(Shape("cloud", "cloud.xyz", V, None), False)
+    assert doubtful(Shape("holed", "holed.off", V, F[F.min(1) > 5]), True)  # a cap cut away
