@@ -30,6 +30,12 @@ A shape's frame is the similarity x_ref = R (x - c) / s, with
     operators and its test reads estimated normals: nothing is vouched for. So a point
     cloud is passed in as a Poisson mesh of its points (gencorres/prealign.py).
 
+    deformed  for a cloud's Poisson mesh or a scan with holes, whose intrinsic maps and
+              orientation test are wrong too often, every candidate (the spectral ones, the
+              input orientation, five screened rotations) is judged by fitting A's mesh
+              onto B so placed with ARAP and scoring the fit as stage II scores its
+              hypotheses (``place_deformed``).
+
 The reference A is chosen from intrinsic quantities only (Laplacian spectra) and put in
 its own principal frame (``canonical``). Every step turns with the shape, so a collection
 in random orientations and scales gets the frames of the aligned one (measured on the hard
@@ -260,7 +266,7 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     coverage, stretch and the geodesic distortion of the map A -> B that the fit gives).
     Rigid scores cannot tell a body from the same body facing backwards or upside down
     once the poses differ (measured on the hard set's clouds: the true rotation scored
-    worse than a wrong one for 3 of 11 shapes); a fit from a wrong placement must tear
+    worse than one 126-177 degrees off for 4 of 11 shapes); a fit from a wrong placement must tear
     the template apart or leave it off the surface. -> (scores (k,), [(R (3, 3), t (3,))]
     the placements refitted by the fits' own pairs (``robust_kabsch``: a rigid screen's
     rotation, moved by ICP to where the surfaces overlap most, lies 10-60 degrees from it))."""
@@ -292,8 +298,9 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     lowest score wins, except that a candidate the orientation test vouched for is kept
     unless another scores ``margin`` times lower. A spectral winner is placed by its own
     rotation, any other by its fit's pairs.
-    (Measured on hard12's clouds and scans with holes, 11 shapes each placed on one
-    reference: within 45 degrees of the truth 8 -> 10 and 7 -> 10; docs/benchmarks.md.)"""
+    (Measured within 45 degrees of the truth: hard12's clouds 8 -> 11 of 12, its scans with
+    holes 8 -> 12, hardB's 9 -> 10 and 7 -> 10 of 10; docs/benchmarks.md, "The alignment's
+    deformed test".)"""
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
     from gencorres.registration.guided import screen_rotations
@@ -302,12 +309,13 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     moves = [(name, R_AB.T, np.zeros(3), vouched) for name, R_AB, vouched in spec]
     X = rigid_align(B.V, Nearest(A.V), 0.3 * size)  # the input orientation, moved by ICP
     moves.append(("identity", *kabsch(B.V, X), False))
+    k = 0
     for _, R, t in screen_rotations(B.V, (A.V, None), screen_points, identity=True):
-        if sum(m[0].startswith("screened") for m in moves) == screened:
+        if k == screened:
             break
         if all(angle(R, m[1]) > distinct for m in moves):
-            moves.append((f"screened{sum(m[0].startswith('screened') for m in moves)}", R,
-                          t, False))
+            moves.append((f"screened{k}", R, t, False))
+            k += 1
     scores, refit = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
     best = int(np.argmin(scores))
     vouched = [i for i, m in enumerate(moves) if m[3]]
