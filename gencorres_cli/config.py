@@ -179,7 +179,7 @@ _ALIGN = {
     "points": True,
     # point clouds and scans with holes (inputs only) placed by the deformed test: the
     # reference fitted by ARAP onto each candidate placement, the best fit's placement
-    # kept (within 45 degrees on hard12: clouds 8 -> 10 of 11, holes 7 -> 10)
+    # kept (within 45 degrees on hard12: clouds 8 -> 11 of 12, scans with holes 8 -> 12)
     "deformed": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }

@@ -250,11 +250,6 @@ def coarse(L: Light, faces: int = 2000) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def angle(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Degrees between two rotations (3, 3)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R1 @ R2.T) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 # the deformed test's ARAP weights: stiff to loose, fewer steps than a stage II fit
 DEFORMED_SCHEDULE = (50.0, 20.0, 8.0)
 
@@ -266,10 +261,9 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     coverage, stretch and the geodesic distortion of the map A -> B that the fit gives).
     Rigid scores cannot tell a body from the same body facing backwards or upside down
     once the poses differ (measured on the hard set's clouds: the true rotation scored
-    worse than one 126-177 degrees off for 4 of 11 shapes); a fit from a wrong placement must tear
-    the template apart or leave it off the surface. -> (scores (k,), [(R (3, 3), t (3,))]
-    the placements refitted by the fits' own pairs (``robust_kabsch``: a rigid screen's
-    rotation, moved by ICP to where the surfaces overlap most, lies 10-60 degrees from it))."""
+    worse than one 126-177 degrees off for 4 of 11 shapes); a fit from a wrong placement
+    must tear the template apart or leave it off the surface. -> (scores (k,), the fits'
+    vertices in B's own frame [(n_A, 3)], row i where A's coarse vertex i landed)."""
     from dataclasses import replace
 
     from gencorres.geometry.mesh import vertex_normals
@@ -277,15 +271,14 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     from gencorres.registration.guided import fit_scores
 
     VA, FA = A_coarse
-    fits, refit = [], []
+    fits = []
     for R, t in moves:
         X = B.V @ R.T + t  # (n, 3) B on A
         r = arap_icp(VA, FA, X, vertex_normals(X, B.F), init=VA, schedule=DEFORMED_SCHEDULE)
-        Y = (r.V - t) @ R  # (n_A, 3) the fit in B's own frame: one set of geodesics for all
-        fits.append(replace(r, V=Y))
-        refit.append(robust_kabsch(Y, VA))
+        # (n_A, 3) the fit in B's own frame: one set of geodesics on B for all moves
+        fits.append(replace(r, V=(r.V - t) @ R))
     scores, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)
-    return scores, refit
+    return scores, [r.V for r in fits]
 
 
 def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
@@ -303,7 +296,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     deformed test".)"""
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
-    from gencorres.registration.guided import screen_rotations
+    from gencorres.registration.guided import rotation_angle, screen_rotations
 
     size = float(np.linalg.norm(np.ptp(A.V, axis=0)))
     moves = [(name, R_AB.T, np.zeros(3), vouched) for name, R_AB, vouched in spec]
@@ -313,23 +306,23 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     for _, R, t in screen_rotations(B.V, (A.V, None), screen_points, identity=True):
         if k == screened:
             break
-        if all(angle(R, m[1]) > distinct for m in moves):
+        if all(rotation_angle(R, m[1]) > distinct for m in moves):
             moves.append((f"screened{k}", R, t, False))
             k += 1
-    scores, refit = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
+    scores, landed = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
     best = int(np.argmin(scores))
     vouched = [i for i, m in enumerate(moves) if m[3]]
     if vouched and scores[vouched[0]] <= margin * scores[best]:
         best = vouched[0]
     name, R, t, _ = moves[best]
     if not name.startswith("spectral"):
-        # a rigid screen's rotation, where the surfaces overlap most: placed by its fit's
-        # pairs instead (a spectral one keeps its own: refitted, it moved 27 -> 63 degrees
-        # from the truth on one cloud)
-        R, t = refit[best]
+        # a rigid screen's rotation, where the surfaces overlap most (10-60 degrees from
+        # the truth): placed by its fit's pairs instead (a spectral one keeps its own:
+        # refitted, it moved 27 -> 63 degrees from the truth on one cloud)
+        R, t = robust_kabsch(landed[best], A_coarse[0])
     info.update({"chosen": name, "deformed": {m[0]: round(float(v), 4)
                  for m, v in zip(moves, scores, strict=True)},
-                 "refit_degrees": round(angle(R, moves[best][1]), 1)})
+                 "refit_degrees": round(rotation_angle(R, moves[best][1]), 1)})
     return R, t, info
 
 

@@ -136,6 +136,11 @@ def rotation_samples() -> np.ndarray:
     return np.stack(out)
 
 
+def rotation_angle(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Degrees between two rotations (3, 3)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R1 @ R2.T) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def two_sided(X: np.ndarray, to_target, P_sub: np.ndarray, cap: float) -> float:
     """How far a rigid placement X (q, 3) lies from a target: the mean distance from X to
     the target (``to_target``, its Nearest) plus from the target's points ``P_sub`` (p, 3)
@@ -182,8 +187,6 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
     vertices, whose rotations differ from each other and from X's own by more than
     ``min_angle`` degrees. For the cases where the fit from X itself may have fallen into
     the wrong minimum. -> a list of (n, 3) starts, best first."""
-    from scipy.spatial.transform import Rotation
-
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import rigid_align
 
@@ -191,7 +194,7 @@ def rigid_starts(X: np.ndarray, target: tuple, keep: int = 2, min_angle: float =
     to_target, scale = Nearest(P), float(np.linalg.norm(np.ptp(P, axis=0)))
     chosen, rots = [], [np.eye(3)]
     for _, Rk, tk in screen_rotations(X, target, screen_points):
-        if all(np.degrees(Rotation.from_matrix(Rk @ Q.T).magnitude()) > min_angle for Q in rots):
+        if all(rotation_angle(Rk, Q) > min_angle for Q in rots):
             chosen.append(rigid_align(X @ Rk.T + tk, to_target, 0.3 * scale, N))
             rots.append(Rk)
         if len(chosen) == keep:

@@ -224,7 +224,7 @@ def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_s
     A_coarse = align.coarse(A)
     # a vouched candidate upside down (candidates give R_AB, with B ~ R_AB A)
     R, _, info = align.place_deformed(A, L, [("spectral", (over @ R_true).T, True)], A_coarse, {})
-    assert info["chosen"] != "spectral" and align.angle(R, over @ R_true) > 90.0, info
+    assert info["chosen"] != "spectral" and _angle(R @ (over @ R_true).T) > 90.0, info
     bA, bB = spectral.basis(A.V, A.F, 50), spectral.basis(L.V, L.F, 50)
     R0, _, plain = align.place(A, L, bA, bB, align.mirror_map(A, bA))
     R, _, info = align.place(A, L, bA, bB, align.mirror_map(A, bA), A_coarse=A_coarse)
