@@ -189,8 +189,11 @@ def inspect(scans):
               help="mild: standing bodies in everyday poses, facing about the same way. "
                    "hard: kneel, lunge, bend over, sit, lie, kick, arms crossed; builds from "
                    "slim to heavy; any heading (the benchmark that real scans call for).")
+@click.option("--samples", type=click.IntRange(10), default=5000, show_default=True,
+              help="Template points with ground truth (fewer: a faster `eval`, which "
+                   "computes one geodesic row per sampled vertex).")
 @click.option("--force", is_flag=True, help="Replace an earlier, different synthetic set.")
-def synth(out, n, seed, points, noise, vertices, poses, force):
+def synth(out, n, seed, points, noise, vertices, samples, poses, force):
     """Make a deformable-human collection with ground truth, offline, from `anny`.
 
     Writes the FAUST_r layout: OUT/off/NAME.off, OUT/corres/NAME.vts (1-based vertex per
@@ -202,7 +205,7 @@ def synth(out, n, seed, points, noise, vertices, poses, force):
     from gencorres.synth import prepare_dir, synthesize
 
     resolved = {"n": n, "seed": seed, "points": points, "target_vertices": vertices,
-                "poses": poses,
+                "poses": poses, "template_samples": samples,
                 "noise_m": noise if noise is not None else (0.003 if points else 0.0)}
     if prepare_dir(out, force, resolved) == "same":
         echo(f"{out} already holds this synthetic set ({plural(n, 'shape')}, seed {seed}); "
@@ -217,7 +220,7 @@ def synth(out, n, seed, points, noise, vertices, poses, force):
 
     try:
         meta = synthesize(out, n, seed, points=points, noise=noise, target_vertices=vertices,
-                          progress=step, poses=poses)
+                          progress=step, poses=poses, samples=samples)
     finally:
         for b in bars:
             b.close()

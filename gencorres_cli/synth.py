@@ -341,10 +341,14 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
 
 def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
                noise: float | None = None, target_vertices: int = 5000,
-               progress=None, poses: str = "mild") -> dict:
-    """Write a collection of ``n`` bodies to ``out_dir``; returns the meta dictionary."""
+               progress=None, poses: str = "mild", samples: int = N_TEMPLATE_SAMPLES) -> dict:
+    """Write a collection of ``n`` bodies to ``out_dir``; returns the meta dictionary.
+    ``samples``: template points with ground truth (farthest-point samples of the body
+    surface; the evaluator computes one geodesic row per sampled vertex)."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
+    if samples < 10:
+        raise GencorresError("--samples must be at least 10")
     pose_set(poses)  # refused before the body model loads
     if noise is None:
         noise = 0.003 if points else 0.0
@@ -352,7 +356,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
         raise GencorresError("--noise must be >= 0")
     out = Path(out_dir)
     t0 = time.perf_counter()
-    body = BodyModel()
+    body = BodyModel(samples)
     t_model = time.perf_counter() - t0
     meta = {
         "generator": f"gencorres {__version__} synth",
@@ -383,9 +387,10 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
 
 def prepare_dir(out, force: bool, options: dict) -> str:
     """Get ``out`` ready for a synthetic set made with ``options`` (n, seed, points,
-    noise_m, target_vertices, poses): "new" (empty or missing), "replaced" (an earlier set removed,
-    with ``force``), or "same" (a finished set with these very options is already there and
-    is kept). Any other content is refused, never deleted."""
+    noise_m, target_vertices, poses, template_samples): "new" (empty or missing),
+    "replaced" (an earlier set removed, with ``force``), or "same" (a finished set with
+    these very options is already there and is kept). Any other content is refused, never
+    deleted."""
     import json
     import shutil
 
@@ -408,6 +413,7 @@ def prepare_dir(out, force: bool, options: dict) -> str:
         raise GencorresError(f"{out} is not empty and holds no synthetic set; choose another "
                              "folder")
     old.setdefault("poses", "mild")  # sets made before --poses existed
+    old.setdefault("template_samples", N_TEMPLATE_SAMPLES)
     if all(old.get(k) == v for k, v in options.items()) and not force:
         return "same"
     if not force:

@@ -1,7 +1,23 @@
 """Shared test fixtures: small analytic shapes made on the fly (no data is downloaded)."""
 
-import numpy as np
-import pytest
+import os
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one thread per worker (`pytest -n 2` on 2 cores): torch's and BLAS's thread pools
+    # spin while they wait, and two workers of two threads each on two cores ran some
+    # steps 10x slower than one worker alone (set before numpy and torch load them)
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+def pytest_configure(config):
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def sphere(radius=1.0, resolution=20):
@@ -38,6 +54,11 @@ def sphere_mesh():
     return sphere()
 
 
+# ground-truth samples of the test bodies: the evaluator's geodesic rows (one per sampled
+# vertex) were most of the time of every `eval` in the suite with the default 5000
+SYNTH_SAMPLES = 1500
+
+
 @pytest.fixture(scope="session")
 def synth_set(tmp_path_factory):
     """Six synthetic humans from anny (skipped where the synth extra is not installed)."""
@@ -45,7 +66,7 @@ def synth_set(tmp_path_factory):
     from gencorres.synth import synthesize
 
     out = tmp_path_factory.mktemp("synth6")
-    synthesize(out, 6, seed=0)
+    synthesize(out, 6, seed=0, samples=SYNTH_SAMPLES)
     return out
 
 

@@ -202,14 +202,28 @@ def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_
     assert set(run.normalizations()) == {s.name for s in clouds} | {"aug_0", "aug_1"}
 
 
-def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_set):
+@pytest.fixture(scope="module")
+def two_bodies_5000(tmp_path_factory):
+    """The suite's first two bodies with anny's default 5000 ground-truth samples."""
+    from gencorres.synth import synthesize
+
+    out = tmp_path_factory.mktemp("two5000")
+    synthesize(out, 2, seed=0)
+    return out
+
+
+def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(two_bodies_5000):
     """Two bodies in different poses, the second turned 130 degrees: the reference fitted
     onto the placement the true correspondences give scores lower than onto the body
     facing backwards or upside down; a vouched candidate that is upside down loses to the
-    others, and a right one is kept."""
+    others, and a right one is kept.
+    "The placement the true correspondences give" is the Kabsch rotation of the 5000
+    samples: from the suite's 1500 it lies 9 degrees away, and from there the true
+    placement scores 2.58 against 2.28 backwards (1.90 against 2.30 from the 5000): the
+    test's scores move that much with a start 9 degrees off (noted in issue 15)."""
     from gencorres.registration import spectral
 
-    shapes, gt = _bodies(synth_set, 2)
+    shapes, gt = _bodies(two_bodies_5000, 2)
     Q = Rotation.from_euler("zx", [130, 20], degrees=True).as_matrix()
     A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
     L = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)

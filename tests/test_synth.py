@@ -17,8 +17,9 @@ pytest.importorskip("anny")
 
 
 def test_same_seed_same_files(synth_set, tmp_path):
+    from conftest import SYNTH_SAMPLES
 
-    synthesize(tmp_path / "again", 6, seed=0)
+    synthesize(tmp_path / "again", 6, seed=0, samples=SYNTH_SAMPLES)
     cmp = filecmp.dircmp(synth_set, tmp_path / "again")
     assert not cmp.diff_files and not cmp.left_only and not cmp.right_only
     for sub in ("off", "corres"):
@@ -75,6 +76,10 @@ def test_synth_keeps_a_finished_set_and_never_deletes_foreign_files(tmp_path):
     (out / "off").mkdir()
     (out / "meta.json").write_text(json.dumps({"generator": "gencorres 0.2.0 synth", **opts}))
     assert prepare_dir(out, False, opts) == "same"  # the demo line can run again
+    # a set made before --samples has the default count; another count is another set
+    assert prepare_dir(out, False, {**opts, "template_samples": 5000}) == "same"
+    with pytest.raises(GencorresError, match="another synthetic set"):
+        prepare_dir(out, False, {**opts, "template_samples": 1500})
     with pytest.raises(GencorresError, match="another synthetic set"):
         prepare_dir(out, False, {**opts, "seed": 1})
     assert prepare_dir(out, True, {**opts, "seed": 1}) == "replaced"
