@@ -562,9 +562,20 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         save(r, "from template")
     distributed.barrier()
     stats = {n: _stats(fits / f"{n}.npz") for n in names}
-    # the fallback: through the kNN graph of the latents, for the shapes that failed
-    failed = [n for n in names if not stats[n]["passed"]  # ("direct": runs made before 0.3)
-              and stats[n]["route"] in ("from template", "direct")]
+    # the fallback: through the kNN graph of the latents, for the shapes that failed.
+    # Round 1 refits each from passed shapes (the last hop of its shortest path from the
+    # template, then its nearest passed codes); each later round from the shapes the round
+    # before made pass, so a path can chain through several refitted neighbours. Every
+    # round is decided by the first pass (kept in first_pass.json) and the refits kept so
+    # far, so a resumed run takes the same rounds.
+    first = st / "first_pass.json"
+    if not first.is_file() and distributed.is_main():  # (a run whose fallback ran before
+        write_json(first, {n: bool(stats[n]["passed"]) for n in names})  # it: as it is)
+    distributed.barrier()
+    passed_first = json.loads(first.read_text())
+    passed_first = {n: bool(passed_first.get(n, stats[n]["passed"])) for n in names}
+    failed = [n for n in names if not passed_first[n]]
+    rounds_run = 0
     if failed:
         Z = np.vstack([z_t[None], mu])  # node 0: the template
         W = knn_graph(Z, cfg["knn"]).tolil()
@@ -573,42 +584,64 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
             W[1 + names.index(n), 0] = 0
         W = W.tocsr()
         W.eliminate_zeros()
-        allowed = np.array([True] + [stats[n]["passed"] for n in names])
-        pred = shortest_path_parents(W, 0, allowed)
-        jobs = []  # each rank refits its share of the failed shapes, from every parent
-        for n in distributed.shard(failed):
-            jobs += [(n, p) for p in fallback_parents(names, mu, stats, n, path_to(
-                pred, 1 + names.index(n)), cfg["fallback_parents"])]
         tried = st / "fallback"  # each refit as it ends: a resumed run redoes none
         tried.mkdir(exist_ok=True)
 
         def kept(n, p):
             return tried / f"{n}__{p}.npz"
 
-        def refits():
-            for n, p in jobs:
-                if kept(n, p).is_file():
-                    yield _read_fit(kept(n, p))
-            for r in run_jobs([j for j in jobs if not kept(*j).is_file()], "fallback paths"):
+        def refits(jobs):
+            mine = distributed.shard(jobs)
+            for r in run_jobs([j for j in mine if not kept(*j).is_file()], "fallback paths"):
                 _write_fit(kept(r["name"], r["parent"]), r)
-                yield r
+            distributed.barrier()
+            return [_read_fit(kept(n, p)) for n, p in jobs]  # every rank's, in job order
 
-        results = {}  # name -> the best refit (the lowest score of its kept hypothesis;
-        for r in sorted(refits(), key=lambda r: jobs.index((r["name"], r["parent"]))):
-            best = results.get(r["name"])  # a tie goes to the first parent in job order)
-            if best is None or r["scores"][r["hypothesis"]] < best["scores"][best["hypothesis"]]:
-                results[r["name"]] = r
-        for n, r in results.items():
-            old = stats[n]
-            old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
-            if not failures(r) or r["scores"][r["hypothesis"]] < old_score or old["missing"]:
-                save(r, f"graph via {r['parent']}")
-        distributed.barrier()
-        stats = {n: _stats(fits / f"{n}.npz") for n in names}
+        def rank(r):  # a refit that passes before one that fails, then the lower score
+            return (bool(failures(r)), r["scores"][r["hypothesis"]])  # of its hypothesis
+
+        results = {}  # name -> the best refit by rank (a tie: the first in job order)
+        done_pairs = set()
+        newly = {n for n in names if passed_first[n]}
+        for _ in range(max(1, int(cfg.get("fallback_rounds", 1)))):
+            passed = {n: passed_first[n] or (n in results and not failures(results[n]))
+                      for n in names}
+            allowed = np.array([True] + [passed[n] for n in names])
+            pred = shortest_path_parents(W, 0, allowed)
+            parents_ok = {n: {"passed": n in newly} for n in names}
+            jobs = []
+            for n in (m for m in failed if not passed[m]):
+                jobs += [(n, p) for p in fallback_parents(
+                    names, mu, parents_ok, n, path_to(pred, 1 + names.index(n)),
+                    cfg["fallback_parents"], exclude={q for m, q in done_pairs if m == n})]
+            if not jobs:
+                break
+            rounds_run += 1
+            done_pairs.update(jobs)
+            changed = set()
+            for r in refits(jobs):
+                best = results.get(r["name"])
+                if best is None or rank(r) < rank(best):
+                    results[r["name"]] = r
+                    changed.add(r["name"])
+            newly = {n for n, r in results.items() if not failures(r)} - {
+                n for n in names if passed[n]}
+            if distributed.is_main():  # before the next round starts from these fits
+                for n in sorted(changed):
+                    r, old = results[n], stats[n]
+                    if old["route"] == f"graph via {r['parent']}":
+                        continue  # saved already (a resumed or repeated run)
+                    old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
+                    if (not failures(r) or r["scores"][r["hypothesis"]] < old_score
+                            or old["missing"]):
+                        save(r, f"graph via {r['parent']}")
+            distributed.barrier()
+            stats = {n: _stats(fits / f"{n}.npz") for n in names}
     if distributed.is_main():
         report = write_outputs(run, names, V, F, stats)
         report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
-                      fallback_tried=len(failed), fallback_used=sum(
+                      fallback_tried=len(failed), fallback_rounds=rounds_run,
+                      fallback_used=sum(
                           s["route"].startswith("graph") for s in stats.values()))
         write_json(st / "report.json", report)
     distributed.barrier()
@@ -616,20 +649,24 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
 
 def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: list,
-                     k: int) -> list:
+                     k: int, exclude=()) -> list:
     """The passed shapes a failed fit of ``name`` is refitted from: the last hop of its
     shortest path from the template in the latent kNN graph (``path``: node indices,
     0 the template, i + 1 input i), then the passed inputs nearest its code in ``mu``
-    (S, d), up to ``k`` in all. The paper weighs each edge of that graph by the distortion
-    of its own registration and composes along the best path; here the last hop is
-    registered from each candidate and the best score kept (``register``)."""
+    (S, d), up to ``k`` in all, none of ``exclude`` (parents tried in an earlier round).
+    The paper weighs each edge of that graph by the distortion of its own registration and
+    composes along the best path; here the last hop is registered from each candidate and
+    the best score kept, and a later round starts from the shapes the round before made
+    pass (``register``)."""
     i = names.index(name)
-    out = [names[path[-2] - 1]] if len(path) > 2 else []
+    last = names[path[-2] - 1] if len(path) > 2 else None
+    out = [last] if last is not None and stats[last]["passed"] and last not in exclude else []
     order = np.argsort(np.linalg.norm(mu - mu[i], axis=1))
     for j in order:
         if len(out) >= k:
             break
-        if j != i and stats[names[j]]["passed"] and names[j] not in out:
+        if (j != i and stats[names[j]]["passed"] and names[j] not in out
+                and names[j] not in exclude):
             out.append(names[j])
     return out[:max(k, 0)]
 

@@ -117,6 +117,44 @@ def test_a_broken_path_falls_back_to_the_graph(trained, tmp_path, monkeypatch):
         assert np.array_equal(f["X"], X)
 
 
+def test_a_later_fallback_round_chains_through_a_refitted_neighbour(trained, tmp_path,
+                                                                     monkeypatch):
+    """Two fits fail: A from the template, B from anything but A. Round 1 refits A from the
+    passed shapes (it passes) and B from the same (it fails again); round 2 refits B from A,
+    the path template -> ... -> A -> B. With one round B stays failed and is named."""
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off")
+    run = _copy_run(trained, tmp_path)
+    stage2.choose_template(Run(run), cfg)
+    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    A, B = [f"e{k}" for k in range(4) if f"e{k}" != template][:2]
+    real = stage2._fit_job
+    parents = []
+
+    def fit_with_holes(name, parent, cfg):
+        parents.append((name, parent))
+        if (name == A and parent is None) or (name == B and parent != A):
+            with monkeypatch.context() as m:  # this path cannot be decoded
+                m.setattr(stage2, "decode_points", lambda *a, **k: None)
+                return real(name, parent, cfg)
+        return real(name, parent, cfg)
+
+    monkeypatch.setattr(stage2, "_fit_job", fit_with_holes)
+    report = stage2.register(Run(run), cfg, workers=1)
+    assert report["fallback_tried"] == 2 and report["fallback_rounds"] == 2
+    assert report["shapes"][A]["route"].startswith("graph via ")
+    assert report["shapes"][B]["route"] == f"graph via {A}" and report["shapes"][B]["passed"]
+    first_refit_of_A = min(i for i, (n, p) in enumerate(parents) if n == A and p)
+    assert (B, A) in parents and parents.index((B, A)) > first_refit_of_A
+    one = _copy_run(trained, tmp_path / "one")
+    stage2.choose_template(Run(one), cfg)
+    report = stage2.register(Run(one), dict(cfg, fallback_rounds=1), workers=1)
+    assert report["fallback_rounds"] == 1 and not report["shapes"][B]["passed"]
+    assert B in report["failed"]
+
+
 def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp_path):
     from gencorres import stage2
     from gencorres.run import Run
