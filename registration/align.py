@@ -252,9 +252,31 @@ def coarse(L: Light, faces: int = 2000) -> tuple[np.ndarray, np.ndarray]:
 
 # the deformed test's ARAP weights: stiff to loose, fewer steps than a stage II fit
 DEFORMED_SCHEDULE = (50.0, 20.0, 8.0)
+# the candidates within DEFORMED_CLOSE of the best score (at most DEFORMED_RESCORED of
+# them, and a vouched one) are tested again from starts turned by +-DEFORMED_JITTER
+# degrees about each axis, each keeping its lowest score: from a start 5-9 degrees off,
+# the same fit lands in another minimum (a body's true placement scored 1.59-2.58 from
+# seven such starts, the body facing backwards 2.26-2.71)
+DEFORMED_JITTER = 8.0
+DEFORMED_CLOSE = 1.25
+DEFORMED_RESCORED = 2
 
 
-def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.0):
+def jittered(R: np.ndarray, t: np.ndarray, degrees: float) -> list:
+    """The rigid move (R, t) (B.V @ R.T + t on A) turned by +-``degrees`` about each axis of
+    A's frame (about A's centre, the origin): 6 moves [(R', t')]."""
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for axis in np.eye(3):
+        for sign in (1.0, -1.0):
+            J = Rotation.from_rotvec(sign * np.radians(degrees) * axis).as_matrix()
+            out.append((J @ R, J @ t))
+    return out
+
+
+def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.0,
+             jitter: float = 0.0):
     """The deformed test of rigid placements of B on the reference A: for each (R, t) in
     ``moves`` (B.V @ R.T + t on A), A's ``coarse`` mesh fitted by ARAP ICP onto B so placed,
     scored as stage II scores its hypotheses (registration/guided.fit_scores: residual,
@@ -262,8 +284,10 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     Rigid scores cannot tell a body from the same body facing backwards or upside down
     once the poses differ (measured on the hard set's clouds: the true rotation scored
     worse than one 126-177 degrees off for 4 of 11 shapes); a fit from a wrong placement
-    must tear the template apart or leave it off the surface. -> (scores (k,), the fits'
-    vertices in B's own frame [(n_A, 3)], row i where A's coarse vertex i landed)."""
+    must tear the template apart or leave it off the surface. ``jitter`` > 0: each move is
+    also tried from its 6 ``jittered`` starts and keeps its lowest score (and that fit).
+    -> (scores (k,), the fits' vertices in B's own frame [(n_A, 3)], row i where A's
+    coarse vertex i landed)."""
     from dataclasses import replace
 
     from gencorres.geometry.mesh import vertex_normals
@@ -271,14 +295,17 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     from gencorres.registration.guided import fit_scores
 
     VA, FA = A_coarse
+    starts = [[(R, t)] + (jittered(R, t, jitter) if jitter > 0 else []) for R, t in moves]
     fits = []
-    for R, t in moves:
+    for R, t in (m for group in starts for m in group):
         X = B.V @ R.T + t  # (n, 3) B on A
         r = arap_icp(VA, FA, X, vertex_normals(X, B.F), init=VA, schedule=DEFORMED_SCHEDULE)
         # (n_A, 3) the fit in B's own frame: one set of geodesics on B for all moves
         fits.append(replace(r, V=(r.V - t) @ R))
-    scores, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)
-    return scores, [r.V for r in fits]
+    every, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)  # (sum of starts,)
+    first = np.cumsum([0] + [len(g) for g in starts])
+    best = [first[i] + int(np.argmin(every[first[i]:first[i + 1]])) for i in range(len(moves))]
+    return every[best], [fits[j].V for j in best]
 
 
 def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
@@ -310,6 +337,14 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
             moves.append((f"screened{k}", R, t, False))
             k += 1
     scores, landed = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
+    near_best = scores <= DEFORMED_CLOSE * scores.min()  # tested again from jittered starts:
+    close = [int(i) for i in np.argsort(scores)[:DEFORMED_RESCORED] if near_best[i]]
+    close += [i for i, m in enumerate(moves) if m[3] and near_best[i] and i not in close]
+    again, fits_again = deformed(A_coarse, B, [moves[i][1:3] for i in close],
+                                 jitter=DEFORMED_JITTER)
+    for i, v, X in zip(close, again, fits_again, strict=True):
+        if v < scores[i]:
+            scores[i], landed[i] = v, X
     best = int(np.argmin(scores))
     vouched = [i for i, m in enumerate(moves) if m[3]]
     if vouched and scores[vouched[0]] <= margin * scores[best]:
@@ -322,6 +357,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
         R, t = robust_kabsch(landed[best], A_coarse[0])
     info.update({"chosen": name, "deformed": {m[0]: round(float(v), 4)
                  for m, v in zip(moves, scores, strict=True)},
+                 "rescored": [moves[i][0] for i in close],
                  "refit_degrees": round(rotation_angle(R, moves[best][1]), 1)})
     return R, t, info
 

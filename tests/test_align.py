@@ -202,28 +202,17 @@ def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_
     assert set(run.normalizations()) == {s.name for s in clouds} | {"aug_0", "aug_1"}
 
 
-@pytest.fixture(scope="module")
-def two_bodies_5000(tmp_path_factory):
-    """The suite's first two bodies with anny's default 5000 ground-truth samples."""
-    from gencorres.synth import synthesize
-
-    out = tmp_path_factory.mktemp("two5000")
-    synthesize(out, 2, seed=0)
-    return out
-
-
-def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(two_bodies_5000):
+def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_set):
     """Two bodies in different poses, the second turned 130 degrees: the reference fitted
     onto the placement the true correspondences give scores lower than onto the body
-    facing backwards or upside down; a vouched candidate that is upside down loses to the
-    others, and a right one is kept.
-    "The placement the true correspondences give" is the Kabsch rotation of the 5000
-    samples: from the suite's 1500 it lies 9 degrees away, and from there the true
-    placement scores 2.58 against 2.28 backwards (1.90 against 2.30 from the 5000): the
-    test's scores move that much with a start 9 degrees off (noted in issue 15)."""
+    facing backwards or upside down, each tried from its jittered starts too; a vouched
+    candidate that is upside down loses to the others, and a right one is kept. (From one
+    start the scores move with it: the true placement by the Kabsch rotation of 1500
+    samples scored 2.58 against 2.28 backwards, by that of 5000 samples, 9 degrees away,
+    1.90 against 2.30; with the jittered starts 1.55 and 1.59 against 2.26 and 2.30.)"""
     from gencorres.registration import spectral
 
-    shapes, gt = _bodies(two_bodies_5000, 2)
+    shapes, gt = _bodies(synth_set, 2)
     Q = Rotation.from_euler("zx", [130, 20], degrees=True).as_matrix()
     A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
     L = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
@@ -233,8 +222,8 @@ def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(two_bod
     flip = Rotation.from_euler("z", 180, degrees=True).as_matrix()  # facing backwards
     over = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # upside down
     moves = [(R_true, np.zeros(3)), (flip @ R_true, np.zeros(3)), (over @ R_true, np.zeros(3))]
-    scores, _ = align.deformed(align.coarse(A), L, moves)
-    assert scores[0] < min(scores[1:]), scores
+    scores, _ = align.deformed(align.coarse(A), L, moves, jitter=align.DEFORMED_JITTER)
+    assert scores[0] < min(scores[1:]) / 1.2, scores
     A_coarse = align.coarse(A)
     # a vouched candidate upside down (candidates give R_AB, with B ~ R_AB A)
     R, _, info = align.place_deformed(A, L, [("spectral", (over @ R_true).T, True)], A_coarse, {})
