@@ -89,8 +89,10 @@ _STAGE2 = {
     # path in that graph, then its nearest passed codes), the best score kept
     "fallback_parents": 3,
     # rounds of that fallback: each later one refits what still fails from the shapes the
-    # round before made pass (a path through several refitted neighbours); 1: one hop
-    "fallback_rounds": 2,
+    # round before made pass (a path through several refitted neighbours). 1: one hop. On
+    # hard12's clouds a second round made the one named fit pass, but worse than the
+    # failed one (true error 0.046 -> 0.101 sqrt(area)): not the default
+    "fallback_rounds": 1,
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template

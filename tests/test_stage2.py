@@ -142,7 +142,7 @@ def test_a_later_fallback_round_chains_through_a_refitted_neighbour(trained, tmp
         return real(name, parent, cfg)
 
     monkeypatch.setattr(stage2, "_fit_job", fit_with_holes)
-    report = stage2.register(Run(run), cfg, workers=1)
+    report = stage2.register(Run(run), dict(cfg, fallback_rounds=2), workers=1)
     assert report["fallback_tried"] == 2 and report["fallback_rounds"] == 2
     assert report["shapes"][A]["route"].startswith("graph via ")
     assert report["shapes"][B]["route"] == f"graph via {A}" and report["shapes"][B]["passed"]
