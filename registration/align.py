@@ -276,7 +276,7 @@ def jittered(R: np.ndarray, t: np.ndarray, degrees: float) -> list:
 
 
 def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.0,
-             jitter: float = 0.0):
+             jitter: float = 0.0, from_move: bool = True):
     """The deformed test of rigid placements of B on the reference A: for each (R, t) in
     ``moves`` (B.V @ R.T + t on A), A's ``coarse`` mesh fitted by ARAP ICP onto B so placed,
     scored as stage II scores its hypotheses (registration/guided.fit_scores: residual,
@@ -285,7 +285,8 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     once the poses differ (measured on the hard set's clouds: the true rotation scored
     worse than one 126-177 degrees off for 4 of 11 shapes); a fit from a wrong placement
     must tear the template apart or leave it off the surface. ``jitter`` > 0: each move is
-    also tried from its 6 ``jittered`` starts and keeps its lowest score (and that fit).
+    also tried from its 6 ``jittered`` starts (``from_move`` false: from those only) and
+    keeps its lowest score (and that fit).
     -> (scores (k,), the fits' vertices in B's own frame [(n_A, 3)], row i where A's
     coarse vertex i landed)."""
     from dataclasses import replace
@@ -295,16 +296,18 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     from gencorres.registration.guided import fit_scores
 
     VA, FA = A_coarse
-    starts = [[(R, t)] + (jittered(R, t, jitter) if jitter > 0 else []) for R, t in moves]
+    own = from_move or jitter <= 0
+    starts = [([(R, t)] if own else []) + (jittered(R, t, jitter) if jitter > 0 else [])
+              for R, t in moves]  # the same number of starts for every move
     fits = []
     for R, t in (m for group in starts for m in group):
         X = B.V @ R.T + t  # (n, 3) B on A
         r = arap_icp(VA, FA, X, vertex_normals(X, B.F), init=VA, schedule=DEFORMED_SCHEDULE)
         # (n_A, 3) the fit in B's own frame: one set of geodesics on B for all moves
         fits.append(replace(r, V=(r.V - t) @ R))
-    every, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)  # (sum of starts,)
-    first = np.cumsum([0] + [len(g) for g in starts])
-    best = [first[i] + int(np.argmin(every[first[i]:first[i + 1]])) for i in range(len(moves))]
+    every, _ = fit_scores(VA, FA, fits, B.V, B.F, geodesic_weight)  # (len(moves) * per,)
+    per = len(starts[0]) if starts else 1
+    best = every.reshape(len(moves), per).argmin(axis=1) + per * np.arange(len(moves))
     return every[best], [fits[j].V for j in best]
 
 
@@ -341,7 +344,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     close = [int(i) for i in np.argsort(scores)[:DEFORMED_RESCORED] if near_best[i]]
     close += [i for i, m in enumerate(moves) if m[3] and near_best[i] and i not in close]
     again, fits_again = deformed(A_coarse, B, [moves[i][1:3] for i in close],
-                                 jitter=DEFORMED_JITTER)
+                                 jitter=DEFORMED_JITTER, from_move=False)  # own start: scored
     for i, v, X in zip(close, again, fits_again, strict=True):
         if v < scores[i]:
             scores[i], landed[i] = v, X
