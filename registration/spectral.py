@@ -68,7 +68,38 @@ def laplacian(V: np.ndarray, F: np.ndarray | None):
 
 def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     """The first ``k`` eigenpairs of the generalized problem L phi = lambda M phi
-    (shift-invert Lanczos near 0). (n, 3), (m, 3) or None -> Basis with Phi (n, k)."""
+    (shift-invert Lanczos near 0). (n, 3), (m, 3) or None -> Basis with Phi (n, k).
+
+    A mesh in pieces (a raw scan: islands cut off by holes, debris, loose vertices) is
+    solved on its largest connected piece only: every other piece would add an
+    eigenvalue 0 of its own (an indicator function), and loose vertices have no mass, so
+    the first eigenvectors of the whole would say nothing about the body (on scans with
+    six holes and a missing hand, 5-8 of the first 8 eigenvalues were 0 and ZoomOut from
+    the generator's maps went from 11.6 to 56 template-to-all; docs/benchmarks.md). The
+    other vertices take the basis of their nearest vertex of that piece and no mass, so
+    they follow a map without weighing in its functional map."""
+    if F is not None and len(F):
+        from gencorres.geometry.mesh import components
+
+        labels = components(len(V), F)
+        used = np.zeros(len(V), dtype=bool)
+        used[np.unique(F)] = True
+        sizes = np.bincount(labels[used])
+        core = used & (labels == sizes.argmax())
+        if not core.all():
+            from gencorres.geometry.mesh import submesh
+
+            Vc, Fc, kept = submesh(V, F, core)
+            b = _basis(Vc, Fc, k)
+            row = nearest(V, Vc)  # (n,) the core vertex nearest each vertex: its row
+            row[kept] = np.arange(len(kept))
+            m = np.zeros(len(V))
+            m[kept] = b.M
+            return Basis(b.evals, b.Phi[row], m)
+    return _basis(V, F, k)
+
+
+def _basis(V: np.ndarray, F: np.ndarray | None, k: int) -> Basis:
     L, m = laplacian(V, F)
     n = L.shape[0]
     k = min(k, n - 2)

@@ -38,6 +38,40 @@ def test_basis_is_mass_orthonormal_and_starts_at_zero():
     assert np.allclose(B.evals[1:], B2.evals[1:], rtol=1e-5)
 
 
+def in_pieces(V, F, seed=0):
+    """A raw scan's kind of mesh: the surface (V, F) first, then an island cut off by a
+    hole (a small closed piece just off the surface) and 40 loose vertices near it."""
+    rng = np.random.default_rng(seed)
+    Vi, Fi = sphere(0.15, 8)
+    Vi = Vi + V[np.argmax(V[:, 0])] + np.array([0.2, 0.0, 0.0])
+    loose = V[rng.choice(len(V), 40, replace=False)] * 1.02
+    return np.vstack([V, Vi, loose]), np.vstack([F, Fi + len(V)])
+
+
+def test_a_mesh_in_pieces_gets_the_basis_of_its_largest_piece():
+    """Every extra piece would add an eigenvalue 0 and loose vertices have no mass: the
+    basis is the largest piece's, the rest take their nearest vertex's rows and no mass."""
+    V, F = blob()
+    V2, F2 = in_pieces(V, F)
+    clean, scan = spectral.basis(V, F, k=20), spectral.basis(V2, F2, k=20)
+    assert scan.Phi.shape == (len(V2), 20)
+    assert (scan.evals < 1e-6).sum() == 1  # one piece, one constant
+    assert np.allclose(scan.evals, clean.evals)
+    assert np.allclose(scan.Phi[:len(V)], clean.Phi, atol=1e-8)
+    assert np.allclose(scan.M[:len(V)], clean.M) and not scan.M[len(V):].any()
+    far = np.linalg.norm(V2[len(V):, None] - V[None], axis=2).argmin(1)
+    assert np.allclose(scan.Phi[len(V):], clean.Phi[far])
+    # ZoomOut on it repairs a corrupted map of the surface as on the clean mesh
+    V_B, F_B, perm = moved_copy(V, F)
+    B = spectral.basis(*in_pieces(V_B, F_B, seed=1), k=40)
+    A = spectral.basis(V, F, k=40)
+    T0 = perm.copy()
+    bad = np.random.default_rng(1).random(len(V)) < 0.3
+    T0[bad] = np.random.default_rng(2).integers(0, len(V), bad.sum())
+    T1 = spectral.zoomout(A, B, T0, spectral.schedule(5, 20, 40, 5))
+    assert (T1 == perm).mean() > 0.95
+
+
 def test_identity_map_gives_identity_functional_map():
     V, F = blob()
     B = spectral.basis(V, F, k=20)
