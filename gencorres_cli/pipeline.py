@@ -218,10 +218,20 @@ class Refiner:
         if not self.check:
             return spectral.zoomout(A, B, T0, self.schedules[0]), {"kept": True,
                                                                    "why": "no check"}
-        candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
         if FA is None or FB is None:
-            i, info = choose_on_points(src, dst, T0, candidates)
+            # point clouds: the starts in their order, a later one only where the earlier
+            # is out (mirrored or broken). The kNN graph's geodesics rank two refined maps
+            # no better than chance (scores 1-3 % apart), and from 5 eigenfunctions the
+            # map was the better in 18 of 24 pairs (5.76 against 8.25; docs/benchmarks.md,
+            # "Point clouds: ZoomOut's starts in order")
+            for j, ks in enumerate(self.schedules):
+                candidates = [spectral.zoomout(A, B, T0, ks)]
+                i, info = choose_on_points(src, dst, T0, candidates)
+                if i >= 0:
+                    info["candidate"] = j  # which start (refine.csv)
+                    break
         else:
+            candidates = [spectral.zoomout(A, B, T0, ks) for ks in self.schedules]
             i, info = spectral.choose(VA, FA, VB, FB, T0, candidates)
         T = candidates[i] if i >= 0 else T0
         info["scratch"] = False

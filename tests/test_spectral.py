@@ -341,3 +341,36 @@ def test_the_commutator_gram_matrix_is_the_formed_one():
     c = Q.ravel()
     G = spectral.commutator_gram(np.einsum("ij,djk,lk->dil", Q, X_B, Q), X_B)
     assert abs(c @ G @ c) < 1e-9
+
+
+def test_on_point_clouds_a_later_start_is_tried_only_where_the_first_is_out(monkeypatch):
+    """Between meshes every start's refined map is a candidate and the check picks one; on
+    a point cloud the check cannot rank two good maps, so the first start's is kept unless
+    it is out, and then the next is tried."""
+    from gencorres import pipeline
+    from gencorres.config import PROFILES
+
+    V, F = blob(12)
+    T0 = np.arange(len(V))
+    first, second = np.roll(T0, 1), np.roll(T0, 2)
+    monkeypatch.setattr(spectral, "zoomout",
+                        lambda A, B, T, ks: first if ks[0] == 5 else second)
+    seen = []
+
+    def check(src, dst, T0, candidates, out=()):  # the second always scores better
+        seen.append(len(candidates))
+        i = len(candidates) - 1
+        if candidates[i] is first and "first" in out:
+            return -1, {"kept": False, "candidate": -1, "distortion_after": 0.1}
+        return i, {"kept": True, "candidate": i, "distortion_after": 0.05}
+
+    cfg = {**PROFILES["quick"]["maps"], "k_init": "5,15", "sync": False}
+    cloud = (V, V, F, None)
+    monkeypatch.setattr(pipeline, "choose_on_points", check)
+    T, info = pipeline.Refiner(cfg)("a", (V, V, F, F), "b", cloud, T0)
+    assert T is first and info["candidate"] == 0 and seen == [1]
+    seen.clear()
+    monkeypatch.setattr(pipeline, "choose_on_points",
+                        lambda *a: check(*a, out=("first",)))
+    T, info = pipeline.Refiner(cfg)("a", (V, V, F, F), "b", cloud, T0)
+    assert T is second and info["candidate"] == 1 and seen == [1, 1]
