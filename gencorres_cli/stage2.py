@@ -597,8 +597,10 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
             distributed.barrier()
             return [_read_fit(kept(n, p)) for n, p in jobs]  # every rank's, in job order
 
-        def rank(r):  # a refit that passes before one that fails, then the lower score
-            return (bool(failures(r)), r["scores"][r["hypothesis"]])  # of its hypothesis
+        def rank(r):  # passes, then fails but trusted (see ``replaces``), then the score
+            failed = bool(failures(r))
+            return (failed, failed and r["hypothesis"].startswith("turn"),
+                    r["scores"][r["hypothesis"]])
 
         results = {}  # name -> the best refit by rank (a tie: the first in job order)
         done_pairs = set()
@@ -631,9 +633,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                     r, old = results[n], stats[n]
                     if old["route"] == f"graph via {r['parent']}":
                         continue  # saved already (a resumed or repeated run)
-                    old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
-                    if (not failures(r) or r["scores"][r["hypothesis"]] < old_score
-                            or old["missing"]):
+                    if replaces(r, old, bool(failures(r))):
                         save(r, f"graph via {r['parent']}")
             distributed.barrier()
             stats = {n: _stats(fits / f"{n}.npz") for n in names}
@@ -646,6 +646,24 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         write_json(st / "report.json", report)
     distributed.barrier()
     return run.stage_report(2)
+
+
+def replaces(r: dict, old: dict, r_failed: bool) -> bool:
+    """Whether a fallback refit ``r`` (with ``r_failed``: it fails the quality test)
+    replaces the kept fit whose stats are ``old``: one that passes always; one that fails
+    where the old fit has parts it could not decode, or where its score is lower and its
+    hypothesis is no rigid restart ("turn1", "turn2"). The inputs were turned onto one
+    reference before stage I, so a turn is the unlikely answer (``counted``), and one that
+    fails is no evidence that the alignment was wrong: on hard12 scans with holes a failed
+    turn2 refit scored 10 % below the failed first-pass fit of a body in a lunge and
+    replaced it, 0.379 sqrt(area) from the truth against 0.112, where the two failed
+    refits that were no turn went from 0.093 to 0.068 and from 0.072 to 0.067
+    (docs/benchmarks.md, "Stage II's fallback: a failed turn replaces nothing")."""
+    if not r_failed or old.get("missing"):
+        return True
+    old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
+    return (not r["hypothesis"].startswith("turn")
+            and r["scores"][r["hypothesis"]] < old_score)
 
 
 def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: list,

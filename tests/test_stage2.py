@@ -326,6 +326,22 @@ def test_a_rigid_restart_must_win_by_the_margin():
     assert pick({"turn1": 1.0, "turn2": 0.9}, 0.05) == "turn2"  # nothing else to keep
 
 
+def test_a_failed_refit_replaces_a_failed_fit_only_with_a_lower_score_and_no_turn():
+    """The fallback's rule: a refit that passes always replaces the kept fit; one that
+    fails only with a lower score, and never as a rigid restart (the inputs are turned
+    onto one reference: a failed turn is no evidence that they were turned wrong)."""
+    from gencorres.stage2 import replaces
+
+    old = {"hypothesis": "path", "scores": {"path": 1.82, "turn2": 2.07}, "missing": 0}
+    turned = {"hypothesis": "turn2", "scores": {"path": 1.9, "turn2": 1.65}}
+    direct = {"hypothesis": "direct", "scores": {"direct": 1.7}}
+    assert replaces(turned, old, r_failed=False) and replaces(direct, old, r_failed=False)
+    assert not replaces(turned, old, r_failed=True)  # lower score, but a failed turn
+    assert replaces(direct, old, r_failed=True)  # lower score, no turn
+    assert not replaces({"hypothesis": "path", "scores": {"path": 1.9}}, old, r_failed=True)
+    assert replaces(turned, dict(old, missing=3), r_failed=True)  # the old one had holes
+
+
 def test_a_failed_fit_is_refitted_from_its_path_and_its_nearest_passed_codes():
     from gencorres.stage2 import fallback_parents
 
