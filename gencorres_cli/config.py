@@ -111,6 +111,10 @@ _STAGE2 = {
     # x sqrt(area) away on average: the score cannot decide between two different fits
     "ambiguous_margin": 0.10,
     "ambiguous_apart": 0.05,
+    # ... or where one that is no rigid restart scores within `ambiguous_far_margin` yet
+    # lies `ambiguous_far_apart` away: the other starts put the fit somewhere else entirely
+    "ambiguous_far_margin": 0.50,
+    "ambiguous_far_apart": 0.15,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
     # more hypotheses (rigid restarts of the template, the spectral start): "doubt" where the
     # best fit's geodesic distortion is above `doubt`, "always", or "off"

@@ -39,13 +39,16 @@ class Quality:
     ambiguous_apart: float = 0.05
     geodesic_on_points: bool = False
     max_geodesic_points: float = 0.15
+    far_margin: float = 0.50
+    far_apart: float = 0.15
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Quality":
         """The test with the limits of a [stage2] configuration section."""
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
                    cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
-                   cfg["geodesic_on_points"], cfg["max_geodesic_points"])
+                   cfg["geodesic_on_points"], cfg["max_geodesic_points"],
+                   cfg.get("ambiguous_far_margin", 0.50), cfg.get("ambiguous_far_apart", 0.15))
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None, points: bool = False) -> list[str]:
@@ -57,10 +60,20 @@ class Quality:
         worse its score is, as a share, "apart": its mean distance from the kept fit, in
         sqrt(area) of the template}); one within ``ambiguous_margin`` that lies farther than
         ``ambiguous_apart`` makes the fit ambiguous (measured on the merged-limb scans: the
-        three fits that were wrong, 7.8-20.3, and no right one)."""
+        three fits that were wrong, 7.8-20.3, and no right one). A rival that is no rigid
+        restart, within ``far_margin`` and farther than ``far_apart``, does too: a fit the
+        other starts put somewhere else entirely is not settled by a moderately better
+        score (on hard12, merged-limb scans, scans with holes and clouds, it named three
+        passed fits 0.09-0.14 sqrt(area) from the truth, one of them a body wrong in all
+        its pairs, and no passed fit nearer the truth than 0.09; rigid restarts always lie
+        far and stay under the first rule only; docs/benchmarks.md, "Stage II: a rival
+        that lies far")."""
         out = []
         for c in rivals or []:
-            if c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart:
+            near = c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart
+            far = (not c["hypothesis"].startswith("turn") and c["margin"] < self.far_margin
+                   and c["apart"] > self.far_apart)
+            if near or far:
                 out.append(f"ambiguous: {c['hypothesis']} scores within {100 * c['margin']:.0f} "
                            f"% of it but lies {c['apart']:.2f} sqrt(area) away")
                 break

@@ -385,6 +385,28 @@ def test_a_fit_the_score_cannot_tell_from_a_different_one_is_ambiguous():
         .startswith("ambiguous: direct")
 
 
+def test_a_rival_that_lies_far_needs_a_large_margin_and_a_turn_does_not_count():
+    """Quality.failures' second rule: a rival that is no rigid restart, scoring within 50 %
+    of the kept fit but lying farther than 0.15 sqrt(area) from it, makes the fit
+    ambiguous; a rigid restart (always far) does not, nor a rival near the fit."""
+    from gencorres.registration.arap import ArapResult
+    from gencorres.registration.guided import Quality
+
+    ok = ArapResult(np.zeros((10, 3)), 0.0, 1.0, 0.0)
+    quality = Quality()
+
+    def rival(h, margin, apart):
+        return [{"hypothesis": h, "margin": margin, "apart": apart}]
+
+    assert quality.failures(ok, 1.0, 0.0, rival("direct", 0.39, 0.20)) == [
+        "ambiguous: direct scores within 39 % of it but lies 0.20 sqrt(area) away"]
+    assert quality.failures(ok, 1.0, 0.0, rival("turn1", 0.39, 0.60)) == []
+    assert quality.failures(ok, 1.0, 0.0, rival("direct", 0.39, 0.10)) == []
+    assert quality.failures(ok, 1.0, 0.0, rival("direct", 0.55, 0.20)) == []
+    loose = Quality(far_margin=0.6)
+    assert loose.failures(ok, 1.0, 0.0, rival("direct", 0.55, 0.20))
+
+
 def test_the_geodesic_test_holds_point_clouds_to_their_own_limit():
     from gencorres.registration.arap import ArapResult
     from gencorres.registration.guided import Quality
