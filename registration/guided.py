@@ -63,7 +63,7 @@ class Quality:
         three fits that were wrong, 7.8-20.3, and no right one). A rival that is no rigid
         restart, within ``far_margin`` and farther than ``far_apart``, does too: a fit the
         other starts put somewhere else entirely is not settled by a moderately better
-        score (on hard12, merged-limb scans, scans with holes and clouds, it named three
+        score (on hard12 as merged-limb scans, scans with holes and clouds, it named three
         passed fits 0.09-0.14 sqrt(area) from the truth, one of them a body wrong in all
         its pairs, and no passed fit nearer the truth than 0.09; rigid restarts always lie
         far and stay under the first rule only; docs/benchmarks.md, "Stage II: a rival

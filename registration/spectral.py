@@ -79,7 +79,7 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     other vertices take the basis of their nearest vertex of that piece and no mass, so
     they follow a map without weighing in its functional map."""
     if F is not None and len(F):
-        from gencorres.geometry.mesh import components
+        from gencorres.geometry.mesh import components, submesh
 
         labels = components(len(V), F)
         used = np.zeros(len(V), dtype=bool)
@@ -87,8 +87,6 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
         sizes = np.bincount(labels[used])
         core = used & (labels == sizes.argmax())
         if not core.all():
-            from gencorres.geometry.mesh import submesh
-
             Vc, Fc, kept = submesh(V, F, core)
             b = _basis(Vc, Fc, k)
             row = nearest(V, Vc)  # (n,) the core vertex nearest each vertex: its row
