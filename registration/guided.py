@@ -48,7 +48,8 @@ class Quality:
         return cls(cfg["max_residual"], cfg["min_coverage"], cfg["max_distortion"],
                    cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
                    cfg["geodesic_on_points"], cfg["max_geodesic_points"],
-                   cfg.get("ambiguous_far_margin", 0.50), cfg.get("ambiguous_far_apart", 0.15))
+                   cfg.get("ambiguous_far_margin", cls.far_margin),
+                   cfg.get("ambiguous_far_apart", cls.far_apart))
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None, points: bool = False) -> list[str]:

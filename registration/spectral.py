@@ -79,15 +79,10 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     other vertices take the basis of their nearest vertex of that piece and no mass, so
     they follow a map without weighing in its functional map."""
     if F is not None and len(F):
-        from gencorres.geometry.mesh import components, submesh
+        from gencorres.geometry.mesh import largest_component
 
-        labels = components(len(V), F)
-        used = np.zeros(len(V), dtype=bool)
-        used[np.unique(F)] = True
-        sizes = np.bincount(labels[used])
-        core = used & (labels == sizes.argmax())
-        if not core.all():
-            Vc, Fc, kept = submesh(V, F, core)
+        Vc, Fc, kept = largest_component(V, F)  # a loose vertex is a piece of one
+        if len(kept) < len(V):
             b = _basis(Vc, Fc, k)
             row = nearest(V, Vc)  # (n,) the core vertex nearest each vertex: its row
             row[kept] = np.arange(len(kept))
