@@ -521,17 +521,38 @@ def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
     (geometry/points.orient_normals: the outer sheet of an offset surface of the points;
     the tangent-plane graph's propagation flips whole patches where limbs touch). A cloud
     too small for that keeps the sign that points away from the centroid on the whole.
-    (n, 3) -> (n, 3)"""
+    Outliers (models/meshing.inliers) are left out of the plane fits and of the offset
+    surface, and point away from the inliers' centroid: a scan's stray points, each with
+    an offset bubble of its own, made that surface enclose the wrong side of the body (on
+    hard bodies with 2 % strays in their bounding box, the Poisson mesh of the points had
+    3x the body's area and 6-10 handles; docs/benchmarks.md, "Point clouds with
+    outliers"). (n, 3) -> (n, 3)"""
     from gencorres.geometry.points import orient_normals
+    from gencorres.models.meshing import inliers
 
+    V = np.asarray(V, dtype=np.float64)
     o3d = _o3d()
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(V))
-    k = int(min(k, len(V) - 1))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=k))
-    N = np.asarray(pc.normals).copy()
-    if np.sum(np.einsum("ij,ij->i", N, V - V.mean(axis=0))) < 0:
-        N = -N
-    return orient_normals(V, N)
+    keep = inliers(V) if len(V) > k else np.arange(len(V))
+    if len(keep) < 3:
+        keep = np.arange(len(V))
+
+    def plane_normals(P):
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(min(k, len(P) - 1))))
+        N = np.asarray(pc.normals).copy()
+        if np.sum(np.einsum("ij,ij->i", N, P - P.mean(axis=0))) < 0:
+            N = -N
+        return N
+
+    P = V[keep]
+    N = plane_normals(V)
+    N[keep] = orient_normals(P, plane_normals(P))
+    stray = np.ones(len(V), dtype=bool)
+    stray[keep] = False
+    if stray.any():
+        away = np.einsum("ij,ij->i", N[stray], V[stray] - P.mean(axis=0)) < 0
+        N[np.flatnonzero(stray)[away]] *= -1.0
+    return N
 
 
 # --------------------------------------------------------------------------- normalization

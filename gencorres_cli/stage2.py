@@ -56,12 +56,19 @@ def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
 
 
 def target_of(shape, norm):
-    """An input as registration target: (points, normals) in the normalized frame."""
+    """An input as registration target: (points, normals) in the normalized frame. A point
+    cloud's outliers (models/meshing.inliers) are left out: within reach of the body a
+    stray point pulls the template off it (ARAP ICP's target -> source term), and in the
+    kNN graph of the points it joins parts that are apart, which the hypotheses' geodesic
+    scores read as distortion. -> ((p, 3), (p, 3)); p < n where points were left out."""
+    from gencorres.models.meshing import inliers
+
     P = norm.to_unit(shape.V)
     if shape.F is not None:
         return P, vertex_normals(P, shape.F)
-    N = shape.N if shape.N is not None else estimate_normals(shape.V)
-    return P, norm.normals_to_unit(N)
+    N = norm.normals_to_unit(shape.N if shape.N is not None else estimate_normals(shape.V))
+    keep = inliers(P)
+    return P[keep], N[keep]
 
 
 def normals_estimated(shape) -> bool:

@@ -1,6 +1,8 @@
 """Normals of point clouds signed from outside (geometry/points.py): known answers on
 shapes whose outside is known, and a body whose limbs come close."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import lopsided_sphere, sphere
@@ -53,3 +55,49 @@ def test_the_normals_of_a_body_point_cloud_point_outward_and_poisson_keeps_its_a
     assert right.mean() > 0.85
     V, F = poisson(P, N)
     assert surface_area(V, F) == pytest.approx(surface_area(body.V, body.F), rel=0.2)
+
+
+def test_stray_points_in_the_bounding_box_leave_a_body_cloud_s_normals_and_poisson_surface_as_they_were(
+        synth_set):
+    """2 % outliers anywhere in the (10 % larger) bounding box, as benchmarks/conditions.py
+    makes them: each grew an offset bubble of its own, the outer sheet enclosed the wrong
+    side of the body, and the Poisson mesh of the points came out with several times the
+    body's area and handles (the alignment then turned 7 of 10 such clouds 100-180
+    degrees)."""
+    from gencorres.geometry.mesh import handles_and_holes
+    from gencorres.io import read_shape
+    from gencorres.models.meshing import cloud_mesh
+
+    body = read_shape(sorted((synth_set / "off").glob("*.off"))[0])
+    rng = np.random.default_rng(1)
+    height = np.ptp(body.V, axis=0).max()
+    P = body.V + rng.normal(scale=0.002 * height, size=body.V.shape)
+    lo, hi = P.min(0), P.max(0)
+    pad = 0.05 * (hi - lo)
+    stray = rng.uniform(lo - pad, hi + pad, size=(int(0.02 * len(P)), 3))
+    Q = np.vstack([P, stray])
+    N = estimate_normals(Q)
+    assert N.shape == Q.shape
+    right = np.einsum("ij,ij->i", N[:len(P)], vertex_normals(body.V, body.F)) > 0
+    assert right.mean() > 0.85
+    V, F = cloud_mesh(Q, N)
+    assert surface_area(V, F) == pytest.approx(surface_area(body.V, body.F), rel=0.2)
+    assert sum(handles_and_holes(V, F)) <= sum(handles_and_holes(*cloud_mesh(P, None))) + 1
+
+
+def test_a_point_cloud_target_leaves_its_outliers_out(synth_set):
+    from gencorres.io import Normalization, Shape, read_shape
+    from gencorres.stage2 import target_of
+
+    body = read_shape(sorted((synth_set / "off").glob("*.off"))[0])
+    rng = np.random.default_rng(2)
+    lo, hi = body.V.min(0), body.V.max(0)
+    stray = rng.uniform(lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo), size=(60, 3))
+    cloud = Shape("c", Path("c.xyz"), np.vstack([body.V, stray]))
+    P, N = target_of(cloud, Normalization(np.zeros(3), 1.0))
+    assert len(P) == len(N)
+    from gencorres.geometry.nearest import Nearest
+
+    d = Nearest(body.V)(P)[1]
+    assert len(P) >= 0.99 * len(body.V)  # the body's own points stay
+    assert np.quantile(d, 0.999) < 0.05 * np.ptp(body.V, axis=0).max()  # strays near none
