@@ -57,7 +57,7 @@ def test_the_normals_of_a_body_point_cloud_point_outward_and_poisson_keeps_its_a
     assert surface_area(V, F) == pytest.approx(surface_area(body.V, body.F), rel=0.2)
 
 
-def test_stray_points_in_the_bounding_box_leave_a_body_cloud_s_normals_and_poisson_surface_as_they_were(
+def test_strays_in_the_bounding_box_leave_a_body_cloud_s_normals_and_poisson_mesh_as_they_were(
         synth_set):
     """2 % outliers anywhere in the (10 % larger) bounding box, as benchmarks/conditions.py
     makes them: each grew an offset bubble of its own, the outer sheet enclosed the wrong
