@@ -24,6 +24,7 @@ from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
 from gencorres.io import estimate_normals, read_shape, write_map, write_ply
+from gencorres.registration.guided import TURN, is_turn
 from gencorres.run import Run
 from gencorres.training import Interrupted, stop_requested
 
@@ -141,7 +142,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     best = min(scores, key=scores.get)
     mode = cfg.get("hypotheses", "doubt")
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
-        more = {f"turn{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
+        more = {f"{TURN}{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                      rigid=False, unoriented=free, rim=rim)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
@@ -176,7 +177,7 @@ def counted(scores: dict, turn_margin: float = 0.0) -> dict:
     divided by 1 - ``turn_margin``; the inputs are turned onto one reference before stage
     I, so a large turn is the unlikely answer."""
     keep = max(1.0 - turn_margin, 1e-12)
-    return {k: v / keep if k.startswith("turn") else v for k, v in scores.items()}
+    return {k: v / keep if is_turn(k) else v for k, v in scores.items()}
 
 
 def rivals(fits: dict, scores: dict, best: str, size: float, turn_margin: float = 0.0) -> list:
@@ -200,7 +201,7 @@ def pick(scores: dict, turn_margin: float = 0.0) -> str:
     """The hypothesis with the lowest score as ``counted`` (a rigid restart must win by
     ``turn_margin``; on a tie it wins)."""
     c = counted(scores, turn_margin)
-    return min(c, key=lambda k: (c[k], not k.startswith("turn")))
+    return min(c, key=lambda k: (c[k], not is_turn(k)))
 
 
 _BASES: dict = {}  # the template's Laplacian basis, computed once per process
@@ -606,7 +607,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
         def rank(r):  # passes, then fails but trusted (see ``replaces``), then the score
             failed = bool(failures(r))
-            return (failed, failed and r["hypothesis"].startswith("turn"),
+            return (failed, failed and is_turn(r["hypothesis"]),
                     r["scores"][r["hypothesis"]])
 
         results = {}  # name -> the best refit by rank (a tie: the first in job order)
@@ -669,7 +670,7 @@ def replaces(r: dict, old: dict, r_failed: bool) -> bool:
     if not r_failed or old.get("missing"):
         return True
     old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
-    return (not r["hypothesis"].startswith("turn")
+    return (not is_turn(r["hypothesis"])
             and r["scores"][r["hypothesis"]] < old_score)
 
 

@@ -72,7 +72,7 @@ class Quality:
         out = []
         for c in rivals or []:
             near = c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart
-            far = (not c["hypothesis"].startswith("turn") and c["margin"] < self.far_margin
+            far = (not is_turn(c["hypothesis"]) and c["margin"] < self.far_margin
                    and c["apart"] > self.far_apart)
             if near or far:
                 out.append(f"ambiguous: {c['hypothesis']} scores within {100 * c['margin']:.0f} "
@@ -89,6 +89,16 @@ class Quality:
         if geodesic > limit:
             out.append(f"geodesic distortion {geodesic:.3f} > {limit}")
         return out
+
+
+TURN = "turn"  # stage II's rigid restarts are named TURN + k ("turn1", "turn2": rigid_starts)
+
+
+def is_turn(hypothesis: str) -> bool:
+    """Whether a stage II hypothesis is a rigid restart (the template turned about its
+    centre, :func:`rigid_starts`), which the choice between hypotheses and the quality
+    test treat apart."""
+    return hypothesis.startswith(TURN)
 
 
 def fit_score(r: ArapResult, edge: float) -> float:
