@@ -521,14 +521,13 @@ def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
     (geometry/points.orient_normals: the outer sheet of an offset surface of the points;
     the tangent-plane graph's propagation flips whole patches where limbs touch). A cloud
     too small for that keeps the sign that points away from the centroid on the whole.
-    Outliers (models/meshing.inliers) are left out of the plane fits and of the offset
+    Outliers (geometry/points.inliers) are left out of the plane fits and of the offset
     surface, and point away from the inliers' centroid: a scan's stray points, each with
     an offset bubble of its own, made that surface enclose the wrong side of the body (on
     hard bodies with 2 % strays in their bounding box, the Poisson mesh of the points had
     3x the body's area and 6-10 handles; docs/benchmarks.md, "Point clouds with
     outliers"). (n, 3) -> (n, 3)"""
-    from gencorres.geometry.points import orient_normals
-    from gencorres.models.meshing import inliers
+    from gencorres.geometry.points import inliers, orient_normals
 
     V = np.asarray(V, dtype=np.float64)
     o3d = _o3d()

@@ -58,11 +58,11 @@ def decode_points(model, z: np.ndarray, grid: int, faces: int, dev):
 
 def target_of(shape, norm):
     """An input as registration target: (points, normals) in the normalized frame. A point
-    cloud's outliers (models/meshing.inliers) are left out: within reach of the body a
+    cloud's outliers (geometry/points.inliers) are left out: within reach of the body a
     stray point pulls the template off it (ARAP ICP's target -> source term), and in the
     kNN graph of the points it joins parts that are apart, which the hypotheses' geodesic
     scores read as distortion. -> ((p, 3), (p, 3)); p < n where points were left out."""
-    from gencorres.models.meshing import inliers
+    from gencorres.geometry.points import inliers
 
     P = norm.to_unit(shape.V)
     if shape.F is not None:

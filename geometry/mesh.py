@@ -135,11 +135,19 @@ def surface_vertex(V: np.ndarray, F: np.ndarray | None) -> np.ndarray:
     """For every vertex of a mesh (V (n, 3), F (m, 3)), itself where it is in a face, else
     the nearest vertex that is (a scan's loose vertices: debris, or what a hole left), so
     that a map indexed ``surface_vertex(V, F)[T]`` points at the surface only. F None (a
-    point cloud): every point itself. -> (n,) int64."""
+    point cloud): every point itself but its strays (geometry/points.inliers), which take
+    the nearest inlier. -> (n,) int64."""
     from gencorres.geometry.nearest import Nearest
 
     out = np.arange(len(V), dtype=np.int64)
     if F is None or not len(F):
+        from gencorres.geometry.points import inliers
+
+        on = inliers(V)
+        if 0 < len(on) < len(V):
+            stray = np.ones(len(V), dtype=bool)
+            stray[on] = False
+            out[stray] = on[Nearest(V[on])(V[stray])[0]]
         return out
     used = np.zeros(len(V), dtype=bool)
     used[np.unique(F)] = True

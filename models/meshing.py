@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from gencorres.geometry.mesh import largest_component
+from gencorres.geometry.points import inliers
 
 _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8, 3)
 
@@ -257,38 +258,6 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
         return None
     V, F, _ = largest_component(V, F)
     return V, F
-
-
-def inliers(P: np.ndarray, neighbours: int = 20, ratio: float = 3.0, spacing: int = 4,
-            spread: float = 10.0) -> np.ndarray:
-    """The points of a cloud P (p, 3) that are not outliers: (q,) indices into P. Stray
-    points of a scan would grow blobs on a Poisson surface.
-
-    A point is an outlier where its spacing r_i (the mean distance to its ``spacing``
-    nearest others) is more than ``ratio`` times the median r_j of its ``neighbours``
-    nearest (a stray beside a surface), or more than ``spread`` times the cloud's median
-    spacing (strays far from the surface, whose nearest are other strays). A body's
-    vertices are sampled unevenly, denser at the face and hands: their r_i reach 6-8.5x
-    the median and 1.5x the local one (measured on the hard synthetic set as clouds of 2k,
-    5k and 50k points); outliers spread through the bounding box, 14-24x the median.
-    (Open3D's statistical filter, r_i against the mean and standard deviation of all,
-    dropped 5 % of those clean points, whole patches of the torso and legs where the
-    sampling is sparse, and the Poisson surface fell apart into 4-9 pieces of which the
-    largest kept 45-60 % of the body.)"""
-    from gencorres.geometry.nearest import Nearest
-
-    P = np.asarray(P, dtype=np.float64)
-    k = int(min(neighbours, len(P) - 1))
-    if k < 2:
-        return np.arange(len(P), dtype=np.int64)
-    nb, d = Nearest(P).knn(P, k + 1)  # (p, k + 1), the point itself first
-    r = d[:, 1:1 + spacing].mean(1)  # (p,)
-    local = np.median(r[nb[:, 1:]], axis=1)  # (p,) the neighbours' own spacing
-    near = r <= ratio * local
-    med = float(np.median(r))
-    if med > 0:  # (a cloud of stacked duplicates has none to compare with)
-        near &= r <= spread * med
-    return np.flatnonzero(near).astype(np.int64)
 
 
 def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):

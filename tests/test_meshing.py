@@ -181,7 +181,7 @@ def test_a_point_clouds_mesh_leaves_out_stray_points_and_is_reproducible():
 
 
 def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays():
-    """models/meshing.inliers tests each point against its local spacing: on a sphere
+    """geometry/points.inliers tests each point against its local spacing: on a sphere
     sampled 11x denser at one pole than at the other (a body's vertices are denser at the
     face and hands) every surface point stays (Open3D's statistical filter dropped 2 %,
     all at the sparse pole), strays beside the surface and strays far off in the box go,
@@ -189,7 +189,8 @@ def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays()
     ones from outside fails at such a sparse pole, where the offset sheet has holes: noted
     in docs/benchmarks.md.)"""
     from gencorres.geometry.mesh import surface_area
-    from gencorres.models.meshing import cloud_mesh, inliers
+    from gencorres.geometry.points import inliers
+    from gencorres.models.meshing import cloud_mesh
 
     rng = np.random.default_rng(0)
     X = rng.normal(size=(40000, 3))

@@ -293,3 +293,22 @@ def test_a_map_is_never_sent_onto_a_loose_vertex():
     assert np.allclose(d_snap, d_best)  # the nearest of them
     assert (surface_vertex(V, F) == np.arange(len(V))).all()
     assert (surface_vertex(V, None) == np.arange(len(V))).all()
+
+
+def test_a_map_is_never_sent_onto_a_stray_point_of_a_cloud():
+    """A point cloud's strays (geometry/points.inliers) are no surface either: each is sent
+    to the nearest inlier, the points on the sphere stay."""
+    from gencorres.geometry.mesh import surface_vertex
+
+    i = np.arange(2000) + 0.5  # a Fibonacci sphere: evenly spread points
+    z, phi = 1.0 - 2.0 * i / 2000, np.pi * (1.0 + 5 ** 0.5) * i
+    V = np.stack([np.sqrt(1 - z ** 2) * np.cos(phi), np.sqrt(1 - z ** 2) * np.sin(phi), z], 1)
+    rng = np.random.default_rng(0)
+    stray = rng.uniform(-1.5, 1.5, size=(20, 3))
+    stray = stray[np.abs(np.linalg.norm(stray, axis=1) - 1.0) > 0.3]  # well off the sphere
+    P = np.vstack([V, stray])
+    snap = surface_vertex(P, None)
+    assert (snap[:len(V)] == np.arange(len(V))).all()
+    assert (snap[len(V):] < len(V)).all()
+    d = np.linalg.norm(P[snap[len(V):]] - stray, axis=1)
+    assert np.allclose(d, np.min(np.linalg.norm(stray[:, None] - V[None], axis=2), axis=1))
