@@ -281,7 +281,30 @@ def read_shape(path, name: str | None = None) -> Shape:
     problems = check_shape(shape)
     if problems:
         raise ShapeError(path, "; ".join(problems))
+    if shape.N is not None:
+        shape.N = usable_normals(shape.V, shape.N)
     return shape
+
+
+def usable_normals(V: np.ndarray, N: np.ndarray) -> np.ndarray | None:
+    """A file's normals N (n, 3) made unit; where one is zero or not finite (a vertex in no
+    face when they were computed: Poisson reads it as bad data, and the data term's normal
+    gate drops it), the nearest point's usable one. None (estimate them instead) where
+    fewer than half are usable. -> (n, 3) or None."""
+    from gencorres.geometry.nearest import Nearest
+
+    N = np.asarray(N, dtype=np.float64)
+    if N.shape != np.shape(V):
+        return None
+    length = np.linalg.norm(N, axis=1)  # (n,)
+    good = np.isfinite(length) & (length > 1e-12)
+    if good.mean() < 0.5:
+        return None
+    N = np.where(good[:, None], N / np.where(good, length, 1.0)[:, None], 0.0)
+    if not good.all():
+        on = np.flatnonzero(good)
+        N[~good] = N[on[Nearest(V[on])(V[~good])[0]]]
+    return N
 
 
 def _load(path: Path, name: str) -> Shape:

@@ -100,6 +100,27 @@ def test_npy_with_normals(tmp_path):
     assert np.allclose(s.N, V)
 
 
+def test_a_zero_or_nan_normal_in_a_file_takes_its_nearest_point_s(tmp_path):
+    """A vertex in no face gets a zero normal when normals are computed from faces (three
+    of hard12's `normals` clouds have one): Poisson reads it as bad data and the data
+    term's normal gate drops it. Normals are made unit, and a zero or NaN one copies the
+    nearest point's; fewer than half usable: none (they are estimated)."""
+    V, _ = sphere()
+    N = 2.0 * V  # not unit in the file
+    N[5] = 0.0
+    N[9] = np.nan
+    np.save(tmp_path / "p.npy", np.hstack([V, N]))
+    s = read_shape(tmp_path / "p.npy")
+    assert np.allclose(np.linalg.norm(s.N, axis=1), 1.0)
+    others = np.delete(np.arange(len(V)), [5, 9])
+    for i in (5, 9):
+        j = others[np.argmin(np.linalg.norm(V[others] - V[i], axis=1))]
+        assert np.allclose(s.N[i], V[j])
+    N[: len(V) // 2 + 1] = 0.0
+    np.save(tmp_path / "q.npy", np.hstack([V, N]))
+    assert read_shape(tmp_path / "q.npy").N is None
+
+
 def _expect(path, fragment):
     with pytest.raises(ShapeError) as info:
         read_shape(path)
