@@ -566,14 +566,15 @@ def estimate_normals(V: np.ndarray, k: int = 30) -> np.ndarray:
             N = -N
         return N
 
+    if len(keep) == len(V):  # no strays: one plane fit
+        return orient_normals(V, plane_normals(V))
     P = V[keep]
-    N = plane_normals(V)
+    N = plane_normals(V)  # the strays' own planes
     N[keep] = orient_normals(P, plane_normals(P))
     stray = np.ones(len(V), dtype=bool)
     stray[keep] = False
-    if stray.any():
-        away = np.einsum("ij,ij->i", N[stray], V[stray] - P.mean(axis=0)) < 0
-        N[np.flatnonzero(stray)[away]] *= -1.0
+    away = np.einsum("ij,ij->i", N[stray], V[stray] - P.mean(axis=0)) < 0
+    N[np.flatnonzero(stray)[away]] *= -1.0
     return N
 
 

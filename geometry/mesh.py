@@ -140,18 +140,14 @@ def surface_vertex(V: np.ndarray, F: np.ndarray | None) -> np.ndarray:
     from gencorres.geometry.nearest import Nearest
 
     out = np.arange(len(V), dtype=np.int64)
+    used = np.zeros(len(V), dtype=bool)  # (n,) on the surface
     if F is None or not len(F):
         from gencorres.geometry.points import inliers
 
-        on = inliers(V)
-        if 0 < len(on) < len(V):
-            stray = np.ones(len(V), dtype=bool)
-            stray[on] = False
-            out[stray] = on[Nearest(V[on])(V[stray])[0]]
-        return out
-    used = np.zeros(len(V), dtype=bool)
-    used[np.unique(F)] = True
-    if used.all():
+        used[inliers(V)] = True
+    else:
+        used[np.unique(F)] = True
+    if used.all() or not used.any():
         return out
     on = np.flatnonzero(used)
     out[~used] = on[Nearest(V[on])(V[~used])[0]]
