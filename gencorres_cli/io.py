@@ -619,10 +619,15 @@ class Normalization:
 
 def fit_normalization(shapes, radius: float = 0.9) -> Normalization:
     """The similarity that centres the collection (mean of the bounding-box centres) and
-    scales it so that every shape lies in the ball of ``radius``."""
-    centers = np.array([(s.V.min(axis=0) + s.V.max(axis=0)) / 2 for s in shapes])
+    scales it so that every shape lies in the ball of ``radius``: a point cloud's inliers
+    (``geometry/points.inliers``), so that stray points in the air neither move the centre
+    nor shrink the bodies."""
+    from gencorres.geometry.points import inliers
+
+    body = [s.V if s.F is not None else s.V[inliers(s.V)] for s in shapes]
+    centers = np.array([(V.min(axis=0) + V.max(axis=0)) / 2 for V in body])
     center = centers.mean(axis=0)
-    r = max(float(np.linalg.norm(s.V - center, axis=1).max()) for s in shapes)
+    r = max(float(np.linalg.norm(V - center, axis=1).max()) for V in body)
     return Normalization(center, r / radius if r > 0 else 1.0)
 
 

@@ -84,18 +84,29 @@ def _finite_rows(D: np.ndarray) -> np.ndarray:
 
 
 def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10) -> np.ndarray:
-    """Geodesic distances on a point cloud: shortest paths on its symmetric k-nearest-
-    neighbour graph. V (n, 3), sources (s,) -> (s, n), unreachable points as in
+    """Geodesic distances on a point cloud: shortest paths on the symmetric k-nearest-
+    neighbour graph of its inliers (``geometry/points.inliers``; a stray point's edges
+    would be shortcuts between parts of the body that lie apart), each stray point hung
+    from its nearest inlier. V (n, 3), sources (s,) -> (s, n), unreachable points as in
     ``geodesic_rows`` (the row's largest finite distance)."""
     import scipy.sparse as sp
 
     from gencorres.geometry.nearest import Nearest
+    from gencorres.geometry.points import inliers
 
-    n = len(V)
-    idx, dist = Nearest(V).knn(V, k + 1)  # (n, k + 1), itself first
-    G = sp.coo_matrix((dist[:, 1:].ravel(), (np.repeat(np.arange(n), k), idx[:, 1:].ravel())),
-                      shape=(n, n)).tocsr()
-    D = dijkstra(G.maximum(G.T), directed=False, indices=np.asarray(sources, dtype=np.int64))
+    V = np.asarray(V, dtype=np.float64)
+    kept = inliers(V)  # (q,)
+    core = V[kept]
+    q = len(core)
+    nn = Nearest(core)
+    idx, dist = nn.knn(core, k + 1)  # (q, k + 1), itself first
+    G = sp.coo_matrix((dist[:, 1:].ravel(), (np.repeat(np.arange(q), k), idx[:, 1:].ravel())),
+                      shape=(q, q)).tocsr()
+    row, off = nn(V)  # (n,) each point's nearest inlier, (n,) how far (0 on one)
+    sources = np.asarray(sources, dtype=np.int64)
+    D = dijkstra(G.maximum(G.T), directed=False, indices=row[sources])  # (s, q)
+    D = D[:, row] + off[None, :] + off[sources][:, None]  # (s, n)
+    D[np.arange(len(sources)), sources] = 0.0
     return _finite_rows(D)
 
 

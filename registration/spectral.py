@@ -77,19 +77,29 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     six holes and a missing hand, 5-8 of the first 8 eigenvalues were 0 and ZoomOut from
     the generator's maps went from 11.6 to 56 template-to-all; docs/benchmarks.md). The
     other vertices take the basis of their nearest vertex of that piece and no mass, so
-    they follow a map without weighing in its functional map."""
+    they follow a map without weighing in its functional map.
+
+    A point cloud is solved on its inliers (``geometry/points.inliers``), and its stray
+    points take the rows of their nearest inliers in the same way: a stray's tufted
+    triangles join parts of the body that lie apart (on the hard set's clouds with 2 %
+    strays the first nonzero eigenvalues were 10.1, 13.6, 15.9 against 4.1, 4.5, 6.8
+    without them, the spectrum of a body whose limbs are glued)."""
     if F is not None and len(F):
         from gencorres.geometry.mesh import largest_component
 
-        Vc, Fc, kept = largest_component(V, F)  # a loose vertex is a piece of one
-        if len(kept) < len(V):
-            b = _basis(Vc, Fc, k)
-            row = nearest(V, Vc)  # (n,) the core vertex nearest each vertex: its row
-            row[kept] = np.arange(len(kept))
-            m = np.zeros(len(V))
-            m[kept] = b.M
-            return Basis(b.evals, b.Phi[row], m)
-    return _basis(V, F, k)
+        _, Fc, kept = largest_component(V, F)  # a loose vertex is a piece of one
+    else:
+        from gencorres.geometry.points import inliers
+
+        Fc, kept = None, inliers(V)
+    if len(kept) == len(V):
+        return _basis(V, F, k)
+    b = _basis(V[kept], Fc, k)
+    row = nearest(V, V[kept])  # (n,) the core vertex nearest each vertex: its row
+    row[kept] = np.arange(len(kept))
+    m = np.zeros(len(V))
+    m[kept] = b.M
+    return Basis(b.evals, b.Phi[row], m)
 
 
 def _basis(V: np.ndarray, F: np.ndarray | None, k: int) -> Basis:

@@ -211,7 +211,7 @@ def test_normalization_round_trip():
     from gencorres.io import Shape
 
     rng = np.random.default_rng(0)
-    shapes = [Shape(f"s{i}", None, rng.normal(size=(300, 3)) * 40 + 100) for i in range(3)]
+    shapes = [Shape(f"s{i}", None, rng.uniform(-1, 1, size=(300, 3)) * 40 + 100) for i in range(3)]
     norm = fit_normalization(shapes)
     unit = [norm.to_unit(s.V) for s in shapes]
     assert max(np.linalg.norm(u, axis=1).max() for u in unit) == pytest.approx(0.9)
@@ -235,3 +235,18 @@ def test_maps_and_vts(tmp_path):
     (tmp_path / "z.vts").write_text("0\n3\n")
     with pytest.raises(ShapeError, match="1-based"):
         read_vts(tmp_path / "z.vts", 10)
+
+
+def test_stray_points_of_a_cloud_neither_move_nor_shrink_the_collection_s_frame():
+    """Without the alignment, one similarity sizes the collection so that every shape lies
+    in the unit ball: a stray point 2 m off a scanned body made the bodies a third of it."""
+    from gencorres.io import Shape
+
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(2000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    clean = [Shape("a", None, sphere * 0.5), Shape("b", None, sphere * 0.5 + 0.1)]
+    stray = Shape("b", None, np.vstack([clean[1].V, [[2.0, 2.0, 2.0]]]))
+    want, got = fit_normalization(clean), fit_normalization([clean[0], stray])
+    assert got.scale == pytest.approx(want.scale, rel=1e-6)
+    assert np.allclose(got.center, want.center)

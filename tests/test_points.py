@@ -101,3 +101,28 @@ def test_a_point_cloud_target_leaves_its_outliers_out(synth_set):
     d = Nearest(body.V)(P)[1]
     assert len(P) >= 0.99 * len(body.V)  # the body's own points stay
     assert np.quantile(d, 0.999) < 0.05 * np.ptp(body.V, axis=0).max()  # strays near none
+
+
+def test_a_cloud_s_strays_change_neither_its_laplacian_basis_nor_its_geodesics(synth_set):
+    """ZoomOut and its checks on a point cloud read its Laplacian basis and its kNN-graph
+    geodesics: a stray point's edges glue parts of the body that lie apart (on the hard
+    set's clouds with 2 % strays the first eigenvalues rose 2-2.5x, the spectrum of a
+    body whose limbs are glued)."""
+    from gencorres.geometry.geodesic import point_cloud_rows
+    from gencorres.io import read_shape
+    from gencorres.registration.spectral import basis
+
+    body = read_shape(sorted((synth_set / "off").glob("*.off"))[0])
+    rng = np.random.default_rng(3)
+    P = body.V + rng.normal(scale=0.002 * np.ptp(body.V, axis=0).max(), size=body.V.shape)
+    lo, hi = P.min(0), P.max(0)
+    stray = rng.uniform(lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo),
+                        size=(int(0.02 * len(P)), 3))
+    Q = np.vstack([P, stray])
+    clean, dirty = basis(P, None, 8), basis(Q, None, 8)
+    assert dirty.Phi.shape == (len(Q), 8)
+    assert (dirty.M[len(P):] == 0.0).mean() > 0.7  # the strays found weigh nothing
+    np.testing.assert_allclose(dirty.evals[1:6], clean.evals[1:6], rtol=0.1)
+    s = np.arange(0, len(P), max(1, len(P) // 12))
+    D_clean, D_dirty = point_cloud_rows(P, s), point_cloud_rows(Q, s)[:, :len(P)]
+    assert np.abs(D_dirty - D_clean).mean() < 0.005 * D_clean.mean()  # (with them: 2 %)
