@@ -190,6 +190,10 @@ _ALIGN = {
     # reference fitted by ARAP onto each candidate placement, the best fit's placement
     # kept (within 45 degrees on hard12: clouds 8 -> 11 of 12, scans with holes 8 -> 12)
     "deformed": True,
+    # the placements the deformed test is least sure of (best score above the median)
+    # tested again with the best-placed shapes as the source (registration/align.py,
+    # second_opinions): a pose far from the reference's fits badly from every start
+    "second_opinions": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }
 

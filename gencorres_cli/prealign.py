@@ -9,6 +9,9 @@ shapes as an aligned one, without the user aligning anything.
                               points (off: they keep their input orientation)
             deformed = true   place point clouds and scans with holes by the deformed
                               test (the reference fitted onto each candidate placement)
+            second_opinions = true
+                              the placements it is least sure of tested again from the
+                              best-placed shapes instead of the reference
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -115,7 +118,8 @@ def ensure(run, cfg: dict) -> dict | None:
         found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
                                   progress=bar.update, may_lead=[not p for p in as_points],
-                                  doubtful=doubt)
+                                  doubtful=doubt,
+                                  second=bool(a.get("second_opinions", True)))
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),
@@ -123,9 +127,17 @@ def ensure(run, cfg: dict) -> dict | None:
     if "reference" in how:
         record["reference"] = names[how["reference"]]
         record["placed"] = {names[i]: p for i, p in how["placed"].items()}
+        for p in record["placed"].values():
+            if "second_opinion" in p:  # the source by name
+                p["second_opinion"]["source"] = names[p["second_opinion"]["source"]]
         chosen = [p.get("chosen", "kept") for p in how["placed"].values()]
         record["chosen"] = {c: chosen.count(c) for c in sorted(set(chosen))}
         log.info("alignment: reference %s; %s", record["reference"], record["chosen"])
+        moved = [n for n, p in record["placed"].items()
+                 if p.get("second_opinion", {}).get("taken")]
+        if moved:
+            log.info("alignment: placed again from another shape (second opinion): %s",
+                     ", ".join(moved))
     run.set_frames(frames, record)
     return record
 

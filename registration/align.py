@@ -313,7 +313,8 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
 
 def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
                    margin: float = 1.1, distinct: float = 40.0, screened: int = 5,
-                   screen_points: int = 1500) -> tuple[np.ndarray, np.ndarray, dict]:
+                   screen_points: int = 1500,
+                   moves_out: list | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """``place`` for a shape whose intrinsic map is not to be trusted on its own (a point
     cloud's Poisson mesh, a scan with holes): the spectral candidates ``spec``, the
     ``screened`` best rigid screens that lie ``distinct`` degrees from every other
@@ -323,7 +324,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     rotation, any other by its fit's pairs.
     (Measured within 45 degrees of the truth: hard12's clouds 8 -> 11 of 12, its scans with
     holes 8 -> 12, hardB's 9 -> 10 and 7 -> 10 of 10; docs/benchmarks.md, "The alignment's
-    deformed test".)"""
+    deformed test".) ``moves_out``: a list that receives the moves tried, [(R, t)]."""
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
     from gencorres.registration.guided import rotation_angle, screen_rotations
@@ -340,6 +341,8 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
             moves.append((f"screened{k}", R, t, False))
             k += 1
     scores, landed = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
+    if moves_out is not None:
+        moves_out.extend((R, t) for _, R, t, _ in moves)
     near_best = scores <= DEFORMED_CLOSE * scores.min()  # tested again from jittered starts:
     close = [int(i) for i in np.argsort(scores)[:DEFORMED_RESCORED] if near_best[i]]
     close += [i for i, m in enumerate(moves) if m[3] and near_best[i] and i not in close]
@@ -365,16 +368,81 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     return R, t, info
 
 
+def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
+                    A_coarse: tuple, sources: int = 4, margin: float = 0.9,
+                    agree: float = 1.1, screened: int = 5, distinct: float = 40.0,
+                    screen_points: int = 1500) -> None:
+    """The deformed test again, for the placements in doubt, with other shapes than the
+    reference as the source: a body in a pose far from the reference's fits badly from
+    every start, and the test cannot tell its true placement from one turned 115 degrees
+    (hard12's clouds: 2.35 against 2.33), where a shape nearer its pose, fitted onto it,
+    scores the true placement 0.68 and the next 1.48.
+
+    In doubt: a shape placed by the deformed test (``placed[i]`` has its "deformed"
+    scores) whose best score lies above the median of them all. Sources: the ``sources``
+    shapes with the lowest best scores (each at most the median, a mesh), as placed (in
+    the reference's frame: ``R[j]``, ``t[j]``). Each doubtful shape's moves of the first
+    pass (``moves_of[i]``), its placement and the ``screened`` best rigid screens against
+    the source that lie ``distinct`` degrees from the others go through the deformed test
+    from each source; where the lowest score of all is below ``margin`` x its first one,
+    and the reference (``A_coarse``) fitted onto the placement that fit's pairs give
+    scores it at most ``agree`` x the first (a source can fit a body turned round well
+    too: one cloud's right placement 1.48 from the reference, turned 163 degrees 0.92 from
+    another shape), the shape is placed so. ``R``, ``t`` and ``placed`` are updated in
+    place ("second_opinion" says which source and the scores)."""
+    from gencorres.registration.guided import rotation_angle, screen_rotations
+
+    best = {i: min(p["deformed"].values()) for i, p in placed.items()
+            if p.get("deformed") and i in moves_of}
+    if len(best) < 3:
+        return
+    med = float(np.median(list(best.values())))
+    trusted = [j for j in sorted(best, key=best.get) if best[j] <= med
+               and light[j].F is not None][:sources]
+    on_ref = {j: coarse(Light(light[j].V @ R[j].T + t[j], light[j].F, light[j].c, light[j].s))
+              for j in trusted}
+    doubt = [i for i in sorted(best) if best[i] > med]
+    log.info("alignment: %d placements in doubt tested again from %d other shapes",
+             len(doubt), len(trusted))
+    for i in doubt:
+        B, found = light[i], None
+        for j in trusted:
+            moves = [(R[i], t[i]), *moves_of[i]]
+            k = 0
+            for _, Rs, ts in screen_rotations(B.V, (on_ref[j][0], None), screen_points,
+                                              identity=False):
+                if k == screened:
+                    break
+                if all(rotation_angle(Rs, m[0]) > distinct for m in moves):
+                    moves.append((Rs, ts))
+                    k += 1
+            scores, landed = deformed(on_ref[j], B, moves)
+            m = int(np.argmin(scores))
+            if found is None or scores[m] < found[0]:
+                found = (float(scores[m]), j, landed[m])
+        if found is None:
+            continue
+        opinion = {"source": int(found[1]), "score": round(found[0], 4),
+                   "first": round(best[i], 4), "taken": False}
+        if found[0] < margin * best[i]:
+            Rn, tn = robust_kabsch(found[2], on_ref[found[1]][0])
+            (ref,), _ = deformed(A_coarse, B, [(Rn, tn)], jitter=DEFORMED_JITTER)
+            opinion.update(reference=round(float(ref), 4), taken=bool(ref <= agree * best[i]))
+            if opinion["taken"]:
+                R[i], t[i] = Rn, tn
+        placed[i]["second_opinion"] = opinion
+
+
 def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
-          margin: float = 1.1, screen_points: int = 1500,
-          A_coarse: tuple | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+          margin: float = 1.1, screen_points: int = 1500, A_coarse: tuple | None = None,
+          moves_out: list | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The rigid motion that puts B on the reference A, both ``lighten``ed:
     -> (R (3, 3), t (3,), info) with B.V @ R.T + t on A, info saying which candidate won
     and the scores. A spectral candidate that the orientation test vouched for is taken;
     otherwise the spectral candidates and the best screened rotation are scored, and the
     better spectral one is kept unless the screened one lies ``margin`` times closer.
     With ``A_coarse`` (A's ``coarse`` mesh) and B a mesh, every candidate goes through the
-    deformed test instead (``place_deformed``)."""
+    deformed test instead (``place_deformed``, which records its moves in ``moves_out``)."""
     from gencorres.geometry.mesh import farthest_points
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import rigid_align
@@ -382,7 +450,8 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 
     spec, info = candidates(A, B, basis_A, basis_B, sym_A)
     if A_coarse is not None and B.F is not None:
-        return place_deformed(A, B, spec, A_coarse, info, margin, screen_points=screen_points)
+        return place_deformed(A, B, spec, A_coarse, info, margin, screen_points=screen_points,
+                              moves_out=moves_out)
     to_A, size = Nearest(A.V), float(np.linalg.norm(np.ptp(A.V, axis=0)))
     cap = 0.1 * size
     sub = farthest_points(B.V, min(screen_points, len(B.V)))  # (q,)
@@ -420,7 +489,7 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
            progress=None, may_lead: list | None = None,
-           doubtful: list | None = None) -> tuple[list, dict]:
+           doubtful: list | None = None, second: bool = True) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -430,8 +499,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     its input orientation relative to the reference's); ``rescale`` False gives all shapes
     the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
     reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
-    deformed test (``place_deformed``; default: none). ``progress(n)`` is called as work
-    is done."""
+    deformed test (``place_deformed``; default: none), and ``second`` True gives those in
+    doubt ``second_opinions``. ``progress(n)`` is called as work is done."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -464,12 +533,18 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
         A_coarse = coarse(A) if A.F is not None and any(doubt[i] for i in ok) else None
         info["reference"] = r
         info["placed"] = {}
+        moves_of: dict = {}
         for i in ok:
             if i != r:
+                if doubt[i]:
+                    moves_of[i] = []
                 R[i], t[i], info["placed"][i] = place(A, light[i], bases[r], bases[i], sym_A,
-                                                      A_coarse=A_coarse if doubt[i] else None)
+                                                      A_coarse=A_coarse if doubt[i] else None,
+                                                      moves_out=moves_of.get(i))
             if progress is not None:
                 progress(1)
+        if second and A_coarse is not None:
+            second_opinions(light, R, t, info["placed"], moves_of, A_coarse)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
         t = [C @ ti for ti in t]

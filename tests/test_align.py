@@ -234,6 +234,32 @@ def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_s
     assert plain["chosen"] == info["chosen"] == "spectral" and np.allclose(R, R0), info
 
 
+def test_a_placement_in_doubt_is_taken_from_a_shape_that_fits_it_better(synth_set):
+    """A second opinion: body B, turned 140 degrees and placed wrong (a poor score), is
+    tested again from a trusted shape in its own pose (here a copy of it, placed right),
+    and placed by that fit; a shape whose first score is not in doubt keeps its placement.
+    Known answer: the Kabsch rotation of B's true correspondences onto the reference."""
+    shapes, gt = _bodies(synth_set, 2)
+    Q = Rotation.from_euler("zx", [140, 25], degrees=True).as_matrix()
+    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
+    B = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
+    XA = (shapes[0].V[gt[0]] - A.c) / A.s
+    XB = ((shapes[1].V @ Q.T)[gt[1]] - B.c) / B.s
+    R_true, t_true = kabsch(XB, XA)  # B -> A
+    wrong = Rotation.from_euler("z", 180, degrees=True).as_matrix() @ R_true
+    light = [A, B, B, B]  # 0 the reference; 2 and 3 copies of B, placed right
+    R = [np.eye(3), wrong, R_true, R_true]
+    t = [np.zeros(3), np.zeros(3), t_true, t_true]
+    placed = {1: {"deformed": {"spectral": 2.4}}, 2: {"deformed": {"spectral": 0.5}},
+              3: {"deformed": {"spectral": 0.6}}}
+    moves_of = {1: [(wrong, np.zeros(3))], 2: [], 3: []}
+    align.second_opinions(light, R, t, placed, moves_of, align.coarse(A), sources=1,
+                          screened=3)
+    assert placed[1]["second_opinion"]["taken"] and placed[1]["second_opinion"]["source"] == 2
+    assert _angle(R[1] @ R_true.T) < 20.0, placed[1]
+    assert "second_opinion" not in placed[2] and np.allclose(R[2], R_true)
+
+
 def test_clouds_and_scans_with_holes_are_doubtful_whole_meshes_are_not(sphere_mesh):
     from gencorres.io import Shape
     from gencorres.prealign import doubtful
