@@ -370,7 +370,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
 
 def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
                     A_coarse: tuple, sources: int = 4, margin: float = 0.9,
-                    agree: float = 1.1, screened: int = 5, distinct: float = 40.0,
+                    agree: float = 1.2, screened: int = 5, distinct: float = 40.0,
                     screen_points: int = 1500) -> None:
     """The deformed test again, for the placements in doubt, with other shapes than the
     reference as the source: a body in a pose far from the reference's fits badly from
@@ -388,8 +388,11 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     and the reference (``A_coarse``) fitted onto the placement that fit's pairs give
     scores it at most ``agree`` x the first (a source can fit a body turned round well
     too: one cloud's right placement 1.48 from the reference, turned 163 degrees 0.92 from
-    another shape), the shape is placed so. ``R``, ``t`` and ``placed`` are updated in
-    place ("second_opinion" says which source and the scores)."""
+    another shape; the reference's own 1.42 for a placement turned 169 degrees, 1.57 for
+    the right one that another shape found at 0.76), the shape is placed so, unless that
+    placement lies within ``distinct`` degrees of its first (the same placement: the first
+    is kept). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
+    source and the scores)."""
     from gencorres.registration.guided import rotation_angle, screen_rotations
 
     best = {i: min(p["deformed"].values()) for i, p in placed.items()
@@ -424,8 +427,9 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
             continue
         opinion = {"source": int(found[1]), "score": round(found[0], 4),
                    "first": round(best[i], 4), "taken": False}
-        if found[0] < margin * best[i]:
-            Rn, tn = robust_kabsch(found[2], on_ref[found[1]][0])
+        Rn, tn = robust_kabsch(found[2], on_ref[found[1]][0])
+        opinion["degrees"] = round(rotation_angle(Rn, R[i]), 1)
+        if found[0] < margin * best[i] and opinion["degrees"] > distinct:
             (ref,), _ = deformed(A_coarse, B, [(Rn, tn)], jitter=DEFORMED_JITTER)
             opinion.update(reference=round(float(ref), 4), taken=bool(ref <= agree * best[i]))
             if opinion["taken"]:
