@@ -83,29 +83,51 @@ def _finite_rows(D: np.ndarray) -> np.ndarray:
     return D
 
 
-def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10) -> np.ndarray:
+def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10,
+                     hang: int = 4) -> np.ndarray:
     """Geodesic distances on a point cloud: shortest paths on the symmetric k-nearest-
     neighbour graph of its inliers (``geometry/points.inliers``; a stray point's edges
     would be shortcuts between parts of the body that lie apart), each stray point hung
-    from its nearest inlier. V (n, 3), sources (s,) -> (s, n), unreachable points as in
-    ``geodesic_rows`` (the row's largest finite distance)."""
+    from its ``hang`` nearest inliers (reached through them, never passed through).
+    V (n, 3), sources (s,) -> (s, n), unreachable points as in ``geodesic_rows`` (the
+    row's largest finite distance)."""
     import scipy.sparse as sp
 
     from gencorres.geometry.nearest import Nearest
     from gencorres.geometry.points import inliers
 
     V = np.asarray(V, dtype=np.float64)
+    sources = np.asarray(sources, dtype=np.int64)
     kept = inliers(V)  # (q,)
-    core = V[kept]
-    q = len(core)
-    nn = Nearest(core)
-    idx, dist = nn.knn(core, k + 1)  # (q, k + 1), itself first
+    q = len(kept)
+    nn = Nearest(V[kept])
+    idx, dist = nn.knn(V[kept], k + 1)  # (q, k + 1), itself first
     G = sp.coo_matrix((dist[:, 1:].ravel(), (np.repeat(np.arange(q), k), idx[:, 1:].ravel())),
                       shape=(q, q)).tocsr()
-    row, off = nn(V)  # (n,) each point's nearest inlier, (n,) how far (0 on one)
-    sources = np.asarray(sources, dtype=np.int64)
-    D = dijkstra(G.maximum(G.T), directed=False, indices=row[sources])  # (s, q)
-    D = D[:, row] + off[None, :] + off[sources][:, None]  # (s, n)
+    G = G.maximum(G.T)
+    if q == len(V):
+        return _finite_rows(dijkstra(G, directed=False, indices=sources))
+    pos = np.full(len(V), -1, dtype=np.int64)  # (n,) each inlier's graph node, -1 a stray
+    pos[kept] = np.arange(q)
+    stray = np.flatnonzero(pos < 0)  # (t,)
+    h = min(hang, q)
+    at, off = nn.knn(V[stray], h)  # (t, h) a stray's nearest inliers (graph nodes), how far
+    which = np.full(len(V), -1, dtype=np.int64)
+    which[stray] = np.arange(len(stray))
+    # the graph nodes each source starts from: its own, or its stray's h inliers
+    starts = [pos[[i]] if pos[i] >= 0 else at[which[i]] for i in sources]
+    nodes, inv = np.unique(np.concatenate(starts), return_inverse=True)
+    D_nodes = dijkstra(G, directed=False, indices=nodes)  # (u, q)
+    rows = np.empty((len(sources), q))  # (s, q)
+    j = 0
+    for r, (i, st) in enumerate(zip(sources, starts, strict=True)):
+        u = inv[j:j + len(st)]
+        j += len(st)
+        lead = 0.0 if pos[i] >= 0 else off[which[i]][:, None]  # (h, 1) the source's hop
+        rows[r] = (D_nodes[u] + lead).min(axis=0)
+    D = np.empty((len(sources), len(V)))  # (s, n)
+    D[:, kept] = rows
+    D[:, stray] = (rows[:, at] + off[None]).min(axis=2)  # (s, t) through its inliers
     D[np.arange(len(sources)), sources] = 0.0
     return _finite_rows(D)
 

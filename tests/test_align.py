@@ -18,6 +18,19 @@ def _bodies(synth_set, n=4):
     return shapes, gt
 
 
+def _turned_pair(synth_set, degrees_zx):
+    """Two bodies lightened, the second turned by Euler angles (z, x) in degrees, and the
+    Kabsch motion of its true correspondences onto the first: (A, B, R_true, t_true)."""
+    shapes, gt = _bodies(synth_set, 2)
+    Q = Rotation.from_euler("zx", degrees_zx, degrees=True).as_matrix()
+    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
+    B = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
+    XA = (shapes[0].V[gt[0]] - A.c) / A.s
+    XB = ((shapes[1].V @ Q.T)[gt[1]] - B.c) / B.s
+    R_true, t_true = kabsch(XB, XA)  # B -> A
+    return A, B, R_true, t_true
+
+
 def _angle(R) -> float:
     return float(np.degrees(Rotation.from_matrix(R).magnitude()))
 
@@ -212,13 +225,7 @@ def test_the_deformed_test_tells_a_turned_body_from_one_facing_backwards(synth_s
     1.90 against 2.30; with the jittered starts 1.55 and 1.59 against 2.26 and 2.30.)"""
     from gencorres.registration import spectral
 
-    shapes, gt = _bodies(synth_set, 2)
-    Q = Rotation.from_euler("zx", [130, 20], degrees=True).as_matrix()
-    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
-    L = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
-    XA = (shapes[0].V[gt[0]] - A.c) / A.s
-    XB = ((shapes[1].V @ Q.T)[gt[1]] - L.c) / L.s
-    R_true, _ = kabsch(XB, XA)  # B -> A
+    A, L, R_true, _ = _turned_pair(synth_set, [130, 20])
     flip = Rotation.from_euler("z", 180, degrees=True).as_matrix()  # facing backwards
     over = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # upside down
     moves = [(R_true, np.zeros(3)), (flip @ R_true, np.zeros(3)), (over @ R_true, np.zeros(3))]
@@ -239,13 +246,7 @@ def test_a_placement_in_doubt_is_taken_from_a_shape_that_fits_it_better(synth_se
     tested again from a trusted shape in its own pose (here a copy of it, placed right),
     and placed by that fit; a shape whose first score is not in doubt keeps its placement.
     Known answer: the Kabsch rotation of B's true correspondences onto the reference."""
-    shapes, gt = _bodies(synth_set, 2)
-    Q = Rotation.from_euler("zx", [140, 25], degrees=True).as_matrix()
-    A = align.lighten(shapes[0].V, shapes[0].F, max_vertices=1500)
-    B = align.lighten(shapes[1].V @ Q.T, shapes[1].F, max_vertices=1500)
-    XA = (shapes[0].V[gt[0]] - A.c) / A.s
-    XB = ((shapes[1].V @ Q.T)[gt[1]] - B.c) / B.s
-    R_true, t_true = kabsch(XB, XA)  # B -> A
+    A, B, R_true, t_true = _turned_pair(synth_set, [140, 25])
     wrong = Rotation.from_euler("z", 180, degrees=True).as_matrix() @ R_true
     light = [A, B, B, B]  # 0 the reference; 2 and 3 copies of B, placed right
     R = [np.eye(3), wrong, R_true, R_true]

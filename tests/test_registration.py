@@ -189,10 +189,13 @@ def test_isometry_distortion_is_zero_for_isometries_and_sees_a_torn_map():
     d, D_B, s = isometry_distortion(V, F, moved, F, [ident, torn])
     assert d[0] < 1e-9 and d[1] > 0.05, d
     assert D_B.shape == (2, len(s), len(V))
-    # a point cloud (no faces): geodesics on its kNN graph, area given
+    # a point cloud (no faces): geodesics on its kNN graph, area given (0.030 for the
+    # identity: the graph's shortcuts, and the two poles of this UV sphere, spaced wider
+    # than their dense first ring, are taken for strays and only hung from it; 0.0295
+    # with them in the graph)
     d_pc, _, _ = isometry_distortion(V, F, moved, None, [ident, torn],
                                      area_B=surface_area(V, F))
-    assert d_pc[0] < 0.03 and d_pc[1] > 3 * d_pc[0], d_pc
+    assert d_pc[0] < 0.035 and d_pc[1] > 3 * d_pc[0], d_pc
 
 
 def test_a_reused_factorization_solves_the_next_iterations_system():
