@@ -562,6 +562,8 @@ def _fit_summary(out: Path, report: dict):
     if al.get("reference"):
         echo(f"  alignment: every shape turned onto {al['reference']} ("
              + ", ".join(f"{k} {v}" for k, v in al.get("chosen", {}).items())
+             + (f"; placed again from another shape: {', '.join(al['second_opinions'])}"
+                if al.get("second_opinions") else "")
              + f"; {out}/inputs.json)")
     hyp = report.get("stage2_hypotheses")
     if hyp:

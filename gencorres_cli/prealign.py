@@ -135,6 +135,7 @@ def ensure(run, cfg: dict) -> dict | None:
         log.info("alignment: reference %s; %s", record["reference"], record["chosen"])
         moved = [n for n, p in record["placed"].items()
                  if p.get("second_opinion", {}).get("taken")]
+        record["second_opinions"] = moved  # placed again from another shape
         if moved:
             log.info("alignment: placed again from another shape (second opinion): %s",
                      ", ".join(moved))
