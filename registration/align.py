@@ -34,7 +34,10 @@ A shape's frame is the similarity x_ref = R (x - c) / s, with
               orientation test are wrong too often, every candidate (the spectral ones, the
               input orientation, five screened rotations) is judged by fitting A's mesh
               onto B so placed with ARAP and scoring the fit as stage II scores its
-              hypotheses (``place_deformed``).
+              hypotheses (``place_deformed``). The placements it is least sure of are
+              tested again with the best-placed shapes as the source instead of the
+              reference (``second_opinions``): a body in a pose far from the reference's
+              fits it badly from every start, a shape nearer its pose well.
 
 The reference A is chosen from intrinsic quantities only (Laplacian spectra) and put in
 its own principal frame (``canonical``). Every step turns with the shape, so a collection
