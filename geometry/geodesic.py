@@ -112,19 +112,16 @@ def point_cloud_rows(V: np.ndarray, sources: np.ndarray, k: int = 10,
     stray = np.flatnonzero(pos < 0)  # (t,)
     h = min(hang, q)
     at, off = nn.knn(V[stray], h)  # (t, h) a stray's nearest inliers (graph nodes), how far
-    which = np.full(len(V), -1, dtype=np.int64)
+    which = np.full(len(V), -1, dtype=np.int64)  # (n,) each stray's row of ``at``
     which[stray] = np.arange(len(stray))
-    # the graph nodes each source starts from: its own, or its stray's h inliers
-    starts = [pos[[i]] if pos[i] >= 0 else at[which[i]] for i in sources]
-    nodes, inv = np.unique(np.concatenate(starts), return_inverse=True)
+    # the h graph nodes each source starts from, with the hop to each: an inlier its own
+    # node h times over (no hop), a stray its h nearest inliers
+    own = pos[sources] >= 0  # (s,)
+    starts = np.where(own[:, None], pos[sources][:, None], at[which[sources]])  # (s, h)
+    lead = np.where(own[:, None], 0.0, off[which[sources]])  # (s, h)
+    nodes, inv = np.unique(starts, return_inverse=True)
     D_nodes = dijkstra(G, directed=False, indices=nodes)  # (u, q)
-    rows = np.empty((len(sources), q))  # (s, q)
-    j = 0
-    for r, (i, st) in enumerate(zip(sources, starts, strict=True)):
-        u = inv[j:j + len(st)]
-        j += len(st)
-        lead = 0.0 if pos[i] >= 0 else off[which[i]][:, None]  # (h, 1) the source's hop
-        rows[r] = (D_nodes[u] + lead).min(axis=0)
+    rows = (D_nodes[inv.reshape(starts.shape)] + lead[:, :, None]).min(axis=1)  # (s, q)
     D = np.empty((len(sources), len(V)))  # (s, n)
     D[:, kept] = rows
     D[:, stray] = (rows[:, at] + off[None]).min(axis=2)  # (s, t) through its inliers

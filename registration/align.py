@@ -314,6 +314,22 @@ def deformed(A_coarse: tuple, B: Light, moves: list, geodesic_weight: float = 5.
     return every[best], [fits[j].V for j in best]
 
 
+def distinct_screens(X: np.ndarray, P: np.ndarray, taken: list, screened: int,
+                     distinct: float, screen_points: int, identity: bool) -> list:
+    """The ``screened`` best rigid screens of X (n, 3) onto the points P (p, 3)
+    (``guided.screen_rotations``) that lie ``distinct`` degrees from every rotation in
+    ``taken`` and from each other: the deformed test's rigid candidates. -> [(R, t)]."""
+    from gencorres.registration.guided import rotation_angle, screen_rotations
+
+    out: list = []
+    for _, R, t in screen_rotations(X, (P, None), screen_points, identity=identity):
+        if len(out) == screened:
+            break
+        if all(rotation_angle(R, Q) > distinct for Q in [*taken, *(r for r, _ in out)]):
+            out.append((R, t))
+    return out
+
+
 def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
                    margin: float = 1.1, distinct: float = 40.0, screened: int = 5,
                    screen_points: int = 1500,
@@ -330,19 +346,15 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     deformed test".) ``moves_out``: a list that receives the moves tried, [(R, t)]."""
     from gencorres.geometry.nearest import Nearest
     from gencorres.registration.arap import kabsch, rigid_align
-    from gencorres.registration.guided import rotation_angle, screen_rotations
+    from gencorres.registration.guided import rotation_angle
 
     size = float(np.linalg.norm(np.ptp(A.V, axis=0)))
     moves = [(name, R_AB.T, np.zeros(3), vouched) for name, R_AB, vouched in spec]
     X = rigid_align(B.V, Nearest(A.V), 0.3 * size)  # the input orientation, moved by ICP
     moves.append(("identity", *kabsch(B.V, X), False))
-    k = 0
-    for _, R, t in screen_rotations(B.V, (A.V, None), screen_points, identity=True):
-        if k == screened:
-            break
-        if all(rotation_angle(R, m[1]) > distinct for m in moves):
-            moves.append((f"screened{k}", R, t, False))
-            k += 1
+    for k, (R, t) in enumerate(distinct_screens(B.V, A.V, [m[1] for m in moves], screened,
+                                                distinct, screen_points, identity=True)):
+        moves.append((f"screened{k}", R, t, False))
     scores, landed = deformed(A_coarse, B, [(R, t) for _, R, t, _ in moves])
     if moves_out is not None:
         moves_out.extend((R, t) for _, R, t, _ in moves)
@@ -383,28 +395,27 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
 
     In doubt: a shape placed by the deformed test (``placed[i]`` has its "deformed"
     scores) whose best score lies above the median of them all. Sources: the ``sources``
-    shapes with the lowest best scores (each at most the median, a mesh), as placed (in
-    the reference's frame: ``R[j]``, ``t[j]``). Each doubtful shape's moves of the first
-    pass (``moves_of[i]``), its placement and the ``screened`` best rigid screens against
-    the source that lie ``distinct`` degrees from the others go through the deformed test
-    from each source; where the lowest score of all is below ``margin`` x its first one,
-    and the reference (``A_coarse``) fitted onto the placement that fit's pairs give
-    scores it at most ``agree`` x the first (a source can fit a body turned round well
+    shapes with the lowest best scores (each at most the median; placed by the deformed
+    test, so a mesh), as placed (in the reference's frame: ``R[j]``, ``t[j]``). Each
+    doubtful shape's moves of the first pass (``moves_of[i]``), its placement and the
+    ``screened`` best rigid screens against the source that lie ``distinct`` degrees from
+    the others (``distinct_screens``) go through the deformed test from each source;
+    where the lowest score of all is below ``margin`` x its first one, and the reference
+    (``A_coarse``) fitted onto the placement that fit's pairs give scores it at most
+    ``agree`` x the first (a source can fit a body turned round well
     too: one cloud's right placement 1.48 from the reference, turned 163 degrees 0.92 from
     another shape; the reference's own 1.42 for a placement turned 169 degrees, 1.57 for
     the right one that another shape found at 0.76), the shape is placed so, unless that
     placement lies within ``distinct`` degrees of its first (the same placement: the first
     is kept). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
     source and the scores)."""
-    from gencorres.registration.guided import rotation_angle, screen_rotations
+    from gencorres.registration.guided import rotation_angle
 
-    best = {i: min(p["deformed"].values()) for i, p in placed.items()
-            if p.get("deformed") and i in moves_of}
+    best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
     if len(best) < 3:
         return
     med = float(np.median(list(best.values())))
-    trusted = [j for j in sorted(best, key=best.get) if best[j] <= med
-               and light[j].F is not None][:sources]
+    trusted = [j for j in sorted(best, key=best.get) if best[j] <= med][:sources]
     on_ref = {j: coarse(Light(light[j].V @ R[j].T + t[j], light[j].F, light[j].c, light[j].s))
               for j in trusted}
     doubt = [i for i in sorted(best) if best[i] > med]
@@ -412,22 +423,14 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
              len(doubt), len(trusted))
     for i in doubt:
         B, found = light[i], None
-        for j in trusted:
+        for j in trusted:  # (never empty: the lowest score is at most the median)
             moves = [(R[i], t[i]), *moves_of[i]]
-            k = 0
-            for _, Rs, ts in screen_rotations(B.V, (on_ref[j][0], None), screen_points,
-                                              identity=False):
-                if k == screened:
-                    break
-                if all(rotation_angle(Rs, m[0]) > distinct for m in moves):
-                    moves.append((Rs, ts))
-                    k += 1
+            moves += distinct_screens(B.V, on_ref[j][0], [m[0] for m in moves], screened,
+                                      distinct, screen_points, identity=False)
             scores, landed = deformed(on_ref[j], B, moves)
             m = int(np.argmin(scores))
             if found is None or scores[m] < found[0]:
                 found = (float(scores[m]), j, landed[m])
-        if found is None:
-            continue
         opinion = {"source": int(found[1]), "score": round(found[0], 4),
                    "first": round(best[i], 4), "taken": False}
         Rn, tn = robust_kabsch(found[2], on_ref[found[1]][0])
