@@ -9,6 +9,7 @@ done is saved; the line printed says how to continue).
 from __future__ import annotations
 
 import logging
+import os
 import shlex
 import sys
 import traceback
@@ -41,7 +42,13 @@ class _Ordered(click.Group):
 @click.option("-q", "--quiet", is_flag=True,
               help="Only errors: no progress bars, no summaries.")
 @click.option("--debug", is_flag=True, help="Show the Python traceback of a failure.")
-def cli(verbose: int, quiet: bool, debug: bool):
+@click.option("--threads", type=click.IntRange(1), default=None, envvar="GENCORRES_THREADS",
+              help="CPU cores this command uses: torch's threads, numpy's and scipy's BLAS "
+                   "threads and stage II's parallel fits together [default: all; env "
+                   "GENCORRES_THREADS]. Two jobs on one machine: give each its share "
+                   "(--threads 1 each on 2 cores), or their thread pools spin against "
+                   "each other.")
+def cli(verbose: int, quiet: bool, debug: bool, threads: int | None):
     """Dense, consistent correspondences across a collection of deformable shapes
     (GenCorres, ICLR 2024).
 
@@ -67,6 +74,11 @@ def cli(verbose: int, quiet: bool, debug: bool):
         min(verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr)
     progress.QUIET = quiet
+    if threads:
+        from gencorres.training import limit_threads
+
+        os.environ["GENCORRES_THREADS"] = str(threads)  # stage II's workers read it
+        limit_threads(threads)
 
 
 def echo(msg: str = ""):

@@ -120,8 +120,9 @@ _STAGE2 = {
     # best fit's geodesic distortion is above `doubt`, "always", or "off"
     "hypotheses": "doubt",
     "doubt": 0.05,
-    # among them, the start from a map from scratch (WKS functional map; a point cloud's
-    # goes through a Poisson mesh of its points, oriented by the generator's surface)
+    # among them, the start from a map from scratch (WKS functional map; a point cloud's:
+    # the least distorted of the maps through its Poisson mesh and the generator's surface,
+    # each also refined by ZoomOut in the cloud's basis: stage2.cloud_spectral_start)
     "spectral": True,
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     # a rigid restart (turn1, turn2) is kept only where its score is this share below the

@@ -99,8 +99,9 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         spectral  in doubt too: each template vertex placed where a map from scratch
                   sends it (registration/spectral.from_scratch: intrinsic, so it knows
                   which limb is which whatever the pose) on the target mesh, or, for a
-                  point cloud, on a Poisson mesh of its points (``points_template``), then
-                  fitted to the target (skipped where that map reverses orientation)
+                  point cloud, on its points by the least distorted of four maps through
+                  its Poisson mesh and the generator's surface (``cloud_spectral_start``),
+                  then fitted to the target (skipped where that map reverses orientation)
 
     ``unoriented``: the target's normals were estimated and may flip from patch to patch
     (``arap_icp``'s unoriented gate); default: wherever the target is a point cloud.
@@ -141,18 +142,17 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area, rim)
     best = min(scores, key=scores.get)
     mode = cfg.get("hypotheses", "doubt")
+    via = None  # a point cloud's spectral start: which of its maps (cloud_spectral_start)
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         more = {f"{TURN}{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                      rigid=False, unoriented=free, rim=rim)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
             if target_faces is not None:
-                on = (target[0], target_faces)
-            else:  # a point cloud: a Poisson mesh of it, oriented by the generator's surface
-                on = decode_mesh(model, z1, cfg["grid"], cfg["path_faces"], dev)
-                if on is not None:
-                    on = points_template(target[0], target[1], *on)
-            X0 = spectral_start(V, F, *on) if on is not None else None
+                X0 = spectral_start(V, F, target[0], target_faces)
+            else:  # a point cloud: through two meshes of it, the least distorted map
+                X0, via = cloud_spectral_start(V, F, *target, decode_mesh(
+                    model, z1, cfg["grid"], cfg["path_faces"], dev), area, explain=True)
             if X0 is not None:
                 more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                             rigid=False, unoriented=free, rim=rim)
@@ -163,7 +163,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
             "scores": {k: round(float(v), 5) for k, v in scores.items()},
             "geodesics": {k: round(float(v), 5) for k, v in geo.items()}, "fits": fits,
             "rivals": rivals(fits, scores, best, np.sqrt(surface_area(V, F)),
-                             cfg.get("turn_margin", 0.0))}
+                             cfg.get("turn_margin", 0.0)), "spectral_via": via}
     if best != "path":  # the undecodable path shapes did not matter
         missing = 0
         log.info("hypothesis %s beats the path-guided fit (%.3f < %.3f)", best, scores[best],
@@ -207,25 +207,92 @@ def pick(scores: dict, turn_margin: float = 0.0) -> str:
 _BASES: dict = {}  # the template's Laplacian basis, computed once per process
 
 
-def spectral_start(V, F, P, PF, k: int = 100):
-    """The template's vertices V (n, 3) placed on the mesh (P, PF) where a map from
-    scratch sends them (registration/spectral.from_scratch), or None where the eigensolver
-    or that map fails, or the map reverses orientation. -> (n, 3) or None."""
+def _template_basis(V, F, k: int):
+    """The template's Laplacian basis, computed once per process."""
+    from gencorres.registration import spectral
+
+    key = (V.shape, float(V.sum()), float(V[:, 0] @ V[:, 1]))
+    if key not in _BASES:
+        _BASES.clear()
+        _BASES[key] = spectral.basis(V, F, k)
+    return _BASES[key]
+
+
+def scratch_map(V, F, P, PF, k: int = 100):
+    """A map from scratch (registration/spectral.from_scratch) from the template (V (n, 3),
+    F) onto the mesh (P, PF), or None where the eigensolver or that map fails, or the map
+    reverses orientation (spectral.orientation below 0.2). -> (n,) int64 or None."""
     from gencorres.registration import spectral
 
     try:
-        key = (V.shape, float(V.sum()), float(V[:, 0] @ V[:, 1]))
-        if key not in _BASES:
-            _BASES.clear()
-            _BASES[key] = spectral.basis(V, F, k)
-        A, B = _BASES[key], spectral.basis(P, PF, k)
+        A, B = _template_basis(V, F, k), spectral.basis(P, PF, k)
         T = spectral.from_scratch(V, F, A, P, PF, B, spectral.schedule(20, 20, k, 5))
     except spectral.SpectralError as exc:
         log.info("no spectral start (%s)", exc)
         return None
-    if spectral.orientation(F, P, PF, T) < 0.2:
-        return None
-    return P[T]
+    return T if spectral.orientation(F, P, PF, T) >= 0.2 else None
+
+
+def spectral_start(V, F, P, PF, k: int = 100):
+    """The template's vertices V (n, 3) placed on the mesh (P, PF) where a map from
+    scratch sends them (:func:`scratch_map`), or None where there is none. -> (n, 3)."""
+    T = scratch_map(V, F, P, PF, k)
+    return None if T is None else P[T]
+
+
+def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
+                         n_sources: int = 24, explain: bool = False):
+    """Stage II's spectral start on a point cloud P (p, 3) (normals N, estimated or given;
+    ``decoded``: the generator's surface (VD, FD) at the cloud's latent, or None): the
+    template's vertices V (n, 3) placed on the points where the least distorted of these
+    maps sends them:
+
+        onto each of two meshes of the cloud, its Poisson mesh (:func:`points_template`)
+        and the generator's surface, a map from scratch (:func:`scratch_map`), read at the
+        nearest points, and the same map refined by ZoomOut in the cloud's own Laplacian
+        basis (spectral.zoomout from 10 eigenfunctions, the cloud solved on its inliers)
+
+    distortion: geodesic.isometry_distortion on the cloud's kNN graph, scaled by ``area``
+    (the path-guided fit's). No one of them is right every time: on hard12's clouds with
+    their true normals the Poisson map's true error was 0.055-0.34 sqrt(area) (mean 0.140),
+    the generator's surface's 0.095-0.34, ZoomOut moved either 0.07 better to 0.07 worse,
+    and the least distorted of the four averaged 0.111 (docs/benchmarks.md, "Point clouds:
+    the spectral start chosen among four maps"). -> (n, 3) or None where no map keeps
+    orientation; with ``explain``, (that, {"kept": the map's label, "distortion": {label:
+    its distortion}})."""
+    from gencorres.geometry.geodesic import isometry_distortion
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration import spectral
+
+    if decoded is None:
+        return (None, None) if explain else None
+    maps, labels, B_P = [], [], None
+    near = Nearest(P)
+    for label, (W, WF) in (("poisson", points_template(P, N, *decoded)),
+                           ("generator", decoded)):
+        T = scratch_map(V, F, W, WF, k)
+        if T is None:
+            continue
+        Pi = near(W[T])[0]  # (n,) onto the cloud's points
+        maps.append(Pi)
+        labels.append(label)
+        if B_P is None:
+            try:
+                B_P = spectral.basis(P, None, k)
+            except spectral.SpectralError:
+                B_P = False
+        if B_P is not False:
+            maps.append(spectral.zoomout(_template_basis(V, F, k), B_P, Pi,
+                                         spectral.schedule(10, 20, k, 5)))
+            labels.append(f"{label}+zoomout")
+    if not maps:
+        return (None, {"kept": None}) if explain else None
+    dist = (isometry_distortion(V, F, P, None, maps, n_sources, area_B=area)[0]
+            if len(maps) > 1 else np.zeros(1))  # (c,)
+    best = int(np.argmin(dist))
+    info = {"kept": labels[best],
+            "distortion": {lab: round(float(d), 4) for lab, d in zip(labels, dist, strict=True)}}
+    return (P[maps[best]], info) if explain else P[maps[best]]
 
 
 def hypothesis_scores(V, F, fits: dict, target, target_faces, cfg: dict,
@@ -264,8 +331,8 @@ def _die_with_parent(parent: int):
 
 
 def _init_worker(run_path: str, device: str, threads: int | None, parent: int | None = None):
-    import torch
-
+    """A stage II worker: the run's model and template loaded once, at most ``threads``
+    CPU threads (None: as they are), and, in a pool (``parent``), it dies with its parent."""
     if parent is not None:
         import signal
 
@@ -273,9 +340,9 @@ def _init_worker(run_path: str, device: str, threads: int | None, parent: int | 
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
 
     from gencorres.stage1 import load_model
+    from gencorres.training import limit_threads
 
-    if threads:
-        torch.set_num_threads(threads)
+    limit_threads(threads)
     run = Run(run_path)
     model, names, mu, c, dev = load_model(run, device)
     with np.load(run.stage(2) / "template.npz") as t:
@@ -316,7 +383,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
             "hypothesis": info["hypothesis"], "geodesic": info["geodesic"],
             "points": shape.F is None,
             "scores": info["scores"], "rivals": info["rivals"],
-            "seconds": time.perf_counter() - t0}
+            "spectral_via": info["spectral_via"], "seconds": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -530,6 +597,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         if not jobs:  # this rank's share can be empty
             return
         cores = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+        cores = min(cores, int(os.environ.get("GENCORRES_THREADS") or cores))  # --threads
         workers_n = max(1, min(workers or cfg.get("workers") or cores, len(jobs)))
         bar = progress.bar(len(jobs), progress.stage_label(2, desc), unit="shape")
         if workers_n == 1:
@@ -541,8 +609,10 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                 bar.update(1)
         else:
             ctx = get_context("spawn")
+            # the cores shared out: each worker's torch and BLAS pools get its share
+            share = max(1, cores // workers_n)
             pool = ProcessPoolExecutor(workers_n, mp_context=ctx, initializer=_init_worker,
-                                       initargs=(str(run.path), device, 1, os.getpid()))
+                                       initargs=(str(run.path), device, share, os.getpid()))
             try:
                 todo = {pool.submit(_fit_job, n, p, cfg) for n, p in jobs}
                 while todo:
@@ -754,8 +824,8 @@ def write_outputs(run: Run, names, V, F, stats) -> dict:
         s = stats[n]
         per[n] = {k: s.get(k) for k in ("residual", "coverage", "distortion", "geodesic",
                                         "missing", "waypoints", "seconds", "route",
-                                        "hypothesis", "scores", "rivals", "passed",
-                                        "failures")}
+                                        "hypothesis", "scores", "rivals", "spectral_via",
+                                        "passed", "failures")}
     hyp = [s["hypothesis"] for s in per.values() if s["hypothesis"]]
     return {"shapes": per, "passed": sum(s["passed"] for s in per.values()),
             "total": len(per), "failed": {n: s["failures"] for n, s in per.items()

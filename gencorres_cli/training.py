@@ -31,9 +31,28 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def limit_threads(n: int | None):
+    """At most ``n`` CPU threads in this process, for torch and for the BLAS and OpenMP
+    pools of numpy and scipy (threadpoolctl; each of numpy and scipy loads an OpenBLAS of
+    its own); None or 0 leaves them as they are. torch's limit alone is not enough: stage
+    II, the alignment and the refinement are numpy and scipy, and two processes on two
+    cores that each keep OpenBLAS's default pool (one thread a core) spin against each
+    other: with four jobs on the 2 cores, vector dots and norms of the size of stage II's
+    ARAP-ICP solve ran 25-35x slower, a 300 x 300 product 3x (benchmarks/bench_threads.py)."""
+    if not n:
+        return
+    import scipy.linalg  # noqa: F401  (scipy's BLAS loaded, so that it is limited too)
+    import scipy.sparse.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(int(n))
+    threadpool_limits(limits=int(n))  # called, not entered: it holds until the process ends
+
+
 def begin(run, k: int, c: dict, resume: bool, device: str, rank_seeded: bool = False):
     """The common start of a training stage k with config section ``c``: the device, the
-    checkpoint path (an existing one is refused unless ``resume``), torch's threads and
+    checkpoint path (an existing one is refused unless ``resume``), the CPU threads
+    (``limit_threads``) and
     global seed, and the stage's own random generators: a numpy one that every rank draws
     alike, and a torch one, alike too unless ``rank_seeded`` (then rank r adds r to the
     seed; rank 0 and a single process draw the same).
@@ -45,8 +64,7 @@ def begin(run, k: int, c: dict, resume: bool, device: str, rank_seeded: bool = F
     if ckpt_path.exists() and not resume:
         raise GencorresError(f"{ckpt_path} exists: pass --resume to continue it, or --force to "
                              f"start stage {progress.ROMAN.get(k, k)} over")
-    if c.get("threads"):
-        torch.set_num_threads(c["threads"])
+    limit_threads(c.get("threads"))
     torch.manual_seed(c["seed"])  # the networks' initial weights, alike on every rank
     return (dev, ckpt_path, np.random.default_rng(c["seed"]),
             torch.Generator().manual_seed(c["seed"] + (distributed.rank() if rank_seeded

@@ -91,3 +91,37 @@ def test_fit_with_cuda_and_no_gpu_fails_in_one_line_before_any_work(tmp_path):
     assert r.returncode == 1 and r.stderr.strip().splitlines() == [
         "gencorres: error: --device cuda: no CUDA device is available here"], r.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_threads_caps_torch_and_both_blas_pools_and_stage_two_s_workers():
+    """`gencorres --threads 1` (or GENCORRES_THREADS): torch, numpy's OpenBLAS and scipy's
+    (a library of its own) all run one thread, and stage II's workers read the limit; in
+    a fresh process without the suite's own thread settings, which would hide it."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json, os, scipy.sparse.linalg, torch\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from gencorres.cli import cli\n"
+        "before = [p['num_threads'] for p in threadpool_info()]\n"
+        "try:\n"
+        "    cli(['--threads', '1', 'inspect', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(json.dumps({'before': before, 'after': [p['num_threads'] for p in "
+        "threadpool_info()], 'apis': [p['user_api'] for p in threadpool_info()], "
+        "'torch': torch.get_num_threads(), 'env': os.environ.get('GENCORRES_THREADS')}))\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                        "GENCORRES_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True).stdout
+    import json
+
+    r = json.loads(out.strip().splitlines()[-1])
+    assert r["apis"].count("blas") >= 1 and all(n == 1 for n in r["after"])
+    assert r["torch"] == 1 and r["env"] == "1"
+    if (os.cpu_count() or 1) > 1:  # the limit was not there before
+        assert max(r["before"]) > 1

@@ -216,6 +216,11 @@ def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
     res, missing, info = stage2.carry(model, dev, V, F, V, z_t, z, (P, N), cfg, None)
     assert {"path", "direct", "turn1", "turn2"} <= set(info["scores"])
     assert info["hypothesis"] == stage2.pick(info["scores"], cfg["turn_margin"])
+    via = info["spectral_via"]  # which of the cloud's maps started "spectral", if any
+    assert ("spectral" in info["scores"]) == (via is not None and via["kept"] is not None)
+    if "spectral" in info["scores"]:
+        assert via["kept"] in via["distortion"] and via["kept"].split("+")[0] in (
+            "poisson", "generator")
     assert res.V.shape == V.shape and np.isfinite(res.V).all()
     assert all(np.isfinite(g) and g >= 0 for g in info["geodesics"].values())
 
@@ -420,3 +425,42 @@ def test_the_geodesic_test_holds_point_clouds_to_their_own_limit():
     strict = Quality.from_config(dict(config.resolve("quick")["stage2"],
                                       geodesic_on_points=True))
     assert strict.failures(ok, 1.0, 0.2, points=True) == ["geodesic distortion 0.200 > 0.1"]
+
+
+def test_a_cloud_s_spectral_start_is_the_least_distorted_of_its_maps():
+    """Stage II's spectral start on a point cloud maps the template from scratch onto two
+    meshes of the cloud (its Poisson mesh, the generator's surface), each map also refined
+    in the cloud's own basis, and keeps the least distorted on the points. Here the cloud
+    is a body's moved, renumbered vertices, whose Poisson mesh (fingers fused) misleads
+    the map from scratch, and the "generator's surface" is exact: the start must be the
+    truth, not the mirror image, not the Poisson mesh's map, nor one refined by ZoomOut
+    (whose cloud Laplacian moves even a perfect map by 2-3 % of the height)."""
+    pytest.importorskip("anny")
+    import fast_simplification as fs
+
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.stage2 import cloud_spectral_start
+    from gencorres.synth import BodyModel
+
+    body = BodyModel(n_samples=10)
+    V, F = fs.simplify(body.V_rest.astype(np.float32), body.F.astype(np.int32),
+                       target_count=4000)
+    V, F = V.astype(np.float64), F.astype(np.int64)
+    V /= np.ptp(V[:, 2])  # height 1
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    Q *= np.sign(np.linalg.det(Q))  # a rotation, no reflection
+    perm = rng.permutation(len(V))
+    P = np.empty_like(V)
+    P[perm] = V @ Q.T  # (n, 3): P[perm[i]] = the image of V[i]
+    X0, info = cloud_spectral_start(V, F, P, None, (P, perm[F]), surface_area(V, F), k=60,
+                                    explain=True)
+    err = np.linalg.norm(X0 - P[perm], axis=1).mean()
+    mirror = np.argmin(np.linalg.norm(V[:, None] * [-1, 1, 1] - V[None], axis=2), axis=1)
+    err_mirror = np.linalg.norm(X0 - P[perm[mirror]], axis=1).mean()
+    print(f"spectral start on the cloud: mean error {err:.4f} of the height (against the "
+          f"mirror map {err_mirror:.4f}); {info}")
+    assert err < 0.005 and err_mirror > 0.05
+    assert info["kept"] == "generator" and len(info["distortion"]) == 4
+    # no surface to map onto: no start rather than a guess
+    assert cloud_spectral_start(V, F, P, None, None, surface_area(V, F), k=60) is None
