@@ -119,7 +119,8 @@ def ensure(run, cfg: dict) -> dict | None:
                                   rescale=bool(a["rescale"]), turnable=turnable,
                                   progress=bar.update, may_lead=[not p for p in as_points],
                                   doubtful=doubt,
-                                  second=bool(a.get("second_opinions", True)))
+                                  second=bool(a.get("second_opinions", True)),
+                                  more=lambda n: progress.grow(bar, n))
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),

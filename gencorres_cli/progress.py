@@ -22,6 +22,12 @@ def bar(total: int, desc: str, unit: str = "it", initial: int = 0):
                 dynamic_ncols=True, leave=True, initial=initial)
 
 
+def grow(b, n: int):
+    """``n`` more steps of work for the bar ``b``, found while it runs."""
+    b.total = (b.total or 0) + n
+    b.refresh()
+
+
 @contextlib.contextmanager
 def stages(total: int):
     """A command that runs ``total`` stages in a row: numbers the bars and headers."""

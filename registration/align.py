@@ -386,7 +386,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
 def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
                     A_coarse: tuple, sources: int = 4, margin: float = 0.9,
                     agree: float = 1.2, screened: int = 5, distinct: float = 40.0,
-                    screen_points: int = 1500) -> None:
+                    screen_points: int = 1500, progress=None, more=None) -> None:
     """The deformed test again, for the placements in doubt, with other shapes than the
     reference as the source: a body in a pose far from the reference's fits badly from
     every start, and the test cannot tell its true placement from one turned 115 degrees
@@ -408,7 +408,8 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     the right one that another shape found at 0.76), the shape is placed so, unless that
     placement lies within ``distinct`` degrees of its first (the same placement: the first
     is kept). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
-    source and the scores)."""
+    source and the scores). ``more(n)``: n steps of work are added (one per doubtful shape
+    and source), ``progress(1)`` called as each is done."""
     from gencorres.registration.guided import rotation_angle
 
     best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
@@ -421,6 +422,8 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     doubt = [i for i in sorted(best) if best[i] > med]
     log.info("alignment: %d placements in doubt tested again from %d other shapes",
              len(doubt), len(trusted))
+    if more is not None:
+        more(len(doubt) * len(trusted))
     for i in doubt:
         B, found = light[i], None
         for j in trusted:  # (never empty: the lowest score is at most the median)
@@ -431,6 +434,8 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
             m = int(np.argmin(scores))
             if found is None or scores[m] < found[0]:
                 found = (float(scores[m]), j, landed[m])
+            if progress is not None:
+                progress(1)
         opinion = {"source": int(found[1]), "score": round(found[0], 4),
                    "first": round(best[i], 4), "taken": False}
         Rn, tn = robust_kabsch(found[2], on_ref[found[1]][0])
@@ -499,7 +504,8 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
            progress=None, may_lead: list | None = None,
-           doubtful: list | None = None, second: bool = True) -> tuple[list, dict]:
+           doubtful: list | None = None, second: bool = True,
+           more=None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -510,7 +516,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
     reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
     deformed test (``place_deformed``; default: none), and ``second`` True gives those in
-    doubt ``second_opinions``. ``progress(n)`` is called as work is done."""
+    doubt ``second_opinions``. ``progress(n)`` is called as work is done, ``more(n)``
+    where n steps are added to it (the second opinions, known after the first pass)."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -554,7 +561,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
             if progress is not None:
                 progress(1)
         if second and A_coarse is not None:
-            second_opinions(light, R, t, info["placed"], moves_of, A_coarse)
+            second_opinions(light, R, t, info["placed"], moves_of, A_coarse,
+                            progress=progress, more=more)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
         t = [C @ ti for ti in t]

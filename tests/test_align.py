@@ -254,8 +254,11 @@ def test_a_placement_in_doubt_is_taken_from_a_shape_that_fits_it_better(synth_se
     placed = {1: {"deformed": {"spectral": 2.4}}, 2: {"deformed": {"spectral": 0.5}},
               3: {"deformed": {"spectral": 0.6}}}
     moves_of = {1: [(wrong, np.zeros(3))], 2: [], 3: []}
+    work = {"added": 0, "done": 0}  # the progress bar: steps added, then done
     align.second_opinions(light, R, t, placed, moves_of, align.coarse(A), sources=1,
-                          screened=3)
+                          screened=3, progress=lambda n: work.update(done=work["done"] + n),
+                          more=lambda n: work.update(added=work["added"] + n))
+    assert work == {"added": 1, "done": 1}  # one shape in doubt, one source
     assert placed[1]["second_opinion"]["taken"] and placed[1]["second_opinion"]["source"] == 2
     assert _angle(R[1] @ R_true.T) < 20.0, placed[1]
     assert "second_opinion" not in placed[2] and np.allclose(R[2], R_true)
