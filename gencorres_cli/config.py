@@ -120,10 +120,16 @@ _STAGE2 = {
     # best fit's geodesic distortion is above `doubt`, "always", or "off"
     "hypotheses": "doubt",
     "doubt": 0.05,
-    # among them, the start from a map from scratch (WKS functional map; a point cloud's:
-    # the least distorted of the maps through its Poisson mesh and the generator's surface,
-    # each also refined by ZoomOut in the cloud's basis: stage2.cloud_spectral_start)
+    # among them, the start from a map from scratch (WKS functional map; a point cloud's
+    # goes through a Poisson mesh of its points, oriented by the generator's surface)
     "spectral": True,
+    # ... a point cloud's: "poisson", or "least_distorted" of four maps (through its
+    # Poisson mesh and the generator's surface, each also refined by ZoomOut in the cloud's
+    # basis: stage2.cloud_spectral_start). Off: on hard12's clouds its starts were better
+    # (true error 0.150 -> 0.130, 0.140 -> 0.111 with true normals) but the fitted
+    # hypotheses and the kept fits nearly the same, for 15 % more of stage II's time on a
+    # cloud in doubt (docs/benchmarks.md, "the spectral start chosen among four maps")
+    "spectral_points": "poisson",
     "geodesic_weight": 5.0,  # a hypothesis' score: fit_score + this x geodesic distortion
     # a rigid restart (turn1, turn2) is kept only where its score is this share below the
     # best of the others: the shapes are turned onto one reference before stage I, so a

@@ -99,9 +99,10 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         spectral  in doubt too: each template vertex placed where a map from scratch
                   sends it (registration/spectral.from_scratch: intrinsic, so it knows
                   which limb is which whatever the pose) on the target mesh, or, for a
-                  point cloud, on its points by the least distorted of four maps through
-                  its Poisson mesh and the generator's surface (``cloud_spectral_start``),
-                  then fitted to the target (skipped where that map reverses orientation)
+                  point cloud, on a Poisson mesh of its points (``points_template``; with
+                  cfg["spectral_points"] = "least_distorted", on its points by the least
+                  distorted of four maps: ``cloud_spectral_start``), then fitted to the
+                  target (skipped where that map reverses orientation)
 
     ``unoriented``: the target's normals were estimated and may flip from patch to patch
     (``arap_icp``'s unoriented gate); default: wherever the target is a point cloud.
@@ -150,9 +151,12 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         if cfg.get("spectral", True):
             if target_faces is not None:
                 X0 = spectral_start(V, F, target[0], target_faces)
-            else:  # a point cloud: through two meshes of it, the least distorted map
-                X0, via = cloud_spectral_start(V, F, *target, decode_mesh(
-                    model, z1, cfg["grid"], cfg["path_faces"], dev), area, explain=True)
+            else:  # a point cloud: through a Poisson mesh of it, or the least distorted map
+                decoded = decode_mesh(model, z1, cfg["grid"], cfg["path_faces"], dev)
+                if spectral_points(cfg) == "least_distorted":
+                    X0, via = cloud_spectral_start(V, F, *target, decoded, area, explain=True)
+                elif decoded is not None:
+                    X0 = spectral_start(V, F, *points_template(*target, *decoded))
             if X0 is not None:
                 more["spectral"] = arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                             rigid=False, unoriented=free, rim=rim)
@@ -205,6 +209,15 @@ def pick(scores: dict, turn_margin: float = 0.0) -> str:
 
 
 _BASES: dict = {}  # the template's Laplacian basis, computed once per process
+
+
+def spectral_points(cfg: dict) -> str:
+    """cfg["spectral_points"], checked: "poisson" or "least_distorted"."""
+    how = cfg.get("spectral_points", "poisson")
+    if how not in ("poisson", "least_distorted"):
+        raise GencorresError(f"[stage2] spectral_points = {how!r}: choose 'poisson' or "
+                             "'least_distorted'")
+    return how
 
 
 def _template_basis(V, F, k: int):
@@ -268,8 +281,10 @@ def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
         return (None, None) if explain else None
     maps, labels, B_P = [], [], None
     near = Nearest(P)
-    for label, (W, WF) in (("poisson", points_template(P, N, *decoded)),
-                           ("generator", decoded)):
+    meshes = [("poisson", points_template(P, N, *decoded)), ("generator", decoded)]
+    if meshes[0][1][0] is decoded[0]:  # Poisson gave nothing: the generator's surface once
+        meshes = meshes[1:]
+    for label, (W, WF) in meshes:
         T = scratch_map(V, F, W, WF, k)
         if T is None:
             continue
@@ -562,6 +577,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
     st = run.stage(2)
     cfg = for_this_run(run, cfg)
+    spectral_points(cfg)  # a bad value is refused before any work
     if not (st / "template.json").is_file() and distributed.is_main():  # written last
         choose_template(run, cfg, template_file, device)
     distributed.barrier()

@@ -202,7 +202,7 @@ def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
 
     run = _copy_run(trained, tmp_path)
     cfg = dict(config.resolve("quick")["stage2"], steps=2, hypotheses="always", grid=32,
-               path_faces=3000)
+               path_faces=3000, spectral_points="least_distorted")
     stage2.choose_template(Run(run), cfg)
     model, names, mu, c1, dev = load_model(Run(run), "cpu")
     with np.load(run / "stage2" / "template.npz") as t:
@@ -464,3 +464,9 @@ def test_a_cloud_s_spectral_start_is_the_least_distorted_of_its_maps():
     assert info["kept"] == "generator" and len(info["distortion"]) == 4
     # no surface to map onto: no start rather than a guess
     assert cloud_spectral_start(V, F, P, None, None, surface_area(V, F), k=60) is None
+    from gencorres.errors import GencorresError
+    from gencorres.stage2 import spectral_points
+
+    assert spectral_points({}) == "poisson"  # the default (docs/benchmarks.md)
+    with pytest.raises(GencorresError, match="spectral_points = 'four'.*least_distorted"):
+        spectral_points({"spectral_points": "four"})
