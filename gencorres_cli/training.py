@@ -37,8 +37,9 @@ def limit_threads(n: int | None):
     its own); None or 0 leaves them as they are. torch's limit alone is not enough: stage
     II, the alignment and the refinement are numpy and scipy, and two processes on two
     cores that each keep OpenBLAS's default pool (one thread a core) spin against each
-    other: with four jobs on the 2 cores, vector dots and norms of the size of stage II's
-    ARAP-ICP solve ran 25-35x slower, a 300 x 300 product 3x (benchmarks/bench_threads.py)."""
+    other: two ARAP ICPs at once (stage II's core) took 2.2x as long as with one thread
+    each (benchmarks/bench_threads.py), and with four jobs on the cores vector dots of the
+    size of its CG solve 25-35x (docs/benchmarks.md, "CPU threads")."""
     if not n:
         return
     import scipy.linalg  # noqa: F401  (scipy's BLAS loaded, so that it is limited too)

@@ -38,6 +38,9 @@ def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
         m = read_map(fitted / "maps" / f"{n}.txt", len(shape.V), len(tmpl.V))
         assert len(m) == len(shape.V)
     assert {"stage1", "stage2", "stage3"} <= set(report["seconds"])
+    align = json.loads((fitted / "inputs.json").read_text()).get("align", {})
+    if "seconds" in align:  # the summary's total counts the alignment too
+        assert report["seconds"]["alignment"] == align["seconds"]
     before = (fitted / "stage3" / "generator.pt").stat().st_mtime_ns
     res = invoke("fit", synth_set / "off", "--out", fitted)
     assert res.exit_code == 0, res.output
