@@ -118,9 +118,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
             augment_mod.ensure(run, cfg)
             prealign.ensure(run, cfg)
         distributed.barrier()
-        # the alignment's own time, as it recorded it (a resumed fit keeps the first)
-        align_s = run.inputs().get("align", {}).get("seconds")
-        timings = {} if align_s is None else {"alignment": float(align_s)}
+        timings = {}
         for k, name, module, work in stages:
             if module.stage_done(run):
                 progress.header(k, name, "done before, skipped")

@@ -561,7 +561,9 @@ def _fit_summary(out: Path, report: dict):
     echo(f"gencorres fit: {plural(report['shapes'], 'shape')} in {out} (outputs from "
          f"{report['outputs_from']}; template {report['template']}"
          + (f"; learnt with {plural(aug, 'augmentation shape')}" if aug else "") + ")")
-    secs = report["seconds"]
+    # the alignment's time, as it recorded it (publish copies it into "alignment"), first
+    align_s = report.get("alignment", {}).get("seconds")
+    secs = {**({} if align_s is None else {"alignment": align_s}), **report["seconds"]}
     if secs:
         echo("  time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in secs.items())
              + f"; total {sum(secs.values()) / 60:.1f} min")

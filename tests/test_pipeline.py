@@ -39,11 +39,14 @@ def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
         assert len(m) == len(shape.V)
     assert {"stage1", "stage2", "stage3"} <= set(report["seconds"])
     align = json.loads((fitted / "inputs.json").read_text()).get("align", {})
-    if "seconds" in align:  # the summary's total counts the alignment too
-        assert report["seconds"]["alignment"] == align["seconds"]
     before = (fitted / "stage3" / "generator.pt").stat().st_mtime_ns
     res = invoke("fit", synth_set / "off", "--out", fitted)
     assert res.exit_code == 0, res.output
+    if "seconds" in align:  # the summary's time line and total count the alignment too
+        assert report["alignment"]["seconds"] == align["seconds"]
+        total = (align["seconds"] + sum(report["seconds"].values())) / 60
+        assert (f"time: alignment {align['seconds'] / 60:.1f} min" in res.output
+                and f"total {total:.1f} min" in res.output), res.output
     assert res.output.count("done before, skipped") == 3
     assert (fitted / "stage3" / "generator.pt").stat().st_mtime_ns == before
 
