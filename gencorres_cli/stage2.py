@@ -279,29 +279,29 @@ def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
 
     if decoded is None:
         return (None, None) if explain else None
-    maps, labels, B_P = [], [], None
     near = Nearest(P)
     meshes = [("poisson", points_template(P, N, *decoded)), ("generator", decoded)]
     if meshes[0][1][0] is decoded[0]:  # Poisson gave nothing: the generator's surface once
         meshes = meshes[1:]
+    found = []  # (label, (n,) the map onto the cloud's points)
     for label, (W, WF) in meshes:
         T = scratch_map(V, F, W, WF, k)
-        if T is None:
-            continue
-        Pi = near(W[T])[0]  # (n,) onto the cloud's points
+        if T is not None:
+            found.append((label, near(W[T])[0]))
+    if not found:
+        return (None, {"kept": None}) if explain else None
+    try:
+        B_P = spectral.basis(P, None, k)
+    except spectral.SpectralError:
+        B_P = None  # no refinement: the maps from scratch as they are
+    maps, labels = [], []
+    for label, Pi in found:
         maps.append(Pi)
         labels.append(label)
-        if B_P is None:
-            try:
-                B_P = spectral.basis(P, None, k)
-            except spectral.SpectralError:
-                B_P = False
-        if B_P is not False:
+        if B_P is not None:
             maps.append(spectral.zoomout(_template_basis(V, F, k), B_P, Pi,
                                          spectral.schedule(10, 20, k, 5)))
             labels.append(f"{label}+zoomout")
-    if not maps:
-        return (None, {"kept": None}) if explain else None
     dist = (isometry_distortion(V, F, P, None, maps, n_sources, area_B=area)[0]
             if len(maps) > 1 else np.zeros(1))  # (c,)
     best = int(np.argmin(dist))

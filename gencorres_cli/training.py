@@ -53,10 +53,9 @@ def limit_threads(n: int | None):
 def begin(run, k: int, c: dict, resume: bool, device: str, rank_seeded: bool = False):
     """The common start of a training stage k with config section ``c``: the device, the
     checkpoint path (an existing one is refused unless ``resume``), the CPU threads
-    (``limit_threads``) and
-    global seed, and the stage's own random generators: a numpy one that every rank draws
-    alike, and a torch one, alike too unless ``rank_seeded`` (then rank r adds r to the
-    seed; rank 0 and a single process draw the same).
+    (``limit_threads``) and global seed, and the stage's own random generators: a numpy
+    one that every rank draws alike, and a torch one, alike too unless ``rank_seeded``
+    (then rank r adds r to the seed; rank 0 and a single process draw the same).
     -> (device, checkpoint path, numpy Generator, torch Generator)"""
     from gencorres import distributed
 
