@@ -63,9 +63,8 @@ _STAGE1_QUICK = {
     # with augmentation shapes, the share of each batch that is the user's inputs (0 = a
     # plain shuffle of all shapes, where 12 inputs among 48 are a quarter of every batch)
     "input_share": 0.5,
-    # a point cloud's SALD distances: to its screened-Poisson mesh, every piece of it
-    # ("poisson"; the points where Poisson gives nothing) or to the nearest of its points
-    # ("points"). With the
+    # a point cloud's SALD distances: to its screened-Poisson mesh ("poisson"; the points
+    # where Poisson gives nothing) or to the nearest of its points ("points"). With the
     # regularizers on, the generator trained on the points lay 0.02 outside 25-50 % of
     # the body (meshes 1-6 %; Poisson 5-22 %): docs/benchmarks.md, "Stage I on clouds"
     "points_target": "poisson",

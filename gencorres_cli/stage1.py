@@ -68,10 +68,8 @@ def ensure_samples(run: Run, c: dict) -> dict:
             rng = np.random.default_rng([c["seed"], names.index(name)])
             F = s.F
             if F is None and on_poisson:
-                # a surface between the points: no point-spacing bumps in the distances,
-                # no noise across the surface; every piece of it (Poisson cuts hands off)
-                mesh = cloud_mesh(V, N, pieces="all")
-                if mesh is not None:
+                mesh = cloud_mesh(V, N)  # a surface between the points: no point-spacing
+                if mesh is not None:  # bumps in the distances, no noise across the surface
                     V, F = mesh
             data = sald_samples(V, F, N, c["n_surface"], c["n_query"], rng=rng)
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gencorres.geometry.mesh import components, face_areas, largest_component, submesh
+from gencorres.geometry.mesh import largest_component
 from gencorres.geometry.points import inliers
 
-MIN_PIECE = 0.01  # poisson(pieces="all"): the smallest share of the area a piece is kept at
 _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8, 3)
 
 
@@ -234,19 +233,13 @@ def poisson_depth(P: np.ndarray) -> int:
     return int(np.clip(np.floor(np.log2(extent / (2.0 * s))), 5, 10))
 
 
-def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0,
-            pieces: str = "largest"):
+def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0):
     """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
     reconstruction (Open3D) at octree ``depth`` (default :func:`poisson_depth`, matched to
     the points' spacing), the ``trim`` share of vertices with the lowest sample density
     (the shell Poisson closes far from the points; it also opens holes where the samples
-    are sparse, so 0 unless the points leave whole regions open) removed. ``pieces``:
-    "largest" keeps the largest component (a mesh to fit, map or draw), "all" every
-    component of at least ``MIN_PIECE`` of the area (a surface to measure distances to:
-    with estimated normals Poisson cuts a body's hands and feet off at the wrists and
-    ankles as closed pieces of their own, on 9 of hard12's 12 vertex clouds, 3-8 % of the
-    area each and about as many of the points). -> (V (v, 3), F (m, 3)), or None when
-    nothing is left."""
+    are sparse, so 0 unless the points leave whole regions open) removed, largest
+    component kept. -> (V (v, 3), F (m, 3)), or None when nothing is left."""
     import open3d as o3d
 
     if depth is None:
@@ -263,19 +256,11 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64)
     if len(F) == 0:
         return None
-    if pieces == "largest":
-        V, F, _ = largest_component(V, F)
-    elif pieces == "all":
-        labels = components(len(V), F)
-        share = np.bincount(labels[F[:, 0]], weights=face_areas(V, F), minlength=labels.max() + 1)
-        V, F, _ = submesh(V, F, (share / share.sum() >= MIN_PIECE)[labels])
-    else:
-        raise ValueError(f"pieces = {pieces!r}: 'largest' or 'all'")
+    V, F, _ = largest_component(V, F)
     return V, F
 
 
-def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
-               pieces: str = "largest"):
+def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     """The mesh a raw point cloud P (p, 3) stands for: screened Poisson (:func:`poisson`)
     through its :func:`inliers`, with its normals N (given, or estimated and signed from
     outside: io.estimate_normals). Where ``toward`` (a mesh (V, F) near the points,
@@ -288,7 +273,6 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
     body's area with 25-47 % of its vertices off the body, because a generator trained on
     clouds lies 3 % of the height off half of the body; signed from outside, 0.84-0.90
     and 1-9 %: docs/benchmarks.md, "Point clouds: the template grew sheets".)
-    ``pieces``: as :func:`poisson` ("all": the hands and feet Poisson cut off, too).
     -> (V, F), or None where Poisson gives nothing."""
     from gencorres.geometry.mesh import vertex_normals
     from gencorres.geometry.nearest import Nearest
@@ -298,14 +282,14 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
     N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
     keep = inliers(P)
     P, N = P[keep], N[keep]
-    mesh = poisson(P, N, pieces=pieces)
+    mesh = poisson(P, N)
     if toward is not None:
         VD, FD = toward
         j, _ = Nearest(VD)(P)
         N_D = vertex_normals(VD, FD)[j]  # (q, 3)
         turn = np.einsum("ij,ij->i", N, N_D) < 0  # (q,)
         if turn.any():
-            other = poisson(P, np.where(turn[:, None], -N, N), pieces=pieces)
+            other = poisson(P, np.where(turn[:, None], -N, N))
             if mesh is None or (other is not None and
                                 on_points(other, P) < on_points(mesh, P)):
                 mesh = other

@@ -210,31 +210,3 @@ def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays()
     V, F = cloud_mesh(Q, N / np.linalg.norm(N, axis=1, keepdims=True))
     assert abs(surface_area(V, F) / (4 * np.pi) - 1.0) < 0.05
 
-
-def test_poisson_keeps_every_piece_of_the_surface_where_asked():
-    """models/meshing.poisson(pieces="all") on the points of a body and of a hand that
-    Poisson reconstructs apart (two spheres, the small one 4 % of the area; on anny's
-    vertex clouds with estimated normals Poisson cuts the hands off at the wrists): the
-    largest piece alone leaves the hand's points far from any surface, every piece covers
-    all points, and a speck under 1 % of the area is dropped. Stage I measures its SALD
-    distances to every piece (stage1.ensure_samples)."""
-    from conftest import sphere
-
-    from gencorres.geometry.mesh import surface_area
-    from gencorres.geometry.nearest import Nearest
-    from gencorres.models.meshing import MIN_PIECE, poisson
-
-    V, F = sphere(resolution=60)
-    hand, speck = 0.2 * V + [1.6, 0.0, 0.0], 0.05 * V + [0.0, 1.6, 0.0]
-    P = np.vstack([V, hand, speck])  # (p, 3)
-    N = np.vstack([V, V, V])  # outward unit normals of all three
-    body = poisson(P, N)
-    every = poisson(P, N, pieces="all")
-    assert n_components(*body) == 1 and n_components(*every) == 2
-    far_body = Nearest(body[0])(hand)[1].min()
-    far_every = Nearest(every[0])(np.vstack([V, hand]))[1].max()
-    assert far_body > 0.3 and far_every < 0.05
-    assert 0.2 ** 2 > MIN_PIECE > 0.05 ** 2  # the hand's share is kept, the speck's is not
-    assert abs(surface_area(*every) / (4 * np.pi * (1 + 0.2 ** 2)) - 1.0) < 0.05
-    with pytest.raises(ValueError, match="pieces"):
-        poisson(P, N, pieces="some")
