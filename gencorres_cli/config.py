@@ -78,9 +78,8 @@ _STAGE2 = {
     "path_faces": 12000,  # faces of each intermediate shape after simplification
     "template_faces": 12000,  # the template is simplified to this many faces
     # where the medoid input is a point cloud, its template: "poisson" (a Poisson mesh of
-    # its points or the generator's surface wrapped onto them by ARAP ICP, whichever is
-    # closer to the points: stage2.points_template) or "generator" (the generator's
-    # surface at its latent, marching cubes at twice stage I's grid)
+    # its points, normals oriented by the generator's surface) or "generator" (the
+    # generator's surface at its latent, marching cubes at twice stage I's grid)
     "template_from_points": "poisson",
     # inputs nearest the medoid of the codes that may be the template: the one with the
     # fewest handles and holes wins (merged limbs carry into every fit), the nearest on a tie
@@ -122,10 +121,10 @@ _STAGE2 = {
     "hypotheses": "doubt",
     "doubt": 0.05,
     # among them, the start from a map from scratch (WKS functional map; a point cloud's
-    # goes through a mesh of its points: stage2.points_template)
+    # goes through a Poisson mesh of its points, oriented by the generator's surface)
     "spectral": True,
-    # ... a point cloud's: "poisson" (that mesh), or "least_distorted" of four maps
-    # (through that mesh and the generator's surface, each also refined by ZoomOut in the cloud's
+    # ... a point cloud's: "poisson", or "least_distorted" of four maps (through its
+    # Poisson mesh and the generator's surface, each also refined by ZoomOut in the cloud's
     # basis: stage2.cloud_spectral_start). Off: on hard12's clouds its starts were better
     # (true error 0.150 -> 0.130, 0.140 -> 0.111 with true normals) but the fitted
     # hypotheses and the kept fits nearly the same, for 15 % more of stage II's time on a

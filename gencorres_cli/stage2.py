@@ -260,9 +260,8 @@ def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
     template's vertices V (n, 3) placed on the points where the least distorted of these
     maps sends them:
 
-        onto each of two meshes of the cloud, "cloud" (:func:`points_template`: its
-        Poisson mesh or the generator's surface wrapped onto its points) and "generator"
-        (the generator's surface as it is), a map from scratch (:func:`scratch_map`), read at the
+        onto each of two meshes of the cloud, its Poisson mesh (:func:`points_template`)
+        and the generator's surface, a map from scratch (:func:`scratch_map`), read at the
         nearest points, and the same map refined by ZoomOut in the cloud's own Laplacian
         basis (spectral.zoomout from 10 eigenfunctions, the cloud solved on its inliers)
 
@@ -281,7 +280,9 @@ def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
     if decoded is None:
         return (None, None) if explain else None
     near = Nearest(P)
-    meshes = [("cloud", points_template(P, N, *decoded)), ("generator", decoded)]
+    meshes = [("poisson", points_template(P, N, *decoded)), ("generator", decoded)]
+    if meshes[0][1][0] is decoded[0]:  # Poisson gave nothing: the generator's surface once
+        meshes = meshes[1:]
     found = []  # (label, (n,) the map onto the cloud's points)
     for label, (W, WF) in meshes:
         T = scratch_map(V, F, W, WF, k)
@@ -535,45 +536,26 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
         return None, (0, 0)
     if how == "poisson":
         N = None if shape.N is None else norm.normals_to_unit(shape.N)
-        mesh = points_template(norm.to_unit(shape.V), N, *mesh, faces=cfg["template_faces"])
+        mesh = points_template(norm.to_unit(shape.V), N, *mesh)
     return mesh, handles_and_holes(*mesh)
 
 
-def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray,
-                    faces: int | None = None):
-    """A mesh for a point cloud P (p, 3) (normalized frame; a template, a spectral map's
-    domain), of two, the one closer to the points both ways (models/meshing.on_points,
-    the points' outliers left out):
+def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):
+    """A template mesh for a point cloud P (p, 3) (normalized frame): Poisson
+    reconstruction of its own points (finer than the generator's surface, whose Chamfer to
+    the inputs is a few % of the height; models/meshing.cloud_mesh: outliers left out),
+    with its normals (given, or estimated and signed from outside), or those turned to
+    agree with the generator's surface (VD, FD) at the nearest point, whichever Poisson
+    mesh stays on the points. The generator's surface itself where Poisson gives nothing.
+    -> (V, F)."""
+    from gencorres.models.meshing import cloud_mesh
 
-        Poisson   reconstruction of its own points (finer than the generator's surface,
-                  whose Chamfer to the inputs is a few % of the height;
-                  models/meshing.cloud_mesh), with its normals (given, or estimated and
-                  signed from outside), or those turned to agree with the generator's
-                  surface (VD, FD) at the nearest point, whichever is closer to the points
-        wrapped   the generator's surface (VD, FD; simplified to ``faces``) fitted onto the
-                  points by ARAP ICP: one connected surface, whatever the normals' signs.
-                  With estimated normals Poisson cuts hands and feet off at the wrists and
-                  ankles (9 of hard12's 12 vertex clouds), and its largest piece leaves
-                  them out: 10-43 % of the body's vertices more than 0.05 from it on 5 of
-                  6 clouds, where the wrapped surface left 0.1-10 %
-
-    The generator's surface itself where neither exists. -> (V, F)."""
-    from gencorres.geometry.points import inliers
-    from gencorres.io import estimate_normals
-    from gencorres.models.meshing import cloud_mesh, on_points, simplify
-    from gencorres.registration.arap import arap_icp
-
-    N = estimate_normals(P) if N is None else N
-    meshes = []
     mesh = cloud_mesh(P, N, toward=(VD, FD))
-    if mesh is not None:
-        meshes.append(mesh)
-    keep = inliers(P)
-    Q, NQ = P[keep], N[keep]
-    W, WF = simplify(VD, FD, faces) if faces else (VD, FD)
-    meshes.append((arap_icp(W, WF, Q, NQ, unoriented=True).V, WF))
-    scores = [on_points(m, Q) for m in meshes]
-    return meshes[int(np.argmin(scores))]
+    if mesh is None:
+        log.warning("template: Poisson reconstruction of the point cloud gave no surface; "
+                    "using the generator's")
+        return VD, FD
+    return mesh
 
 
 def for_this_run(run: Run, cfg: dict) -> dict:

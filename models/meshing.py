@@ -266,9 +266,8 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     outside: io.estimate_normals). Where ``toward`` (a mesh (V, F) near the points,
     consistently oriented: the generator's surface) is given, the normals are also turned
     to agree with that mesh's at the nearest point, and of the two Poisson meshes the one
-    that stays on the points and covers them (:func:`on_points`) is kept: a patch of
-    normals signed the wrong way grows a sheet of surface where there are no points, or
-    cuts a hand off at the wrist. (Turned toward the
+    that stays on the points (:func:`off_points`) is kept: a patch of normals signed the
+    wrong way grows a sheet of surface where there are no points. (Turned toward the
     generator's surface always, as before, the template of a cloud run had 1.6-1.8x the
     body's area with 25-47 % of its vertices off the body, because a generator trained on
     clouds lies 3 % of the height off half of the body; signed from outside, 0.84-0.90
@@ -291,17 +290,9 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
         if turn.any():
             other = poisson(P, np.where(turn[:, None], -N, N))
             if mesh is None or (other is not None and
-                                on_points(other, P) < on_points(mesh, P)):
+                                off_points(other, P) < off_points(mesh, P)):
                 mesh = other
     return mesh
-
-
-def _spacing(P: np.ndarray) -> float:
-    """The points' median spacing (distance to the nearest other point)."""
-    from gencorres.geometry.nearest import Nearest
-
-    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
-    return max(float(np.median(d[:, 1])), 1e-12)
 
 
 def off_points(mesh: tuple, P: np.ndarray) -> float:
@@ -311,22 +302,6 @@ def off_points(mesh: tuple, P: np.ndarray) -> float:
     are no points (from normals signed the wrong way) raises it."""
     from gencorres.geometry.nearest import Nearest
 
-    return float(Nearest(P)(mesh[0])[1].mean()) / _spacing(P)
-
-
-def on_points(mesh: tuple, P: np.ndarray) -> float:
-    """How far a mesh (V, F) made from the points P (p, 3) is from being their surface, both
-    ways, in units of the points' median spacing: :func:`off_points` (surface where there
-    are no points) + :func:`uncovered` (points where there is no surface)."""
-    return off_points(mesh, P) + uncovered(mesh, P)
-
-
-def uncovered(mesh: tuple, P: np.ndarray) -> float:
-    """How much of the points P (p, 3) a mesh (V (v, 3), F) made from them leaves out: the
-    mean distance from each point to the mesh's surface, in units of the points' median
-    spacing (:func:`off_points` the other way). A hand that Poisson cut off at the wrist
-    (the largest piece kept) raises it."""
-    from gencorres.geometry.mesh import closest_points
-
-    hit = closest_points(mesh[0], mesh[1], P)["points"]
-    return float(np.linalg.norm(hit - P, axis=1).mean()) / _spacing(P)
+    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
+    spacing = max(float(np.median(d[:, 1])), 1e-12)
+    return float(Nearest(P)(mesh[0])[1].mean()) / spacing

@@ -209,4 +209,3 @@ def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays()
     N = np.vstack([P, rng.normal(size=(len(near) + len(far), 3))])  # strays: any normal
     V, F = cloud_mesh(Q, N / np.linalg.norm(N, axis=1, keepdims=True))
     assert abs(surface_area(V, F) / (4 * np.pi) - 1.0) < 0.05
-

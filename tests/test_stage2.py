@@ -220,7 +220,7 @@ def test_a_point_cloud_gets_every_hypothesis_and_a_valid_fit(trained, tmp_path):
     assert ("spectral" in info["scores"]) == (via is not None and via["kept"] is not None)
     if "spectral" in info["scores"]:
         assert via["kept"] in via["distortion"] and via["kept"].split("+")[0] in (
-            "cloud", "generator")
+            "poisson", "generator")
     assert res.V.shape == V.shape and np.isfinite(res.V).all()
     assert all(np.isfinite(g) and g >= 0 for g in info["geodesics"].values())
 
@@ -272,47 +272,6 @@ def test_a_point_cloud_template_keeps_right_normals_a_wrong_generator_would_turn
     turned = np.where((P[:, 0] > 0)[:, None], -N, N)
     bad = poisson(P, turned)
     assert bad is None or off_points(bad, P) > 2 * off_points((VT, FT), P)
-
-
-def _dumbbell(res: int):
-    """A body (radius 0.5) and a hand (radius 0.2) joined by a thin wrist (radius 0.06),
-    marching cubes of its distance on a res^3 grid. -> (V, F) outward."""
-    from skimage.measure import marching_cubes
-
-    g = np.linspace(-1.0, 1.4, res)
-    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1)  # (res, res, res, 3)
-    body = np.linalg.norm(X, axis=-1) - 0.5
-    hand = np.linalg.norm(X - [0.95, 0.0, 0.0], axis=-1) - 0.2
-    wrist = np.maximum(np.linalg.norm(X[..., 1:], axis=-1) - 0.06,
-                       np.maximum(0.3 - X[..., 0], X[..., 0] - 0.9))
-    h = g[1] - g[0]
-    V, F, _, _ = marching_cubes(np.minimum(np.minimum(body, hand), wrist), 0.0,
-                                spacing=(h, h, h))
-    return V + g[0], F.astype(np.int64)
-
-
-def test_a_point_cloud_template_is_one_surface_where_poisson_cuts_a_hand_off():
-    """A body's points with a hand on a thin wrist whose normals are signed the wrong way
-    (on anny's vertex clouds Poisson cuts hands off at the wrists), and a coarse generator
-    surface of it that is inside out at the wrist, so turning the normals toward it does
-    not mend them: Poisson's largest piece leaves the hand's points far from it, and the
-    template is the generator's surface wrapped onto the points instead, one piece that
-    covers them all."""
-    from gencorres.geometry.mesh import components, vertex_normals
-    from gencorres.models.meshing import cloud_mesh, uncovered
-    from gencorres.stage2 import points_template
-
-    P, F = _dumbbell(120)
-    N = vertex_normals(P, F)
-    N = np.where(((P[:, 0] > 0.5) & (P[:, 0] < 0.75))[:, None], -N, N)  # the wrist's flipped
-    VD, FD = _dumbbell(30)
-    wrist = (VD[FD].mean(axis=1)[:, 0] > 0.52) & (VD[FD].mean(axis=1)[:, 0] < 0.73)
-    FD = np.where(wrist[:, None], FD[:, ::-1], FD)  # the generator inside out there
-    poisson = cloud_mesh(P, N, toward=(VD, FD))
-    assert uncovered(poisson, P) > 3.0  # the hand: points 3+ spacings from any surface
-    VT, FT = points_template(P, N, VD, FD)
-    assert components(len(VT), FT).max() == 0
-    assert uncovered((VT, FT), P) < 1.0 and len(VT) == len(VD)
 
 
 def test_handles_and_holes_count_what_a_template_should_not_have():
@@ -502,8 +461,7 @@ def test_a_cloud_s_spectral_start_is_the_least_distorted_of_its_maps():
     print(f"spectral start on the cloud: mean error {err:.4f} of the height (against the "
           f"mirror map {err_mirror:.4f}); {info}")
     assert err < 0.005 and err_mirror > 0.05
-    # the cloud's own mesh is the exact surface wrapped onto its points, or the generator's
-    assert info["kept"] in ("cloud", "generator") and len(info["distortion"]) == 4
+    assert info["kept"] == "generator" and len(info["distortion"]) == 4
     # no surface to map onto: no start rather than a guess
     assert cloud_spectral_start(V, F, P, None, None, surface_area(V, F), k=60) is None
     from gencorres.errors import GencorresError
