@@ -115,6 +115,9 @@ _STAGE2 = {
     # lies `ambiguous_far_apart` away: the other starts put the fit somewhere else entirely
     "ambiguous_far_margin": 0.50,
     "ambiguous_far_apart": 0.15,
+    # ... or where two of them score within this share (1.0: under twice its score) and
+    # both lie `ambiguous_far_apart` away: the fit is outvoted by the other starts
+    "ambiguous_outvoted_margin": 1.0,
     "direct": True,  # also fit straight to the input; keep whichever fit scores better
     # more hypotheses (rigid restarts of the template, the spectral start): "doubt" where the
     # best fit's geodesic distortion is above `doubt`, "always", or "off"

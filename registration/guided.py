@@ -41,6 +41,7 @@ class Quality:
     max_geodesic_points: float = 0.15
     far_margin: float = 0.50
     far_apart: float = 0.15
+    outvoted_margin: float = 1.0
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Quality":
@@ -49,7 +50,8 @@ class Quality:
                    cfg["max_geodesic"], cfg["ambiguous_margin"], cfg["ambiguous_apart"],
                    cfg["geodesic_on_points"], cfg["max_geodesic_points"],
                    cfg.get("ambiguous_far_margin", cls.far_margin),
-                   cfg.get("ambiguous_far_apart", cls.far_apart))
+                   cfg.get("ambiguous_far_apart", cls.far_apart),
+                   cfg.get("ambiguous_outvoted_margin", cls.outvoted_margin))
 
     def failures(self, r: ArapResult, edge: float, geodesic: float,
                  rivals: list | None = None, points: bool = False) -> list[str]:
@@ -68,7 +70,13 @@ class Quality:
         passed fits 0.09-0.14 sqrt(area) from the truth, one of them a body wrong in all
         its pairs, and no passed fit nearer the truth than 0.09; rigid restarts always lie
         far and stay under the first rule only; docs/benchmarks.md, "Stage II: a rival
-        that lies far")."""
+        that lies far"). And two such rivals, each within ``outvoted_margin`` (1.0: less than
+        twice the kept score) and farther than ``far_apart``: the fit is outvoted, both
+        other starts put it elsewhere (on hard12's merged-limb scans a body wrong in all its
+        pairs, 28.7, kept a spectral fit 0.142 sqrt(area) from the truth with path and
+        direct at margins 0.505 and 0.515, 0.22-0.23 away, where right cloud fits had a
+        single far rival at 0.505 and 0.515; docs/benchmarks.md, "Stage II: a fit the
+        other starts outvote")."""
         out = []
         for c in rivals or []:
             near = c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart
@@ -78,6 +86,13 @@ class Quality:
                 out.append(f"ambiguous: {c['hypothesis']} scores within {100 * c['margin']:.0f} "
                            f"% of it but lies {c['apart']:.2f} sqrt(area) away")
                 break
+        else:
+            away = [c for c in rivals or [] if not is_turn(c["hypothesis"])
+                    and c["margin"] < self.outvoted_margin and c["apart"] > self.far_apart]
+            if len(away) >= 2:
+                out.append("ambiguous: " + " and ".join(
+                    f"{c['hypothesis']} ({100 * c['margin']:.0f} % worse, {c['apart']:.2f} "
+                    "sqrt(area) away)" for c in away[:2]) + " agree it lies elsewhere")
         if r.residual / edge > self.max_residual:
             out.append(f"residual {r.residual / edge:.2f} > {self.max_residual} edge lengths")
         if r.coverage < self.min_coverage:

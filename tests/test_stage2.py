@@ -412,6 +412,34 @@ def test_a_rival_that_lies_far_needs_a_large_margin_and_a_turn_does_not_count():
     assert loose.failures(ok, 1.0, 0.0, rival("direct", 0.55, 0.20))
 
 
+def test_a_fit_that_both_other_starts_put_elsewhere_is_outvoted():
+    """Quality.failures' third rule: two rivals that are no rigid restart, each scoring
+    less than twice the kept fit and both lying farther than 0.15 sqrt(area) from it,
+    make it ambiguous (hard12's merged-limb body anny_010: spectral kept, path and direct
+    at margins 0.505 and 0.515, 0.22 and 0.23 away, wrong in all its pairs); one such
+    rival alone does not (right cloud fits with only a spectral rival at 0.505), nor two
+    turns, nor two that score more than twice the kept fit."""
+    from gencorres.registration.arap import ArapResult
+    from gencorres.registration.guided import Quality
+
+    ok = ArapResult(np.zeros((10, 3)), 0.0, 1.0, 0.0)
+    quality = Quality.from_config(config.resolve("quick")["stage2"])
+
+    def r(h, margin, apart):
+        return {"hypothesis": h, "margin": margin, "apart": apart}
+
+    merged_010 = [r("path", 0.5049, 0.2204), r("direct", 0.5145, 0.2315),
+                  r("turn1", 0.5904, 0.1497), r("turn2", 1.1797, 0.5606)]
+    assert quality.failures(ok, 1.0, 0.0, merged_010) == [
+        "ambiguous: path (50 % worse, 0.22 sqrt(area) away) and direct (51 % worse, 0.23 "
+        "sqrt(area) away) agree it lies elsewhere"]
+    one = [r("spectral", 0.5054, 0.1668), r("direct", 0.2779, 0.041), r("turn2", 0.61, 0.58)]
+    assert quality.failures(ok, 1.0, 0.0, one) == []
+    assert quality.failures(ok, 1.0, 0.0, [r("turn1", 0.6, 0.3), r("turn2", 0.7, 0.4)]) == []
+    assert quality.failures(ok, 1.0, 0.0, [r("path", 1.2, 0.3), r("direct", 1.5, 0.4)]) == []
+    assert quality.failures(ok, 1.0, 0.0, [r("path", 0.6, 0.3), r("direct", 0.7, 0.1)]) == []
+
+
 def test_the_geodesic_test_holds_point_clouds_to_their_own_limit():
     from gencorres.registration.arap import ArapResult
     from gencorres.registration.guided import Quality
