@@ -77,22 +77,21 @@ class Quality:
         direct at margins 0.505 and 0.515, 0.22-0.23 away, where right cloud fits had a
         single far rival at 0.505 and 0.515; docs/benchmarks.md, "Stage II: a fit the
         other starts outvote")."""
+        rivals = rivals or []
+        # the rivals that are no rigid restart and lie far from the fit (rules 2 and 3)
+        away = [c for c in rivals if not is_turn(c["hypothesis"]) and c["apart"] > self.far_apart]
         out = []
-        for c in rivals or []:
+        for c in rivals:
             near = c["margin"] < self.ambiguous_margin and c["apart"] > self.ambiguous_apart
-            far = (not is_turn(c["hypothesis"]) and c["margin"] < self.far_margin
-                   and c["apart"] > self.far_apart)
-            if near or far:
+            if near or (c in away and c["margin"] < self.far_margin):
                 out.append(f"ambiguous: {c['hypothesis']} scores within {100 * c['margin']:.0f} "
                            f"% of it but lies {c['apart']:.2f} sqrt(area) away")
                 break
-        else:
-            away = [c for c in rivals or [] if not is_turn(c["hypothesis"])
-                    and c["margin"] < self.outvoted_margin and c["apart"] > self.far_apart]
-            if len(away) >= 2:
-                out.append("ambiguous: " + " and ".join(
-                    f"{c['hypothesis']} ({100 * c['margin']:.0f} % worse, {c['apart']:.2f} "
-                    "sqrt(area) away)" for c in away[:2]) + " agree it lies elsewhere")
+        outvoted = [c for c in away if c["margin"] < self.outvoted_margin]
+        if not out and len(outvoted) >= 2:
+            out.append("ambiguous: " + " and ".join(
+                f"{c['hypothesis']} ({100 * c['margin']:.0f} % worse, {c['apart']:.2f} "
+                "sqrt(area) away)" for c in outvoted[:2]) + " agree it lies elsewhere")
         if r.residual / edge > self.max_residual:
             out.append(f"residual {r.residual / edge:.2f} > {self.max_residual} edge lengths")
         if r.coverage < self.min_coverage:
