@@ -27,6 +27,7 @@ import numpy as np
 
 from gencorres import progress
 from gencorres.io import Normalization, estimate_normals
+from gencorres.training import Interrupted, stop_requested
 
 log = logging.getLogger("gencorres")
 
@@ -107,17 +108,24 @@ def ensure(run, cfg: dict) -> dict | None:
               for s, p in zip(shapes, as_points, strict=True)]
     with progress.bar((len(shapes) + sum(turnable) if rotate else 0) + sum(meshed), "align",
                       unit="step") as bar:
+
+        def step(n=1):  # a stop asked for (Ctrl-C, SIGTERM) ends the alignment at once:
+            if stop_requested():  # nothing of it is written before it ends
+                raise Interrupted("stopped during the alignment (it starts over when the "
+                                  "fit continues)")
+            bar.update(n)
+
         seen = []
         for s, m, p in zip(shapes, meshed, as_points, strict=True):
             seen.append(shape_tuple(s, a["points"], p))
-            bar.update(int(m))
+            step(int(m))
         # the inputs only: an augmentation shape is a stepping stone, and the deformed
         # test costs a few seconds a shape
         doubt = [i < n_in and a["deformed"] and doubtful(s, bool(a["points"]))
                  for i, s in enumerate(shapes)]
         found, how = align.frames(seen, max_vertices=a["max_vertices"], rotate=rotate,
                                   rescale=bool(a["rescale"]), turnable=turnable,
-                                  progress=bar.update, may_lead=[not p for p in as_points],
+                                  progress=step, may_lead=[not p for p in as_points],
                                   doubtful=doubt,
                                   second=bool(a.get("second_opinions", True)),
                                   more=lambda n: progress.grow(bar, n))

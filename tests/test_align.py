@@ -183,6 +183,26 @@ def test_a_template_file_in_any_orientation_is_turned_onto_the_reference(synth_s
         template_from_file(run, tmp_path / "cloud.xyz")
 
 
+def test_a_stop_asked_for_during_the_alignment_ends_it_and_records_nothing(synth_set,
+                                                                          tmp_path):
+    """Ctrl-C or SIGTERM while the shapes are aligned (15 minutes on 12 clouds) stops the
+    alignment at its next step, not after it; the run keeps no frames, so the fit aligns
+    them again when it continues."""
+    from gencorres import config, prealign
+    from gencorres.run import Run
+    from gencorres.training import Interrupted, StopOnSignal
+
+    shapes, _ = _bodies(synth_set, 3)
+    run = Run(tmp_path / "run")
+    run.initialize(shapes)
+    cfg = config.resolve("tiny")
+    with StopOnSignal() as stop:
+        stop.requested = True  # as the signal handler sets it
+        with pytest.raises(Interrupted, match="during the alignment"):
+            prealign.ensure(run, cfg)
+    assert "frames" not in run.inputs()
+
+
 def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_set,
                                                                           tmp_path,
                                                                           monkeypatch):
