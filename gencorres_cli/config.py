@@ -81,6 +81,10 @@ _STAGE2 = {
     # its points, normals oriented by the generator's surface) or "generator" (the
     # generator's surface at its latent, marching cubes at twice stage I's grid)
     "template_from_points": "poisson",
+    # where the template candidate is a scan with holes (or a missing hand or foot):
+    # "close" makes the template the watertight surface through it (screened Poisson of
+    # samples of it; holes filled, a stump capped), "keep" takes the scan as it is
+    "template_holes": "close",
     # inputs nearest the medoid of the codes that may be the template: the one with the
     # fewest handles and holes wins (merged limbs carry into every fit), the nearest on a tie
     "template_candidates": 4,

@@ -514,17 +514,28 @@ def template_from_file(run: Run, path):
 
 def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev):
     """A template candidate's mesh (normalized frame) and its (handles, holes): a mesh's
-    own, a point cloud's Poisson mesh (``template_from_points = "poisson"``) or the
-    generator's surface at z on a fine grid. -> ((V, F) or None, (g, b))."""
+    own (a scan with holes: the watertight surface through it, meshing.closed_surface,
+    unless ``template_holes = "keep"``), a point cloud's Poisson mesh
+    (``template_from_points = "poisson"``) or the generator's surface at z on a fine grid.
+    -> ((V, F) or None, (g, b))."""
     import torch
 
     from gencorres.geometry.mesh import handles_and_holes
-    from gencorres.models.meshing import extract_surface
+    from gencorres.geometry.mesh import rim as rim_of
+    from gencorres.models.meshing import closed_surface, extract_surface
     from gencorres.models.regularizers import decoder_as_numpy
 
     shape = read_shape(entry["source"], entry["name"])
     if shape.F is not None:
         V, F = norm.to_unit(shape.V), shape.F
+        holes = cfg.get("template_holes", "close")
+        if holes not in ("close", "keep"):
+            raise GencorresError(f"[stage2] template_holes = {holes!r}: choose 'close' or "
+                                 "'keep'")
+        if holes == "close" and rim_of(len(V), F).any():
+            closed = closed_surface(V, F)  # a template with holes gives every fit its holes
+            if closed is not None:
+                return closed, handles_and_holes(*closed)
         return (V, F), handles_and_holes(V, F)
     how = cfg.get("template_from_points", "poisson")
     if how not in ("poisson", "generator"):

@@ -217,39 +217,43 @@ def extract_surface(f, resolution: int = 64, bound: float = 1.0, coarse: int | N
     return V, F
 
 
-def poisson_depth(P: np.ndarray) -> int:
+def poisson_depth(P: np.ndarray, scale: float = 1.1) -> int:
     """The octree depth at which screened Poisson's finest cells are about as wide as the
     spacing of the points P (p, 3) (twice the mean distance to the nearest other point): finer cells
     than the samples grow handles and holes between them (on 5k points of a body, depth 8
     doubles the geodesic distortion of depth 6), coarser ones merge what is apart.
-    Open3D's octree spans 1.1x the largest extent. -> an int in [5, 10]."""
+    Open3D's octree spans ``scale`` x the largest extent (1.1 by default). -> an int in
+    [5, 10]."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
     s = float(np.mean(np.asarray(pc.compute_nearest_neighbor_distance())))
-    extent = 1.1 * float(np.ptp(P, axis=0).max())
+    extent = scale * float(np.ptp(P, axis=0).max())
     if not s > 0:
         return 8
     return int(np.clip(np.floor(np.log2(extent / (2.0 * s))), 5, 10))
 
 
-def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0):
+def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float = 0.0,
+            scale: float = 1.1):
     """A watertight mesh through oriented points P (p, 3), N (p, 3) by screened Poisson
     reconstruction (Open3D) at octree ``depth`` (default :func:`poisson_depth`, matched to
     the points' spacing), the ``trim`` share of vertices with the lowest sample density
     (the shell Poisson closes far from the points; it also opens holes where the samples
     are sparse, so 0 unless the points leave whole regions open) removed, largest
-    component kept. -> (V (v, 3), F (m, 3)), or None when nothing is left."""
+    component kept. ``scale``: the octree's cube over the points' bounding cube (a surface
+    that bulges out past it is cut open there). -> (V (v, 3), F (m, 3)), or None when
+    nothing is left."""
     import open3d as o3d
 
     if depth is None:
-        depth = poisson_depth(P)
+        depth = poisson_depth(P, scale)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
     pc.normals = o3d.utility.Vector3dVector(np.asarray(N, np.float64))
     # one thread: Open3D's threaded solve differs from run to run in the last digits, and
     # an intrinsic map on the mesh (the alignment's) can turn on them; no slower at 5k points
     mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=depth, n_threads=1)
+        pc, depth=depth, scale=scale, n_threads=1)
     density = np.asarray(density)
     if trim > 0 and len(density):
         mesh.remove_vertices_by_mask(density < np.quantile(density, trim))
@@ -292,6 +296,28 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
             if mesh is None or (other is not None and
                                 off_points(other, P) < off_points(mesh, P)):
                 mesh = other
+    return mesh
+
+
+def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int = 0):
+    """A watertight surface through an open mesh (V (v, 3), F): screened Poisson
+    (:func:`poisson`, at the depth of the samples' spacing) of ``per_vertex`` x v points
+    drawn by area with their face normals, largest piece. Holes are closed by the smoothest
+    surface through their rims, a missing hand or foot by a cap on its stump; elsewhere
+    the result lies on the mesh. (The samples are denser than the vertices so that the
+    octree is fine enough not to round the surface off; at 6 per vertex Poisson grew
+    handles on 5 of hard12's 12 holed scans, at 3 on 3.) -> (V (w, 3), F (k, 3)), or None
+    where Poisson gives nothing."""
+    from gencorres.geometry.mesh import rim
+    from gencorres.models.sampling import sample_mesh_surface
+
+    P, N = sample_mesh_surface(V, F, per_vertex * len(V), np.random.default_rng(seed))
+    mesh = poisson(P, N)
+    if mesh is not None and rim(len(mesh[0]), mesh[1]).any():
+        # a cap bulged out of the octree's cube (1.1x the points' extent) and was cut open
+        # there: a larger cube (coarser at the same depth, so only where needed)
+        wider = poisson(P, N, scale=1.5)
+        mesh = wider if wider is not None else mesh
     return mesh
 
 

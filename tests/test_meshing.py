@@ -209,3 +209,23 @@ def test_an_unevenly_sampled_cloud_keeps_its_sparse_parts_and_loses_its_strays()
     N = np.vstack([P, rng.normal(size=(len(near) + len(far), 3))])  # strays: any normal
     V, F = cloud_mesh(Q, N / np.linalg.norm(N, axis=1, keepdims=True))
     assert abs(surface_area(V, F) / (4 * np.pi) - 1.0) < 0.05
+
+
+def test_a_scan_with_holes_gets_a_closed_surface_on_it():
+    """models/meshing.closed_surface: a unit sphere with a cap cut off (a rim) and a
+    second hole comes back watertight, genus 0, on the sphere and over the holes."""
+    from conftest import sphere
+
+    from gencorres.geometry.mesh import handles_and_holes, rim
+    from gencorres.models.meshing import closed_surface
+
+    V, F = sphere(1.0, 40)
+    c = V[F].mean(1)  # (m, 3) face centres
+    keep = (c[:, 2] < 0.8) & ~((c[:, 0] > 0.9) & (np.abs(c[:, 2]) < 0.3))
+    F_open = F[keep]
+    assert rim(len(V), F_open).any() and handles_and_holes(V, F_open)[1] == 2
+    W, G = closed_surface(V, F_open)
+    assert handles_and_holes(W, G) == (0, 0) and not rim(len(W), G).any()
+    r = np.linalg.norm(W, axis=1)
+    assert np.abs(r - 1.0).max() < 0.05  # the smoothest surface through the rims
+    assert W[:, 2].max() > 0.9  # the cap is closed over, not left open

@@ -498,3 +498,27 @@ def test_a_cloud_s_spectral_start_is_the_least_distorted_of_its_maps():
     assert spectral_points({}) == "poisson"  # the default (docs/benchmarks.md)
     with pytest.raises(GencorresError, match="spectral_points = 'four'.*least_distorted"):
         spectral_points({"spectral_points": "four"})
+
+
+def test_a_scan_with_holes_as_template_candidate_is_closed(tmp_path):
+    """A template candidate that is a scan with holes (``[stage2] template_holes =
+    "close"``, the default) is the watertight surface through it, so that no fit inherits
+    its holes; "keep" takes the scan as it is; anything else is refused by name."""
+    from gencorres.io import Normalization
+    from gencorres.stage2 import _candidate
+
+    V, F = sphere(1.0, 30)
+    c = V[F].mean(1)
+    path = tmp_path / "holed.off"
+    write_off(path, V, F[(c[:, 2] < 0.85) & (c[:, 0] < 0.9)])
+    entry = {"source": str(path), "name": "holed"}
+    norm = Normalization(np.zeros(3), 1.0)
+    cfg = config.resolve("tiny")["stage2"]
+    mesh, defects = _candidate(entry, None, np.zeros(4), {}, cfg, norm, "cpu")
+    assert defects == (0, 0) and len(mesh[0]) != len(V)
+    _, defects = _candidate(entry, None, np.zeros(4), {}, {**cfg, "template_holes": "keep"},
+                            norm, "cpu")
+    assert defects == (0, 2)
+    with pytest.raises(Exception, match="template_holes = 'fill'"):
+        _candidate(entry, None, np.zeros(4), {}, {**cfg, "template_holes": "fill"}, norm,
+                   "cpu")
