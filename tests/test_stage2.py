@@ -294,8 +294,9 @@ def test_handles_and_holes_count_what_a_template_should_not_have():
 
 
 def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path):
-    """The medoid's scan with a hole loses the template to a clean neighbour, and
-    template.json says why."""
+    """The medoid's scan with a hole, taken as it is (``template_holes = "keep"``), loses
+    the template to a clean neighbour, and template.json says why; closed (the default) it
+    stays the template, without the hole."""
     from gencorres import stage2
     from gencorres.run import Run
 
@@ -310,6 +311,10 @@ def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path)
     write_off(holed, shape.V, shape.F[~(shape.F == 0).any(axis=1)])  # a hole at vertex 0
     entry["source"] = str(holed)
     (run / "inputs.json").write_text(json.dumps(info))
+    stage2.choose_template(Run(run), cfg)  # closed
+    chosen = json.loads((run / "stage2" / "template.json").read_text())
+    assert chosen["source"] == medoid and chosen["candidates"][0]["handles_and_holes"] == [0, 0]
+    cfg["template_holes"] = "keep"
     stage2.choose_template(Run(run), cfg)
     chosen = json.loads((run / "stage2" / "template.json").read_text())
     assert chosen["source"] != medoid
