@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gencorres.geometry.mesh import largest_component
+from gencorres.geometry.mesh import largest_component, rim
 from gencorres.geometry.points import inliers
 
 _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # (8, 3)
@@ -308,14 +308,14 @@ def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int 
     octree is fine enough not to round the surface off; at 6 per vertex Poisson grew
     handles on 5 of hard12's 12 holed scans, at 3 on 3.) -> (V (w, 3), F (k, 3)), or None
     where Poisson gives nothing."""
-    from gencorres.geometry.mesh import rim
     from gencorres.models.sampling import sample_mesh_surface
 
     P, N = sample_mesh_surface(V, F, per_vertex * len(V), np.random.default_rng(seed))
     mesh = poisson(P, N)
     if mesh is not None and rim(len(mesh[0]), mesh[1]).any():
         # a cap bulged out of the octree's cube (1.1x the points' extent) and was cut open
-        # there: a larger cube (coarser at the same depth, so only where needed)
+        # there: a cube 1.5x the extent, its depth again matched to the samples' spacing
+        # (only where needed: on hard12's holed scans the wider cube grew more handles)
         wider = poisson(P, N, scale=1.5)
         mesh = wider if wider is not None else mesh
     return mesh
