@@ -68,6 +68,10 @@ _STAGE1_QUICK = {
     # regularizers on, the generator trained on the points lay 0.02 outside 25-50 % of
     # the body (meshes 1-6 %; Poisson 5-22 %): docs/benchmarks.md, "Stage I on clouds"
     "points_target": "poisson",
+    # a scan with holes (or a missing hand or foot): SALD distances to the open scan as it
+    # is ("keep") or to the watertight surface through it ("close":
+    # models/meshing.closed_surface, as stage II's template)
+    "holes": "keep",
     "seed": 0,
     "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
 }
@@ -274,12 +278,42 @@ PROFILES = {
 }
 
 
+# the keys that take one of a few words: each is checked when the configuration is read, so
+# that a misspelt value is refused before any work (not after an alignment and a stage)
+CHOICES = {
+    ("stage1", "norm"): ("trace", "nuclear"),
+    ("stage1", "points_target"): ("poisson", "points"),
+    ("stage1", "holes"): ("close", "keep"),
+    ("stage2", "template_from_points"): ("poisson", "generator"),
+    ("stage2", "template_holes"): ("close", "keep"),
+    ("stage2", "hypotheses"): ("doubt", "always", "off"),
+    ("stage2", "spectral_points"): ("poisson", "least_distorted"),
+    ("stage3", "codes"): ("free", "encoder"),
+    ("stage3", "norm"): ("trace", "nuclear"),
+    ("maps", "refine"): ("zoomout", "none"),
+    ("maps", "scratch"): ("doubt", "always", "off"),
+    ("maps", "domain"): ("input", "generated", "auto"),
+}
+
+
+def choice(section: str, key: str, value, where: str = ""):
+    """``value`` of ``[section] key`` where it is one of CHOICES's words, else a
+    GencorresError that names them (and ``where`` the value came from, a file)."""
+    words = CHOICES[(section, key)]
+    if value not in words:
+        listed = ", ".join(repr(w) for w in words[:-1]) + f" or {words[-1]!r}"
+        raise GencorresError(f"{where + ': ' if where else ''}[{section}] {key} = {value!r}: "
+                             f"choose {listed}")
+    return value
+
+
 def resolve(profile: str = "quick", config_file=None, overrides: dict | None = None) -> dict:
     """Profile defaults, then the TOML file, then command-line overrides {section: {k: v}}."""
     if profile not in PROFILES:
         raise GencorresError(f"unknown profile {profile!r}; choose from {', '.join(PROFILES)}")
     cfg = copy.deepcopy(PROFILES[profile])
     cfg["profile"] = profile
+    user: dict = {}
     if config_file is not None:
         path = Path(config_file)
         try:
@@ -289,6 +323,10 @@ def resolve(profile: str = "quick", config_file=None, overrides: dict | None = N
         _merge(cfg, user, str(path))
     for section, values in (overrides or {}).items():
         cfg.setdefault(section, {}).update(values)
+    for (section, key) in CHOICES:
+        if key in cfg.get(section, {}):
+            given = key in user.get(section, {})
+            choice(section, key, cfg[section][key], str(config_file) if given else "")
     return cfg
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from gencorres import progress
+from gencorres.config import choice
 from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json
 from gencorres.geometry.mesh import closest_barycentric, mean_edge_length
@@ -122,9 +123,7 @@ class Refiner:
     def __init__(self, cfg_maps: dict):
         from gencorres.registration import spectral
 
-        mode = cfg_maps.get("refine", "zoomout")
-        if mode not in ("zoomout", "none"):
-            raise GencorresError(f"[maps] refine = {mode!r}: choose 'zoomout' or 'none'")
+        mode = choice("maps", "refine", cfg_maps.get("refine", "zoomout"))
         try:
             starts = [int(k) for k in str(cfg_maps["k_init"]).split(",")]
         except ValueError:
@@ -138,10 +137,7 @@ class Refiner:
                                             cfg_maps["step"]) for k in starts]
         self.k_max = int(cfg_maps["k_final"])
         self.check = bool(cfg_maps["check"])
-        self.scratch = cfg_maps.get("scratch", "doubt")
-        if self.scratch not in ("doubt", "always", "off"):
-            raise GencorresError(f"[maps] scratch = {self.scratch!r}: choose 'doubt', "
-                                 "'always' or 'off'")
+        self.scratch = choice("maps", "scratch", cfg_maps.get("scratch", "doubt"))
         self.scratch_doubt = float(cfg_maps.get("scratch_doubt", 0.05))
         self.scratch_ratio = float(cfg_maps.get("scratch_ratio", 1.0))
         self.scratch_points = bool(cfg_maps.get("scratch_points", False))
@@ -154,10 +150,7 @@ class Refiner:
                                  "'auto'")
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
-        self.domain = cfg_maps.get("domain", "input")
-        if self.domain not in ("input", "generated", "auto"):
-            raise GencorresError(f"[maps] domain = {self.domain!r}: choose 'input', "
-                                 "'generated' or 'auto'")
+        self.domain = choice("maps", "domain", cfg_maps.get("domain", "input"))
         self.bases: dict = {}
         self.views: dict = {}
 

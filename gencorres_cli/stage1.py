@@ -10,11 +10,12 @@ import numpy as np
 import torch
 
 from gencorres import distributed, progress
-from gencorres.errors import GencorresError
+from gencorres.config import choice
 from gencorres.fsutil import write_json, write_npz
+from gencorres.geometry.mesh import rim
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
-from gencorres.models.meshing import cloud_mesh, extract_surface
+from gencorres.models.meshing import closed_surface, cloud_mesh, extract_surface
 from gencorres.models.regularizers import Capped, decoder_as_numpy, induced_losses
 from gencorres.models.sampling import sald_samples
 from gencorres.run import Run
@@ -41,14 +42,34 @@ def build_model(c: dict) -> ImplicitVAE:
 
 # ----------------------------------------------------------------------------- samples
 
+def sald_target(V: np.ndarray, F: np.ndarray | None, N: np.ndarray | None,
+                on_poisson: bool = True, close_holes: bool = True) -> tuple:
+    """The surface stage I's SALD distances are measured to, for one input (normalized
+    frame): a point cloud (F None) as its screened-Poisson mesh where ``on_poisson``
+    (models/meshing.cloud_mesh: a surface between the points, so no point-spacing bumps in
+    the distances and no noise across the surface), a mesh with holes or a missing hand or
+    foot as the watertight surface through it where ``close_holes``
+    (models/meshing.closed_surface, the same as stage II's template: the distances across a
+    hole are to its cap, as on the shapes that have skin there, not to the hole's rim);
+    anything else, or where Poisson gives nothing, as it is.
+    V (v, 3), F (m, 3) or None, N (v, 3) or None -> (V, F, N), N None for a new mesh."""
+    if F is None and on_poisson:
+        mesh = cloud_mesh(V, N)
+        if mesh is not None:
+            return (*mesh, None)
+    elif F is not None and close_holes and rim(len(V), F).any():
+        closed = closed_surface(V, F)
+        if closed is not None:
+            return (*closed, None)
+    return V, F, N
+
+
 def ensure_samples(run: Run, c: dict) -> dict:
     """SALD samples of every input and augmentation shape in the normalized frame, cached
     in stage1/samples/."""
     folder = run.stage(1) / "samples"
-    on_poisson = c.get("points_target", "poisson") == "poisson"
-    if not on_poisson and c["points_target"] != "points":
-        raise GencorresError(f"[stage1] points_target = {c['points_target']!r}: choose "
-                             "'poisson' or 'points'")
+    on_poisson = choice("stage1", "points_target", c.get("points_target", "poisson")) == "poisson"
+    close_holes = choice("stage1", "holes", c.get("holes", "keep")) == "close"
     names = run.training_names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
     if todo and distributed.is_main():
@@ -66,11 +87,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
             if N is not None:
                 N = norms[name].normals_to_unit(N)
             rng = np.random.default_rng([c["seed"], names.index(name)])
-            F = s.F
-            if F is None and on_poisson:
-                mesh = cloud_mesh(V, N)  # a surface between the points: no point-spacing
-                if mesh is not None:  # bumps in the distances, no noise across the surface
-                    V, F = mesh
+            V, F, N = sald_target(V, s.F, N, on_poisson, close_holes)
             data = sald_samples(V, F, N, c["n_surface"], c["n_query"], rng=rng)
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
             write_npz(folder / f"{name}.npz", **data)

@@ -20,6 +20,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from gencorres import distributed, progress
+from gencorres.config import choice
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
@@ -142,7 +143,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     area = None if target_faces is not None and rim is None else surface_area(res.V, F)
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area, rim)
     best = min(scores, key=scores.get)
-    mode = cfg.get("hypotheses", "doubt")
+    mode = choice("stage2", "hypotheses", cfg.get("hypotheses", "doubt"))
     via = None  # a point cloud's spectral start: which of its maps (cloud_spectral_start)
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         more = {f"{TURN}{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
@@ -213,11 +214,7 @@ _BASES: dict = {}  # the template's Laplacian basis, computed once per process
 
 def spectral_points(cfg: dict) -> str:
     """cfg["spectral_points"], checked: "poisson" or "least_distorted"."""
-    how = cfg.get("spectral_points", "poisson")
-    if how not in ("poisson", "least_distorted"):
-        raise GencorresError(f"[stage2] spectral_points = {how!r}: choose 'poisson' or "
-                             "'least_distorted'")
-    return how
+    return choice("stage2", "spectral_points", cfg.get("spectral_points", "poisson"))
 
 
 def _template_basis(V, F, k: int):
@@ -528,19 +525,13 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
     shape = read_shape(entry["source"], entry["name"])
     if shape.F is not None:
         V, F = norm.to_unit(shape.V), shape.F
-        holes = cfg.get("template_holes", "close")
-        if holes not in ("close", "keep"):
-            raise GencorresError(f"[stage2] template_holes = {holes!r}: choose 'close' or "
-                                 "'keep'")
+        holes = choice("stage2", "template_holes", cfg.get("template_holes", "close"))
         if holes == "close" and rim_of(len(V), F).any():
             closed = closed_surface(V, F)  # a template with holes gives every fit its holes
             if closed is not None:
                 return closed, handles_and_holes(*closed)
         return (V, F), handles_and_holes(V, F)
-    how = cfg.get("template_from_points", "poisson")
-    if how not in ("poisson", "generator"):
-        raise GencorresError(f"[stage2] template_from_points = {how!r}: choose "
-                             "'poisson' or 'generator'")
+    how = choice("stage2", "template_from_points", cfg.get("template_from_points", "poisson"))
     mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
         z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
     if mesh is None:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from gencorres import distributed, progress, training
-from gencorres.errors import GencorresError
+from gencorres.config import choice
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
 from gencorres.io import read_shape, write_map, write_ply
@@ -121,8 +121,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     )
 
     c = cfg["stage3"]
-    if c["codes"] not in ("free", "encoder"):
-        raise GencorresError(f"[stage3] codes = {c['codes']!r}: choose 'free' or 'encoder'")
+    choice("stage3", "codes", c["codes"])
     st = run.stage(3)
     dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
     names, X_init, P, V, F = _inputs(run)

@@ -133,8 +133,17 @@ def solve_reusing(A: sp.csc_matrix, b: np.ndarray, x0: np.ndarray, lu=None,
         x, info = spla.cg(A, b, x0=x0, rtol=rtol, maxiter=maxiter, M=M)
         if info == 0:
             return x, lu
-    lu = spla.splu(A)
+    lu = factorize(A)
     return lu.solve(b), lu
+
+
+def factorize(A: sp.csc_matrix):
+    """SuperLU of the SPD A (N, N) with a symmetric ordering (minimum degree on A^T + A)
+    and pivots kept on the diagonal, as for a Cholesky factor: half the fill of SuperLU's
+    default (COLAMD, an ordering for unsymmetric matrices) on ARAP ICP's systems, so every
+    triangular solve of the CG above costs half (benchmarks/bench_arap.py)."""
+    return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                     options={"SymmetricMode": True})
 
 
 def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,

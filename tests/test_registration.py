@@ -223,6 +223,32 @@ def test_a_reused_factorization_solves_the_next_iterations_system():
     assert lu is not lu0 and np.allclose(x, exact)
 
 
+def test_the_symmetric_factorization_solves_arap_systems_with_less_fill():
+    """arap.factorize (minimum degree on A^T + A, diagonal pivots) solves an ARAP ICP
+    system, Laplacian plus point-to-plane 3x3 blocks, as exactly as a generic solve, with
+    fewer entries in its factors than SuperLU's default ordering."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from gencorres.geometry.mesh import graph_laplacian
+    from gencorres.registration.arap import factorize
+
+    V, F = sphere(resolution=30)
+    n = len(V)
+    rng = np.random.default_rng(1)
+    N = rng.normal(size=(n, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    blocks = 0.1 * np.eye(3) + N[:, :, None] * N[:, None, :]  # (n, 3, 3) data term
+    D = sp.block_diag(list(blocks), format="csc")
+    A = (sp.kron(2.0 * graph_laplacian(n, F), sp.identity(3)) + D).tocsc()
+    b = rng.normal(size=3 * n)
+    lu = factorize(A)
+    exact = spla.spsolve(A, b)
+    assert np.abs(lu.solve(b) - exact).max() < 1e-9 * np.abs(exact).max()
+    default = spla.splu(A)
+    assert lu.L.nnz + lu.U.nnz < default.L.nnz + default.U.nnz
+
+
 def test_a_scan_with_a_hole_pulls_nothing_onto_its_rim():
     """The target: a body-like ellipsoid with its top cap cut away (a scan's hole), and the
     template its whole surface. With the rim left out of the data term the template's dome

@@ -125,3 +125,39 @@ def test_learning_rate_holds_then_decays_to_its_final_fraction():
     assert (lrs[:60] == 1e-3).all()
     assert np.isclose(lrs[-1], 1e-4) and (np.diff(lrs[60:]) < 0).all()
     assert learning_rate({**c, "lr_final": 1.0}, 99) == 1e-3
+
+
+def test_a_scan_with_holes_trains_on_the_surface_through_its_holes():
+    """stage1.sald_target: a sphere with a cap cut off gives SALD distances to a closed
+    surface (``[stage1] holes = "close"``): a query at the hole's centre lies on it, where
+    the open scan ("keep") puts it 0.5 from the rim. A mesh without holes and a point cloud
+    without Poisson are taken as they are."""
+    from gencorres.geometry.mesh import rim
+    from gencorres.models.sampling import mesh_distance
+    from gencorres.stage1 import sald_target
+
+    V, F = sphere(1.0, 40)
+    F_open = F[V[F].mean(1)[:, 2] < 0.85]  # a cap of radius ~0.5 cut off at the top
+    q = np.array([[0.0, 0.0, 0.98]])  # near the missing cap's centre
+    W, G, N = sald_target(V, F_open, None)
+    assert N is None and not rim(len(W), G).any()
+    assert mesh_distance(W, G, q)[0][0] < 0.05
+    W, G, _ = sald_target(V, F_open, None, close_holes=False)
+    assert G is F_open and mesh_distance(W, G, q)[0][0] > 0.4
+    W, G, _ = sald_target(V, F, None)
+    assert W is V and G is F  # nothing to close
+    P = V + 0.0
+    assert sald_target(P, None, V, on_poisson=False)[0] is P
+
+
+def test_a_bad_holes_value_is_refused_before_any_work(ellipsoids, tmp_path):
+    """A value outside a key's words (config.CHOICES) is refused when the configuration is
+    read, naming the file: before the alignment and stage I, not after them."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[stage1]\nholes = "fill"\n')
+    res = CliRunner().invoke(cli, ["implicit", str(ellipsoids), "--out", str(tmp_path / "r"),
+                                   "--profile", "tiny", "--config", str(bad)])
+    msg = str(res.exception)  # the file, the key, the words it takes
+    assert res.exit_code != 0
+    assert "bad.toml: [stage1] holes = 'fill': choose 'close' or 'keep'" in msg
+    assert not (tmp_path / "r" / "inputs.json").exists()  # refused before the alignment
