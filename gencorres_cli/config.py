@@ -68,10 +68,11 @@ _STAGE1_QUICK = {
     # regularizers on, the generator trained on the points lay 0.02 outside 25-50 % of
     # the body (meshes 1-6 %; Poisson 5-22 %): docs/benchmarks.md, "Stage I on clouds"
     "points_target": "poisson",
-    # a scan with holes (or a missing hand or foot): SALD distances to the open scan as it
-    # is ("keep") or to the watertight surface through it ("close":
-    # models/meshing.closed_surface, as stage II's template)
-    "holes": "keep",
+    # a scan with holes (or a missing hand or foot): SALD distances to the watertight
+    # surface through it ("close": models/meshing.closed_surface, as stage II's template;
+    # on hard12's holed scans over two seeds the generator's maps 6.45 against 7.37) or to
+    # the open scan as it is ("keep"): docs/benchmarks.md, "Stage I on scans with holes"
+    "holes": "close",
     "seed": 0,
     "threads": 0,  # torch CPU threads; 0 = torch's default (all cores)
 }

@@ -69,7 +69,7 @@ def ensure_samples(run: Run, c: dict) -> dict:
     in stage1/samples/."""
     folder = run.stage(1) / "samples"
     on_poisson = choice("stage1", "points_target", c.get("points_target", "poisson")) == "poisson"
-    close_holes = choice("stage1", "holes", c.get("holes", "keep")) == "close"
+    close_holes = choice("stage1", "holes", c.get("holes", "close")) == "close"
     names = run.training_names()
     todo = [n for n in names if not (folder / f"{n}.npz").is_file()]
     if todo and distributed.is_main():

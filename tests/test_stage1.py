@@ -139,6 +139,9 @@ def test_a_scan_with_holes_trains_on_the_surface_through_its_holes():
     V, F = sphere(1.0, 40)
     F_open = F[V[F].mean(1)[:, 2] < 0.85]  # a cap of radius ~0.5 cut off at the top
     q = np.array([[0.0, 0.0, 0.98]])  # near the missing cap's centre
+    from gencorres import config
+
+    assert config.resolve("quick")["stage1"]["holes"] == "close"  # the default
     W, G, N = sald_target(V, F_open, None)
     assert N is None and not rim(len(W), G).any()
     assert mesh_distance(W, G, q)[0][0] < 0.05
