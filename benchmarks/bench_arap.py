@@ -50,6 +50,7 @@ def main():
     N_B = vertex_normals(B["V"], B["F"])
     scale = np.sqrt(surface_area(B["V"], B["F"]))
     fill = {}
+    new = arap.factorize
 
     def colamd(M):
         lu = spla.splu(M)
@@ -61,7 +62,6 @@ def main():
         fill.setdefault("symmetric", lu.L.nnz + lu.U.nnz)
         return lu
 
-    new = arap.factorize
     results = {}
     for label, factor in (("colamd (before)", colamd), ("symmetric (now)", symmetric)):
         arap.factorize = factor

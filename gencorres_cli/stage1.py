@@ -12,7 +12,6 @@ import torch
 from gencorres import distributed, progress
 from gencorres.config import choice
 from gencorres.fsutil import write_json, write_npz
-from gencorres.geometry.mesh import rim
 from gencorres.geometry.nearest import chamfer
 from gencorres.models.implicit import ImplicitVAE, latent_regularizer, sald_loss
 from gencorres.models.meshing import closed_surface, cloud_mesh, extract_surface
@@ -52,13 +51,14 @@ def sald_target(V: np.ndarray, F: np.ndarray | None, N: np.ndarray | None,
     (models/meshing.closed_surface, the same as stage II's template: the distances across a
     hole are to its cap, as on the shapes that have skin there, not to the hole's rim);
     anything else, or where Poisson gives nothing, as it is.
-    V (v, 3), F (m, 3) or None, N (v, 3) or None -> (V, F, N), N None for a new mesh."""
+    V (v, 3), F (m, 3) or None, N (v, 3) or None -> (V, F, N), N None for a mesh made here
+    or passed through closed_surface (sald_samples takes a mesh's face normals)."""
     if F is None and on_poisson:
         mesh = cloud_mesh(V, N)
         if mesh is not None:
             return (*mesh, None)
-    elif F is not None and close_holes and rim(len(V), F).any():
-        closed = closed_surface(V, F)
+    elif F is not None and close_holes:
+        closed = closed_surface(V, F)  # the mesh itself where it has no rim
         if closed is not None:
             return (*closed, None)
     return V, F, N

@@ -518,18 +518,16 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
     import torch
 
     from gencorres.geometry.mesh import handles_and_holes
-    from gencorres.geometry.mesh import rim as rim_of
     from gencorres.models.meshing import closed_surface, extract_surface
     from gencorres.models.regularizers import decoder_as_numpy
 
     shape = read_shape(entry["source"], entry["name"])
     if shape.F is not None:
         V, F = norm.to_unit(shape.V), shape.F
-        holes = choice("stage2", "template_holes", cfg.get("template_holes", "close"))
-        if holes == "close" and rim_of(len(V), F).any():
+        if choice("stage2", "template_holes", cfg.get("template_holes", "close")) == "close":
             closed = closed_surface(V, F)  # a template with holes gives every fit its holes
             if closed is not None:
-                return closed, handles_and_holes(*closed)
+                V, F = closed
         return (V, F), handles_and_holes(V, F)
     how = choice("stage2", "template_from_points", cfg.get("template_from_points", "poisson"))
     mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(

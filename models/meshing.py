@@ -306,10 +306,13 @@ def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int 
     surface through their rims, a missing hand or foot by a cap on its stump; elsewhere
     the result lies on the mesh. (The samples are denser than the vertices so that the
     octree is fine enough not to round the surface off; at 6 per vertex Poisson grew
-    handles on 5 of hard12's 12 holed scans, at 3 on 3.) -> (V (w, 3), F (k, 3)), or None
-    where Poisson gives nothing."""
+    handles on 5 of hard12's 12 holed scans, at 3 on 3.) A mesh without a rim is returned
+    as it is (the same arrays). -> (V (w, 3), F (k, 3)), or None where Poisson gives
+    nothing."""
     from gencorres.models.sampling import sample_mesh_surface
 
+    if not rim(len(V), F).any():
+        return V, F
     P, N = sample_mesh_surface(V, F, per_vertex * len(V), np.random.default_rng(seed))
     mesh = poisson(P, N)
     if mesh is not None and rim(len(mesh[0]), mesh[1]).any():

@@ -229,3 +229,5 @@ def test_a_scan_with_holes_gets_a_closed_surface_on_it():
     r = np.linalg.norm(W, axis=1)
     assert np.abs(r - 1.0).max() < 0.05  # the smoothest surface through the rims
     assert W[:, 2].max() > 0.9  # the cap is closed over, not left open
+    W, G = closed_surface(V, F)  # nothing to close: the mesh itself
+    assert W is V and G is F
