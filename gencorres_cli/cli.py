@@ -204,8 +204,12 @@ def inspect(scans):
 @click.option("--samples", type=click.IntRange(10), default=5000, show_default=True,
               help="Template points with ground truth (fewer: a faster `eval`, which "
                    "computes one geodesic row per sampled vertex).")
+@click.option("--people", type=click.IntRange(0), default=0, show_default=True,
+              help="0: every shape its own body in its own pose. K: K people who each take "
+                   "the same N/K poses, as in FAUST (shapes 0..N/K-1 are person 0), so an "
+                   "unusual pose comes once per person.")
 @click.option("--force", is_flag=True, help="Replace an earlier, different synthetic set.")
-def synth(out, n, seed, points, noise, vertices, samples, poses, force):
+def synth(out, n, seed, points, noise, vertices, samples, poses, people, force):
     """Make a deformable-human collection with ground truth, offline, from `anny`.
 
     Writes the FAUST_r layout: OUT/off/NAME.off, OUT/corres/NAME.vts (1-based vertex per
@@ -217,7 +221,7 @@ def synth(out, n, seed, points, noise, vertices, samples, poses, force):
     from gencorres.synth import prepare_dir, synthesize
 
     resolved = {"n": n, "seed": seed, "points": points, "target_vertices": vertices,
-                "poses": poses, "template_samples": samples,
+                "poses": poses, "template_samples": samples, "people": people,
                 "noise_m": noise if noise is not None else (0.003 if points else 0.0)}
     if prepare_dir(out, force, resolved) == "same":
         echo(f"{out} already holds this synthetic set ({plural(n, 'shape')}, seed {seed}); "
@@ -232,7 +236,7 @@ def synth(out, n, seed, points, noise, vertices, samples, poses, force):
 
     try:
         meta = synthesize(out, n, seed, points=points, noise=noise, target_vertices=vertices,
-                          progress=step, poses=poses, samples=samples)
+                          progress=step, poses=poses, samples=samples, people=people)
     finally:
         for b in bars:
             b.close()

@@ -270,11 +270,24 @@ def body_rotation(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, dict
 
 # ----------------------------------------------------------------------------- one shape
 
+def person_and_pose(index: int, n: int, people: int) -> tuple[int, int]:
+    """(person, pose) of shape ``index`` of ``n`` in a set of ``people`` people who each
+    take the same poses, FAUST's layout: shapes 0 .. n/people - 1 are person 0 in poses
+    0, 1, ...; the next block person 1 in the same poses (a last person may have fewer)."""
+    per = -(-n // people)  # poses per person (ceil)
+    return index // per, index % per
+
+
 def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 5000,
-               points: bool = False, noise: float = 0.0, poses: str = "mild") -> dict:
+               points: bool = False, noise: float = 0.0, poses: str = "mild",
+               person: int | None = None, pose: int | None = None) -> dict:
     """One random body: returns arrays and the parameters that made it. ``poses``: "mild"
     (POSE_KINDS, headings within 20 degrees) or "hard" (HARD_KINDS, builds from slim to
-    heavy, any heading)."""
+    heavy, any heading). ``person`` and ``pose`` (``synthesize(people=...)``): the body
+    and the joint angles are drawn from those numbers instead of the shape's, so shapes of
+    one person share a body and shapes of one pose number share the joint angles; the
+    heading, placement and re-meshing stay the shape's own. Pose numbers take the kinds
+    in order, so 10 hard poses are each hard kind once."""
     import fast_simplification
 
     kinds, probs = pose_set(poses)
@@ -283,6 +296,14 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
     phenotype = {k: _u(rng, lo, hi) for k, (lo, hi) in ranges.items()}
     kind = str(rng.choice(kinds, p=probs))
     angles = sample_pose(rng, kind)
+    if person is not None:  # (the draws above keep the shape's own stream where it was)
+        r = np.random.default_rng([seed, 1_000_003, person])
+        phenotype = {k: _u(r, lo, hi) for k, (lo, hi) in ranges.items()}
+    if pose is not None:
+        # the pose numbers go through the kinds in order (a set of 10 hard poses takes
+        # each hard kind once), their angles drawn from the number
+        kind = kinds[pose % len(kinds)]
+        angles = sample_pose(np.random.default_rng([seed, 2_000_003, pose]), kind)
     if poses == "mild":  # the mild sets as they always were (same seeds, same bodies)
         yaw = _u(rng, -20, 20)
         c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -330,6 +351,8 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
                    "joint_angles_deg": {k: [round(x, 4) for x in v] for k, v in angles.items()},
                    **turn, "translation_m": [round(float(t), 6) for t in shift],
                    "rest_height_m": round(height, 6), "vertices": int(len(P_new)),
+                   **({"person": int(person)} if person is not None else {}),
+                   **({"pose": int(pose)} if pose is not None else {}),
                    "faces": int(len(F_new))},
     }
     if points:
@@ -341,12 +364,19 @@ def make_shape(body: BodyModel, seed: int, index: int, target_vertices: int = 50
 
 def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
                noise: float | None = None, target_vertices: int = 5000,
-               progress=None, poses: str = "mild", samples: int = N_TEMPLATE_SAMPLES) -> dict:
+               progress=None, poses: str = "mild", samples: int = N_TEMPLATE_SAMPLES,
+               people: int = 0) -> dict:
     """Write a collection of ``n`` bodies to ``out_dir``; returns the meta dictionary.
     ``samples``: template points with ground truth (farthest-point samples of the body
-    surface; the evaluator computes one geodesic row per sampled vertex)."""
+    surface; the evaluator computes one geodesic row per sampled vertex). ``people``: 0,
+    every shape its own body in its own pose; K > 0, K people who each take the same
+    n / K poses (``person_and_pose``), as in FAUST and in real users' collections, where
+    one unusual pose appears once per person."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
+    if people < 0 or people > n:
+        raise GencorresError(f"--people {people}: give 0 (every shape its own body) or a "
+                             f"number of people from 1 to --n ({n})")
     if samples < 10:
         raise GencorresError("--samples must be at least 10")
     pose_set(poses)  # refused before the body model loads
@@ -362,6 +392,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
         "generator": f"gencorres {__version__} synth",
         "body_model": f"anny {body.anny_version}",
         "units": "metres", "up_axis": "z", "seed": seed, "n": n, "poses": poses,
+        **({"people": people} if people else {}),
         "inputs": "points/" if points else "off/",
         "points": points, "noise_m": noise, "target_vertices": target_vertices,
         "template_samples": int(len(body.samples)),
@@ -371,7 +402,8 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     t1 = time.perf_counter()
     for i in range(n):
         name = f"anny_{i:03d}"
-        shape = make_shape(body, seed, i, target_vertices, points, noise, poses)
+        who = person_and_pose(i, n, people) if people else (None, None)
+        shape = make_shape(body, seed, i, target_vertices, points, noise, poses, *who)
         write_off(out / "off" / f"{name}.off", shape["V"], shape["F"])
         if points:
             write_ply(out / "points" / f"{name}.ply", shape["points"], None, shape["normals"])
@@ -387,7 +419,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
 
 def prepare_dir(out, force: bool, options: dict) -> str:
     """Get ``out`` ready for a synthetic set made with ``options`` (n, seed, points,
-    noise_m, target_vertices, poses, template_samples): "new" (empty or missing),
+    noise_m, target_vertices, poses, template_samples, people): "new" (empty or missing),
     "replaced" (an earlier set removed, with ``force``), or "same" (a finished set with
     these very options is already there and is kept). Any other content is refused, never
     deleted."""
@@ -414,6 +446,7 @@ def prepare_dir(out, force: bool, options: dict) -> str:
                              "folder")
     old.setdefault("poses", "mild")  # sets made before --poses existed
     old.setdefault("template_samples", N_TEMPLATE_SAMPLES)
+    old.setdefault("people", 0)  # sets made before --people existed
     if all(old.get(k) == v for k, v in options.items()) and not force:
         return "same"
     if not force:

@@ -115,3 +115,32 @@ def test_hard_poses_are_hard_and_old_sets_read_as_mild(tmp_path):
     assert prepare_dir(tmp_path / "hard", False, dict(opts, poses="mild")) == "same"
     with pytest.raises(GencorresError, match="another synthetic set"):
         prepare_dir(tmp_path / "hard", False, dict(opts, poses="hard"))
+
+
+def test_people_take_the_same_poses_in_their_own_bodies(tmp_path):
+    """``people=K`` (FAUST's layout): shapes 0..n/K-1 are one body in poses 0, 1, ...; the
+    next block another body in the same joint angles; the poses go through the kinds in
+    order; headings and re-meshing stay each shape's own. Too many people is refused."""
+    from gencorres.synth import HARD_KINDS
+
+    meta = synthesize(tmp_path / "people", 6, seed=4, poses="hard", target_vertices=1500,
+                      samples=200, people=2)
+    s = [meta["shapes"][f"anny_{i:03d}"] for i in range(6)]
+    assert [(x["person"], x["pose"]) for x in s] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1),
+                                                      (1, 2)]
+    assert [x["pose_kind"] for x in s] == list(HARD_KINDS[:3]) * 2
+    for i in range(3):
+        same_person, other = s[0], s[3 + i]
+        assert s[i]["phenotype"] == same_person["phenotype"]  # one body per person
+        assert other["phenotype"] != same_person["phenotype"]
+        assert s[i]["joint_angles_deg"] == other["joint_angles_deg"]  # one pose per number
+        assert s[i]["yaw_deg"] != other["yaw_deg"]  # each shape its own heading
+    assert s[0]["joint_angles_deg"] != s[1]["joint_angles_deg"]
+    assert s[0]["rest_height_m"] == s[2]["rest_height_m"] != s[3]["rest_height_m"]
+    # the same body in the same pose twice would be the same surface: the two people's
+    # shapes of one pose are not (their vertex counts differ from the re-meshing anyway)
+    A = read_shape(tmp_path / "people" / "off" / "anny_000.off").V
+    B = read_shape(tmp_path / "people" / "off" / "anny_003.off").V
+    assert abs(np.ptp(A, 0).max() - np.ptp(B, 0).max()) > 1e-3
+    with pytest.raises(GencorresError, match="--people 7"):
+        synthesize(tmp_path / "x", 6, people=7)
