@@ -223,7 +223,12 @@ _MAPS = {
     # is the fallback where 5 lands on the mirror-image map (registration/spectral.py)
     "k_init": "5,15",
     "k_fine": 20,  # steps of 1 up to here, then of `step`
-    "k_final": 100,  # the last basis size
+    # the last basis size. 150 rather than 100: on hard poses ZoomOut's own fixed point
+    # (started from the truth) is 1.91 against 2.10, and `eval` on hard12's meshes gives
+    # 1.98 against 2.13 all pairs, on the merged-limb scans 2.70 against 2.83 without the
+    # named body; 200 gains no more (docs/benchmarks.md, "The refinement's final basis
+    # size"). The cost: benchmarks/bench_refine.py
+    "k_final": 150,
     "step": 5,
     "check": True,  # choose between the candidates and the generator's map by geodesics
     # a map from scratch (WKS functional map + ZoomOut; registration/spectral.from_scratch)

@@ -140,12 +140,17 @@ def pointwise(A: Basis, B: Basis, C: np.ndarray) -> np.ndarray:
     return nearest(A.Phi[:, :k], B.Phi[:, :k] @ C.T)
 
 
-def schedule(k_init: int = 5, k_fine: int = 20, k_final: int = 100, step: int = 5) -> list:
+def schedule(k_init: int = 5, k_fine: int = 20, k_final: int = 100, step: int = 5,
+             wide_from: int = 100) -> list:
     """Basis sizes of the ZoomOut iterations: steps of 1 from ``k_init`` to ``k_fine``, then
-    of ``step`` up to ``k_final`` (which is always the last)."""
-    ks = list(range(k_init, min(k_fine, k_final))) + list(range(min(k_fine, k_final),
-                                                                 k_final, step))
-    return ks + [k_final]
+    of ``step`` up to ``wide_from``, then of 2 ``step`` up to ``k_final`` (which is always
+    the last; up to ``k_final`` = 100 the same as before the wider steps). The wider steps at the top cost a third less time than ``step`` all the way
+    to 150 and end on maps as accurate (three hard pairs: 1.85 / 1.82 against 1.85 / 1.83
+    x100; docs/benchmarks.md, "The refinement's final basis size")."""
+    k_fine = min(k_fine, k_final)
+    wide = min(max(wide_from, k_fine), k_final)
+    return (list(range(k_init, k_fine)) + list(range(k_fine, wide, step))
+            + list(range(wide, k_final, 2 * step)) + [k_final])
 
 
 def zoomout(A: Basis, B: Basis, Pi, ks: list | None = None) -> np.ndarray:

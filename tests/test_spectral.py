@@ -100,6 +100,10 @@ def test_zoomout_recovers_an_isometry_from_a_corrupted_map():
 def test_schedule():
     assert spectral.schedule(5, 8, 20, 5) == [5, 6, 7, 8, 13, 18, 20]
     assert spectral.schedule(5, 20, 10, 5)[-1] == 10
+    # steps of 5 up to 100 (as before the wider steps), of 10 above
+    assert spectral.schedule(5, 20, 100, 5)[-3:] == [90, 95, 100]
+    assert spectral.schedule(5, 20, 150, 5)[-8:] == [90, 95, 100, 110, 120, 130, 140, 150]
+    assert spectral.schedule(20, 20, 145, 5)[-3:] == [130, 140, 145]
 
 
 def test_choose_keeps_a_repair_and_not_the_mirror_map():
