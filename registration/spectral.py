@@ -144,9 +144,10 @@ def schedule(k_init: int = 5, k_fine: int = 20, k_final: int = 100, step: int = 
              wide_from: int = 100) -> list:
     """Basis sizes of the ZoomOut iterations: steps of 1 from ``k_init`` to ``k_fine``, then
     of ``step`` up to ``wide_from``, then of 2 ``step`` up to ``k_final`` (which is always
-    the last; up to ``k_final`` = 100 the same as before the wider steps). The wider steps at the top cost a third less time than ``step`` all the way
-    to 150 and end on maps as accurate (three hard pairs: 1.85 / 1.82 against 1.85 / 1.83
-    x100; docs/benchmarks.md, "The refinement's final basis size")."""
+    the last; up to ``k_final`` = 100 the same as before the wider steps). The wider steps
+    at the top cost a third less time than ``step`` all the way to 150 and end on maps as
+    accurate (three hard pairs: 1.85 / 1.82 against 1.85 / 1.83 x100; docs/benchmarks.md,
+    "The refinement's final basis size")."""
     k_fine = min(k_fine, k_final)
     wide = min(max(wide_from, k_fine), k_final)
     return (list(range(k_init, k_fine)) + list(range(k_fine, wide, step))
