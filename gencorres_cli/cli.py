@@ -205,9 +205,9 @@ def inspect(scans):
               help="Template points with ground truth (fewer: a faster `eval`, which "
                    "computes one geodesic row per sampled vertex).")
 @click.option("--people", type=click.IntRange(0), default=0, show_default=True,
-              help="0: every shape its own body in its own pose. K: K people who each take "
-                   "the same N/K poses, as in FAUST (shapes 0..N/K-1 are person 0), so an "
-                   "unusual pose comes once per person.")
+              help="0: every shape its own body in its own pose. K (dividing N): K people "
+                   "who each take the same N/K poses, as in FAUST (shapes 0..N/K-1 are "
+                   "person 0), so an unusual pose comes once per person.")
 @click.option("--force", is_flag=True, help="Replace an earlier, different synthetic set.")
 def synth(out, n, seed, points, noise, vertices, samples, poses, people, force):
     """Make a deformable-human collection with ground truth, offline, from `anny`.

@@ -272,9 +272,10 @@ def body_rotation(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, dict
 
 def person_and_pose(index: int, n: int, people: int) -> tuple[int, int]:
     """(person, pose) of shape ``index`` of ``n`` in a set of ``people`` people who each
-    take the same poses, FAUST's layout: shapes 0 .. n/people - 1 are person 0 in poses
-    0, 1, ...; the next block person 1 in the same poses (a last person may have fewer)."""
-    per = -(-n // people)  # poses per person (ceil)
+    take the same n / people poses (n a multiple of people), FAUST's layout: shapes
+    0 .. n/people - 1 are person 0 in poses 0, 1, ...; the next block person 1 in the same
+    poses."""
+    per = n // people  # poses per person
     return index // per, index % per
 
 
@@ -374,9 +375,10 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     one unusual pose appears once per person."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
-    if people < 0 or people > n:
+    if people < 0 or people > n or (people and n % people):
         raise GencorresError(f"--people {people}: give 0 (every shape its own body) or a "
-                             f"number of people from 1 to --n ({n})")
+                             f"number of people that divides --n ({n}), so that each "
+                             "takes the same poses")
     if samples < 10:
         raise GencorresError("--samples must be at least 10")
     pose_set(poses)  # refused before the body model loads

@@ -142,5 +142,6 @@ def test_people_take_the_same_poses_in_their_own_bodies(tmp_path):
     A = read_shape(tmp_path / "people" / "off" / "anny_000.off").V
     B = read_shape(tmp_path / "people" / "off" / "anny_003.off").V
     assert abs(np.ptp(A, 0).max() - np.ptp(B, 0).max()) > 1e-3
-    with pytest.raises(GencorresError, match="--people 7"):
-        synthesize(tmp_path / "x", 6, people=7)
+    for bad in (7, 4):  # more people than shapes; shapes not a multiple of the people
+        with pytest.raises(GencorresError, match=f"--people {bad}"):
+            synthesize(tmp_path / "x", 6, people=bad)
