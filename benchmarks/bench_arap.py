@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +37,7 @@ def main():
 
     import scipy.sparse.linalg as spla
 
+    from benchmarks.timing import best_of
     from gencorres.geometry.mesh import surface_area, vertex_normals
     from gencorres.registration import arap
     from gencorres.synth import BodyModel, make_shape
@@ -65,11 +65,7 @@ def main():
     results = {}
     for label, factor in (("colamd (before)", colamd), ("symmetric (now)", symmetric)):
         arap.factorize = factor
-        best = np.inf
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            res = arap.arap_icp(A["V"], A["F"], B["V"], N_B)
-            best = min(best, time.perf_counter() - t0)
+        best, res = best_of(args.repeat, arap.arap_icp, A["V"], A["F"], B["V"], N_B)
         err = np.linalg.norm(res.V[A["vts"]] - B["V"][B["vts"]], axis=1).mean() / scale
         results[label] = (best, res, err)
     arap.factorize = new

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.timing import best_of  # noqa: E402
 from gencorres.geometry.mesh import scatter_add  # noqa: E402
 from gencorres.registration.spectral import commutator_gram  # noqa: E402
 
@@ -50,16 +50,8 @@ def main():
     rng = np.random.default_rng(0)
     X_A, X_B = rng.normal(size=(2, a.q, a.k, a.k))
 
-    def best(f, *args):
-        times = []
-        for _ in range(a.repeat):
-            t0 = time.perf_counter()
-            out = f(*args)
-            times.append(time.perf_counter() - t0)
-        return min(times), out
-
-    t_new, G = best(commutator_gram, X_A, X_B)
-    t_old, H = best(formed, X_A, X_B)
+    t_new, G = best_of(a.repeat, commutator_gram, X_A, X_B)
+    t_old, H = best_of(a.repeat, formed, X_A, X_B)
     print(f"commutator Gram, k = {a.k}, q = {a.q}: formed R^T R {t_old:.3f} s, expanded "
           f"{t_new:.4f} s, ratio {t_old / t_new:.1f}x; largest difference "
           f"{np.abs(G - H).max():.2e} (of {np.abs(H).max():.2e})")
@@ -73,8 +65,8 @@ def main():
         np.add.at(out, index, values)
         return out
 
-    t_new, S = best(scatter_add, i, outer, n)
-    t_old, S0 = best(add_at, i, outer, n)
+    t_new, S = best_of(a.repeat, scatter_add, i, outer, n)
+    t_old, S0 = best_of(a.repeat, add_at, i, outer, n)
     print(f"scatter_add of {len(i)} (3, 3) blocks into {n} vertices: np.add.at {t_old:.4f} s, "
           f"bincount {t_new:.4f} s, ratio {t_old / t_new:.1f}x; largest difference "
           f"{np.abs(S - S0).max():.2e}")

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,7 @@ def main():
     ap.add_argument("--k", default="100,150", help="final basis sizes to compare")
     args = ap.parse_args()
 
+    from benchmarks.timing import best_of
     from gencorres.eval.protocol import ground_truth_map, score_pairs
     from gencorres.registration import spectral
     from gencorres.synth import BodyModel, make_shape
@@ -57,21 +57,13 @@ def main():
     wrong = rng.random(len(T0)) < 0.2
     T0[wrong] = rng.integers(0, len(B["V"]), int(wrong.sum()))
 
-    def best(f):
-        times, out = [], None
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            out = f()
-            times.append(time.perf_counter() - t0)
-        return min(times), out
-
     maps, rows = {}, []
     for k in (int(x) for x in args.k.split(",")):
-        t_basis, (bA, bB) = best(lambda k=k: (spectral.basis(*meshes["A"], k),
+        t_basis, (bA, bB) = best_of(args.repeat, lambda k=k: (spectral.basis(*meshes["A"], k),
                                               spectral.basis(*meshes["B"], k)))
         ks = [spectral.schedule(k0, 20, k, 5) for k0 in (5, 15)]
-        t_zo, cands = best(lambda bA=bA, bB=bB, ks=ks: [spectral.zoomout(bA, bB, T0, s)
-                                                        for s in ks])
+        t_zo, cands = best_of(args.repeat, lambda bA=bA, bB=bB, ks=ks: [
+            spectral.zoomout(bA, bB, T0, s) for s in ks])
         for j, Tc in enumerate(cands):
             maps[("A", "B", f"k{k}_c{j}")] = Tc
         rows.append((k, t_basis, t_zo))

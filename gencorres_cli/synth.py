@@ -375,7 +375,7 @@ def synthesize(out_dir, n: int, seed: int = 0, points: bool = False,
     one unusual pose appears once per person."""
     if n < 1:
         raise GencorresError("--n must be at least 1")
-    if people < 0 or people > n or (people and n % people):
+    if people < 0 or (people and n % people):  # (more people than shapes: n % people = n)
         raise GencorresError(f"--people {people}: give 0 (every shape its own body) or a "
                              f"number of people that divides --n ({n}), so that each "
                              "takes the same poses")
