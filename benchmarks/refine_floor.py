@@ -14,9 +14,10 @@ and two more. Prints the mean geodesic error x100 per map set and per pair:
     generator, final   the run's maps
     generator_zo_5_100, generator_zo_30_100, generator_zo_50_150   ZoomOut from the
                        generator's map at those basis sizes
-    final_coords_w3    ten ZoomOut steps at k = 100 from the final maps whose
+    final_smooth_w3    ten ZoomOut steps at k = 100 from the final maps whose
                        nearest-neighbour step also matches the map's band-limited image
-                       in B's coordinates (tried, not kept: docs/benchmarks.md)
+                       in B's coordinates (spectral.zoomout_smooth; `eval` applies it at
+                       k_final since 2026-12-21: docs/benchmarks.md)
 
 Measured on the hard set (docs/benchmarks.md, "What sets the final error"): the final maps
 score what ZoomOut from the truth scores, so on meshes the refinement, not the start, sets
@@ -28,21 +29,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-
-
-def with_coords(A, B, U_B, T, w: float = 3.0, k: int = 100, steps: int = 10):
-    """ZoomOut at a fixed k whose nearest-neighbour step matches [Phi_A, w Y] against
-    [Phi_B C^T, w U_B], Y = Phi_A Phi_A^T M_A U_B[T] (n_A, 3): where the map sends A's
-    vertices in B's unit-area coordinates U_B (n_B, 3), band-limited to k."""
-    from gencorres.geometry.nearest import nearest
-    from gencorres.registration import spectral
-
-    k = min(k, A.Phi.shape[1], B.Phi.shape[1])
-    for _ in range(steps):
-        C = spectral.functional_map(A, B, T, k)
-        Y = A.Phi[:, :k] @ A.project(U_B[T])[:k]
-        T = nearest(np.hstack([A.Phi[:, :k], w * Y]), np.hstack([B.Phi[:, :k] @ C.T, w * U_B]))
-    return T
 
 
 def main():
@@ -83,7 +69,7 @@ def main():
             "generator_zo_5_100": spectral.zoomout(B[a], B[b], G, S(5, 20, 100, 5)),
             "generator_zo_30_100": spectral.zoomout(B[a], B[b], G, S(30, 30, 100, 5)),
             "generator_zo_50_150": spectral.zoomout(B[a], B[b], G, S(50, 50, 150, 5)),
-            "final_coords_w3": with_coords(B[a], B[b], U_b, final),
+            "final_smooth_w3": spectral.zoomout_smooth(B[a], B[b], U_b, final, 3.0, 100),
         }
         maps.update({(a, b, tag): m for tag, m in sets.items()})
     err = score_pairs(meshes, gt, maps)

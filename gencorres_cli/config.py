@@ -241,6 +241,14 @@ _MAPS = {
     # the map from scratch for point clouds too, between Poisson meshes of their points;
     # off: on a tiny-profile check it made the maps worse (docs/benchmarks.md)
     "scratch_points": False,
+    # the last step of each pair's refinement (before the consensus): ZoomOut steps at
+    # k_final whose nearest-neighbour step also asks the map to be smooth in space
+    # (registration/spectral.zoomout_smooth), with this weight on the coordinates (0: off).
+    # On the hard set's vertex-only clouds 5.33 -> 4.01 x100 all pairs, clean meshes 1.98
+    # -> 1.96, merged-limb scans 6.61 -> 6.62 (docs/benchmarks.md, "The final maps
+    # smoothed in space")
+    "smooth": 3.0,
+    "smooth_steps": 10,
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,

@@ -150,6 +150,12 @@ class Refiner:
                                  "'auto'")
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
+        self.smooth_w = float(cfg_maps.get("smooth", 0.0))
+        self.smooth_steps = int(cfg_maps.get("smooth_steps", 10))
+        if self.smooth_w < 0 or self.smooth_steps < 1:
+            raise GencorresError(f"[maps] smooth = {self.smooth_w}, smooth_steps = "
+                                 f"{self.smooth_steps}: give a weight of 0 or more (0: off) "
+                                 "and at least one step")
         self.domain = choice("maps", "domain", cfg_maps.get("domain", "input"))
         self.bases: dict = {}
         self.views: dict = {}
@@ -208,6 +214,27 @@ class Refiner:
         except spectral.SpectralError as exc:
             log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
             return T0, {"kept": False, "why": str(exc)}
+        T, info = self._zoomout(key_A, src, key_B, dst, T0, A, B, doubt)
+        if self.smooth_w > 0:
+            # last: the map smoothed in space (registration/spectral.zoomout_smooth), B's
+            # coordinates scaled by its area (a point cloud's: its generated mesh's)
+            from gencorres.geometry.mesh import surface_area
+
+            area = (surface_area(VB, FB) if FB is not None and len(FB)
+                    else surface_area(dst[1], dst[2]))
+            S = spectral.zoomout_smooth(A, B, VB / np.sqrt(area), T, self.smooth_w,
+                                        self.k_max, self.smooth_steps)
+            info["smoothed"] = float((S != T).mean())
+            T = S
+        return T, info
+
+    def _zoomout(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray, A, B,
+                 doubt: bool):
+        """``__call__``'s refinement in the bases A, B (spectral.Basis) of the two shapes:
+        ZoomOut from each start, the choice, the map from scratch where in doubt."""
+        from gencorres.registration import spectral
+
+        VA, FA, VB, FB = src[0], src[3], dst[0], dst[3]
         if not self.check:
             return spectral.zoomout(A, B, T0, self.schedules[0]), {"kept": True,
                                                                    "why": "no check"}
@@ -357,7 +384,7 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "no_counterpart", "why")
+                 "smoothed", "no_counterpart", "why")
 
 
 def refine_csv(done: list[dict]) -> str:

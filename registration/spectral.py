@@ -165,6 +165,37 @@ def zoomout(A: Basis, B: Basis, Pi, ks: list | None = None) -> np.ndarray:
     return T
 
 
+def zoomout_smooth(A: Basis, B: Basis, U_B: np.ndarray, T: np.ndarray, w: float = 3.0,
+                   k: int = 150, steps: int = 10) -> np.ndarray:
+    """ZoomOut steps at one basis size k whose nearest-neighbour step also asks the map to
+    be smooth in space. With C the functional map of T (k x k) and
+
+        Y = Phi_A Phi_A^T M_A U_B[T]      (n_A, 3): where T sends A's vertices, in B's
+                                          coordinates U_B (n_B, 3), band-limited to k on A
+
+    each vertex a of A goes to the vertex b of B nearest in [Phi_B C^T, w U_B] to
+    [Phi_A, w Y] at a: the spectral match of ZoomOut, pulled towards where its neighbours
+    on A are sent. Plain ZoomOut matches each vertex on its own, so a map keeps the
+    scatter that the basis cannot see (on a point cloud, whose Laplacian glues limbs that
+    touch and carries the noise, ZoomOut started from the true maps drifts to 3.2 x100);
+    with the term it stays at 2.5. ``U_B``: B's vertices divided by sqrt(area), so that
+    ``w`` does not depend on the shapes' size. -> (n_A,) int64.
+
+    `eval` applies it to each refined map before the consensus ([maps] smooth): on the
+    hard set's vertex-only clouds 5.33 -> 4.01 x100 all pairs, clean meshes 1.98 -> 1.96,
+    merged-limb scans 6.61 -> 6.62 (docs/benchmarks.md, "The final maps smoothed in
+    space")."""
+    k = min(k, A.Phi.shape[1], B.Phi.shape[1])
+    Phi_A, Phi_B = A.Phi[:, :k], B.Phi[:, :k]  # (n_A, k), (n_B, k)
+    U_B = np.asarray(U_B, dtype=np.float64)
+    T = np.asarray(T)
+    for _ in range(steps):
+        C = functional_map(A, B, T, k)  # (k, k)
+        Y = Phi_A @ A.project(U_B[T])[:k]  # (n_A, 3)
+        T = nearest(np.hstack([Phi_A, w * Y]), np.hstack([Phi_B @ C.T, w * U_B]))
+    return T
+
+
 # ----------------------------------------------------------------------------- maps from scratch
 
 def wks(b: Basis, n_energies: int = 100, sigma_steps: float = 7.0) -> np.ndarray:

@@ -97,6 +97,33 @@ def test_zoomout_recovers_an_isometry_from_a_corrupted_map():
     assert err1 < 0.1 * err0
 
 
+def test_smoothing_in_space_keeps_a_true_map_and_repairs_scattered_vertices():
+    """Known answers on an exact isometry: the true map is a fixed point of
+    ``zoomout_smooth``, and a true map with 20 % of its vertices sent to random places is
+    repaired; the refiner's last step does the same and says how much it moved."""
+    from gencorres.config import PROFILES
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    A, B = spectral.basis(V, F, k=40), spectral.basis(V_B, F_B, k=40)
+    U_B = V_B / np.sqrt(surface_area(V_B, F_B))
+    assert (spectral.zoomout_smooth(A, B, U_B, perm, 3.0, 40) == perm).mean() > 0.99
+    rng = np.random.default_rng(3)
+    T0 = perm.copy()
+    bad = rng.random(len(V)) < 0.2
+    T0[bad] = rng.integers(0, len(V), bad.sum())
+    T1 = spectral.zoomout_smooth(A, B, U_B, T0, 3.0, 40)
+    assert (T1 == perm).mean() > 0.95 > (T0 == perm).mean()
+    src, dst = (V, V, F, F), (V_B, V_B, F_B, F_B)  # (input, generated, faces, input faces)
+    cfg = {**PROFILES["tiny"]["maps"], "check": False}
+    T2, info = Refiner(cfg)("a", src, "b", dst, T0)
+    assert (T2 == perm).mean() > 0.95 and info["smoothed"] >= 0.0
+    _, info = Refiner({**cfg, "smooth": 0.0})("a", src, "b", dst, T0)
+    assert "smoothed" not in info
+
+
 def test_schedule():
     assert spectral.schedule(5, 8, 20, 5) == [5, 6, 7, 8, 13, 18, 20]
     assert spectral.schedule(5, 20, 10, 5)[-1] == 10
@@ -170,6 +197,8 @@ def test_point_clouds_get_a_basis():
     ("k_init", "5,x", "separated by commas"),
     ("k_init", "5,500", "between 2 and k_final"),
     ("domain", "bogus", "domain = 'bogus'"),
+    ("smooth", -1.0, "smooth = -1.0"),
+    ("smooth_steps", 0, "at least one step"),
 ])
 def test_refiner_refuses_bad_settings(key, value, message):
     from gencorres.config import PROFILES
@@ -368,7 +397,8 @@ def test_on_point_clouds_a_later_start_is_tried_only_where_the_first_is_out(monk
             return -1, {"kept": False, "candidate": -1, "distortion_after": 0.1}
         return i, {"kept": True, "candidate": i, "distortion_after": 0.05}
 
-    cfg = {**PROFILES["quick"]["maps"], "k_init": "5,15", "sync": False}
+    cfg = {**PROFILES["quick"]["maps"], "k_init": "5,15", "sync": False,
+           "smooth": 0.0}  # the choice alone
     cloud = (V, V, F, None)
     monkeypatch.setattr(pipeline, "choose_on_points", check)
     T, info = pipeline.Refiner(cfg)("a", (V, V, F, F), "b", cloud, T0)
