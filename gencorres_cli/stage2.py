@@ -81,7 +81,7 @@ def normals_estimated(shape) -> bool:
 
 
 def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
-          waypoints=None, unoriented: bool | None = None):
+          waypoints=None, unoriented: bool | None = None, parent_surface=None):
     """Carry the template (rest V (n,3), F), now at ``start`` (n,3) on the shape of latent z0,
     onto ``target`` (points, normals; its faces ``target_faces``, None for a point cloud),
     trying several hypotheses and keeping the one with the lowest ``hypothesis_score``:
@@ -104,6 +104,10 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
                   cfg["spectral_points"] = "least_distorted", on its points by the least
                   distorted of four maps: ``cloud_spectral_start``), then fitted to the
                   target (skipped where that map reverses orientation)
+
+    ``parent_surface``: (Q (m, 3), QF) the input surface that ``start`` was fitted to (a
+    fallback refit from a passed mesh), in the target's frame: the spectral start then
+    goes through it (:func:`spectral_start_via`) instead of the template's own map.
 
     ``unoriented``: the target's normals were estimated and may flip from patch to patch
     (``arap_icp``'s unoriented gate); default: wherever the target is a point cloud.
@@ -144,13 +148,16 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
     scores, geo = hypothesis_scores(V, F, fits, target, target_faces, cfg, area, rim)
     best = min(scores, key=scores.get)
     mode = choice("stage2", "hypotheses", cfg.get("hypotheses", "doubt"))
-    via = None  # a point cloud's spectral start: which of its maps (cloud_spectral_start)
+    via = None  # the spectral start: a point cloud's map (cloud_spectral_start), or "parent"
     if mode == "always" or (mode == "doubt" and geo[best] > cfg.get("doubt", 0.05)):
         more = {f"{TURN}{k}": arap_icp(V, F, *target, init=X0, schedule=FINAL_SCHEDULE,
                                      rigid=False, unoriented=free, rim=rim)
                 for k, X0 in enumerate(rigid_starts(fits[best].V, target), 1)}
         if cfg.get("spectral", True):
-            if target_faces is not None:
+            if target_faces is not None and parent_surface is not None:
+                X0 = spectral_start_via(*parent_surface, start, target[0], target_faces)
+                via = "parent"
+            elif target_faces is not None:
                 X0 = spectral_start(V, F, target[0], target_faces)
             else:  # a point cloud: through a Poisson mesh of it, or the least distorted map
                 decoded = decode_mesh(model, z1, cfg["grid"], cfg["path_faces"], dev)
@@ -248,6 +255,31 @@ def spectral_start(V, F, P, PF, k: int = 100):
     scratch sends them (:func:`scratch_map`), or None where there is none. -> (n, 3)."""
     T = scratch_map(V, F, P, PF, k)
     return None if T is None else P[T]
+
+
+def spectral_start_via(Q, QF, X, P, PF, k: int = 100):
+    """The template carried onto the mesh (P, PF) through another input (Q (m, 3), QF),
+    its fit X (n, 3) on it and a map from scratch Q -> P: each template vertex placed where
+    that map sends Q's vertex nearest it; None where the map fails or reverses orientation
+    (spectral.orientation below 0.2). A fallback refit's spectral start, so that it does
+    not start again from the template's own map from scratch, which the first pass tried
+    already: on the merged-limb scans that map swapped the legs of a body in a twist
+    (0.142 sqrt(area) from the truth, and every other start of the first pass as wrong),
+    where through a passed input's fit and that input's map from scratch the fit lands
+    0.061 from the truth and scores lowest of all (docs/benchmarks.md, "Stage II's
+    fallback: the spectral start through the parent"). -> (n, 3) or None."""
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.registration import spectral
+
+    try:
+        A, B = spectral.basis(Q, QF, k), spectral.basis(P, PF, k)
+        T = spectral.from_scratch(Q, QF, A, P, PF, B, spectral.schedule(20, 20, k, 5))
+    except spectral.SpectralError as exc:
+        log.info("no spectral start through the parent (%s)", exc)
+        return None
+    if spectral.orientation(QF, P, PF, T) < 0.2:
+        return None
+    return P[T[Nearest(Q)(X)[0]]]
 
 
 def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
@@ -370,12 +402,17 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     W = _W
     names, mu, tmpl = W["names"], W["mu"], W["tmpl"]
     V, F = tmpl["V"], tmpl["F"]
+    parent_surface = None
     if parent is None:
         z0, start = tmpl["z"], V
     else:
         with np.load(W["run"].stage(2) / "fits" / f"{parent}.npz") as f:
             start = f["X"]
         z0 = mu[names.index(parent)]
+        p_entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == parent)
+        p_shape = read_shape(p_entry["source"], parent)
+        if p_shape.F is not None and len(p_shape.F):  # a mesh: its own map from scratch
+            parent_surface = (W["norms"][parent].to_unit(p_shape.V), p_shape.F)
     z1 = mu[names.index(name)]
     waypoints = None
     if W["augmented"]:  # a path through the shape space's other codes, too
@@ -388,7 +425,8 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     shape = read_shape(entry["source"], name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
                                target_of(shape, W["norms"][name]), cfg, shape.F, waypoints,
-                               unoriented=normals_estimated(shape))
+                               unoriented=normals_estimated(shape),
+                               parent_surface=parent_surface if shape.F is not None else None)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,

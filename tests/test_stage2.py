@@ -527,3 +527,19 @@ def test_a_scan_with_holes_as_template_candidate_is_closed(tmp_path):
     with pytest.raises(Exception, match="template_holes = 'fill'"):
         _candidate(entry, None, np.zeros(4), {}, {**cfg, "template_holes": "fill"}, norm,
                    "cpu")
+
+
+def test_a_refit_s_spectral_start_goes_through_its_parent_s_surface():
+    """Known answer: the parent is an asymmetric blob with the template fitted exactly onto
+    it (its own vertices), the target a moved, renumbered copy (an exact isometry): the
+    template lands on its true places through the parent's map from scratch."""
+    from test_spectral import blob, moved_copy
+
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.stage2 import spectral_start_via
+
+    Q, QF = blob(16)
+    P, PF, perm = moved_copy(Q, QF)
+    X0 = spectral_start_via(Q, QF, Q.copy(), P, PF, k=40)
+    err = np.linalg.norm(X0 - P[perm], axis=1)  # (n,) from each vertex's true place
+    assert np.median(err) < 1e-9 and err.mean() < 0.02 * np.sqrt(surface_area(P, PF))
