@@ -156,7 +156,7 @@ def carry(model, dev, V, F, start, z0, z1, target, cfg: dict, target_faces=None,
         if cfg.get("spectral", True):
             if target_faces is not None and parent_surface is not None:
                 X0 = spectral_start_via(*parent_surface, start, target[0], target_faces)
-                via = "parent"
+                via = "parent" if X0 is not None else None
             elif target_faces is not None:
                 X0 = spectral_start(V, F, target[0], target_faces)
             else:  # a point cloud: through a Poisson mesh of it, or the least distorted map
