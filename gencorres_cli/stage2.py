@@ -235,14 +235,17 @@ def _template_basis(V, F, k: int):
     return _BASES[key]
 
 
-def scratch_map(V, F, P, PF, k: int = 100):
+def scratch_map(V, F, P, PF, k: int = 100, template: bool = True):
     """A map from scratch (registration/spectral.from_scratch) from the template (V (n, 3),
-    F) onto the mesh (P, PF), or None where the eigensolver or that map fails, or the map
-    reverses orientation (spectral.orientation below 0.2). -> (n,) int64 or None."""
+    F), or with ``template`` false from another input, onto the mesh (P, PF); None where
+    the eigensolver or that map fails, or the map reverses orientation
+    (spectral.orientation below 0.2). The template's basis is kept for the process's next
+    call. -> (n,) int64 or None."""
     from gencorres.registration import spectral
 
     try:
-        A, B = _template_basis(V, F, k), spectral.basis(P, PF, k)
+        A = _template_basis(V, F, k) if template else spectral.basis(V, F, k)
+        B = spectral.basis(P, PF, k)
         T = spectral.from_scratch(V, F, A, P, PF, B, spectral.schedule(20, 20, k, 5))
     except spectral.SpectralError as exc:
         log.info("no spectral start (%s)", exc)
@@ -261,7 +264,7 @@ def spectral_start_via(Q, QF, X, P, PF, k: int = 100):
     """The template carried onto the mesh (P, PF) through another input (Q (m, 3), QF),
     its fit X (n, 3) on it and a map from scratch Q -> P: each template vertex placed where
     that map sends Q's vertex nearest it; None where the map fails or reverses orientation
-    (spectral.orientation below 0.2). A fallback refit's spectral start, so that it does
+    (:func:`scratch_map`). A fallback refit's spectral start, so that it does
     not start again from the template's own map from scratch, which the first pass tried
     already: on the merged-limb scans that map swapped the legs of a body in a twist
     (0.142 sqrt(area) from the truth, and every other start of the first pass as wrong),
@@ -269,17 +272,9 @@ def spectral_start_via(Q, QF, X, P, PF, k: int = 100):
     0.061 from the truth and scores lowest of all (docs/benchmarks.md, "Stage II's
     fallback: the spectral start through the parent"). -> (n, 3) or None."""
     from gencorres.geometry.nearest import Nearest
-    from gencorres.registration import spectral
 
-    try:
-        A, B = spectral.basis(Q, QF, k), spectral.basis(P, PF, k)
-        T = spectral.from_scratch(Q, QF, A, P, PF, B, spectral.schedule(20, 20, k, 5))
-    except spectral.SpectralError as exc:
-        log.info("no spectral start through the parent (%s)", exc)
-        return None
-    if spectral.orientation(QF, P, PF, T) < 0.2:
-        return None
-    return P[T[Nearest(Q)(X)[0]]]
+    T = scratch_map(Q, QF, P, PF, k, template=False)  # (m,) Q's vertices onto P's
+    return None if T is None else P[T[Nearest(Q)(X)[0]]]
 
 
 def cloud_spectral_start(V, F, P, N, decoded, area: float, k: int = 100,
@@ -426,7 +421,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
                                target_of(shape, W["norms"][name]), cfg, shape.F, waypoints,
                                unoriented=normals_estimated(shape),
-                               parent_surface=parent_surface if shape.F is not None else None)
+                               parent_surface=parent_surface)
     return {"name": name, "parent": parent, "X": res.V, "residual": res.residual,
             "waypoints": 0 if waypoints is None else len(waypoints),
             "coverage": res.coverage, "distortion": res.distortion, "missing": missing,
