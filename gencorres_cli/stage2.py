@@ -578,14 +578,12 @@ def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.
     reconstruction of its own points (finer than the generator's surface, whose Chamfer to
     the inputs is a few % of the height; models/meshing.cloud_mesh: outliers left out),
     with its normals (given, or estimated and signed from outside), or those turned to
-    agree with the generator's surface (VD, FD) at the nearest point, or estimated from
-    fewer neighbours where Poisson cut a part off (``cloud_mesh``'s ``complete``: the
-    template of hard12's cloud run lost a hand, and its maps from scratch onto the true
-    meshes lay 0.189 sqrt(area) from the truth, 0.066 with the hand). The generator's
-    surface itself where Poisson gives nothing. -> (V, F)."""
+    agree with the generator's surface (VD, FD) at the nearest point, whichever Poisson
+    mesh stays on the points. The generator's surface itself where Poisson gives nothing.
+    -> (V, F)."""
     from gencorres.models.meshing import cloud_mesh
 
-    mesh = cloud_mesh(P, N, toward=(VD, FD), complete=True)
+    mesh = cloud_mesh(P, N, toward=(VD, FD))
     if mesh is None:
         log.warning("template: Poisson reconstruction of the point cloud gave no surface; "
                     "using the generator's")

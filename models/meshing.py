@@ -268,8 +268,7 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
 RETRY_NEIGHBOURS = (10, 14, 8)
 
 
-def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
-               complete: bool = False):
+def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     """The mesh a raw point cloud P (p, 3) stands for: screened Poisson (:func:`poisson`)
     through its :func:`inliers`, with its normals N (given, or estimated and signed from
     outside: io.estimate_normals). Where ``toward`` (a mesh (V, F) near the points,
@@ -281,19 +280,17 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
     docs/benchmarks.md, "Point clouds: the template grew sheets".)
 
     Poisson keeps its largest piece, and a few normals signed the wrong way where a part
-    joins the body (a wrist, a shoulder) cut the part off: with normals from 30 neighbours
-    signed from outside, the largest piece left a hand (9-12 % of the points) or both arms
-    (28 %) off on 10 of hard12's 12 vertex clouds; their true normals leave nothing off.
-    With ``complete`` (stage II's meshes of clouds: the template, the spectral starts),
-    where the mesh leaves more than 0.5 % of the points farther than 10 spacings from it
-    (:func:`points_left_off`), normals estimated from ``RETRY_NEIGHBOURS`` neighbours are
-    tried too: a cut moves with them, and on 7 of those 10 clouds one leaves nothing off.
-    Of the meshes tried, the one that leaves the fewest points off wins; among those that
-    leave none (or as many), the one that stays on the points (:func:`off_points`: a patch
-    of normals signed the wrong way grows a sheet where there are no points). Not by
-    default: the alignment, which places clouds by maps from scratch between such meshes,
-    placed two clouds 109 and 163 degrees off with it (docs/benchmarks.md, "Point clouds:
-    the Poisson mesh that leaves no hand off"). -> (V, F), or None where Poisson gives
+    joins the body (a wrist, a shoulder) cut the part off: on hard12's vertex clouds the
+    largest piece left a hand (9-12 % of the points) or both arms (28 %) off in 9 of 12
+    bodies, with the normals estimated from 30 neighbours, from the outside; their true
+    normals left nothing off. Where the mesh leaves more than 0.5 % of the points farther
+    than 10 spacings from it (:func:`points_left_off`), normals re-estimated from
+    ``RETRY_NEIGHBOURS`` neighbours are tried too, which cut elsewhere or not at all (8,
+    10 or 14 neighbours left nothing off on 7 of those 9; docs/benchmarks.md, "Point
+    clouds: the Poisson mesh left a hand off"). Of all the meshes tried the one that leaves
+    the fewest points off wins; among those that leave none (or equally many), the one that
+    stays on the points (:func:`off_points`: a patch of normals signed the wrong way grows
+    a sheet of surface where there are no points). -> (V, F), or None where Poisson gives
     nothing."""
     from gencorres.io import estimate_normals
 
@@ -316,7 +313,7 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None,
                 tried.append(((left if left > 0.005 else 0.0, off_points(mesh, P)), mesh))
 
     attempt(N)
-    if complete and (not tried or min(key for key, _ in tried)[0] > 0):
+    if not tried or min(key for key, _ in tried)[0] > 0:
         for k in RETRY_NEIGHBOURS:
             if k < len(P):
                 attempt(estimate_normals(P, k))

@@ -237,8 +237,8 @@ def test_a_point_clouds_mesh_keeps_a_part_that_wrong_normals_cut_off():
     """Two balls joined by a neck, sampled as a cloud: with the normals of the neck's middle
     signed the wrong way, Poisson's largest piece is one ball and leaves the other's points
     off (a hand cut off at the wrist on anny's vertex clouds). models/meshing.cloud_mesh
-    with ``complete`` sees the points left off and tries normals estimated from the points
-    themselves: its mesh leaves none off and has the shape's topology."""
+    sees the points left off and tries normals estimated from the points themselves: its
+    mesh leaves none off and has the shape's topology."""
     from gencorres.geometry.mesh import handles_and_holes
     from gencorres.models.meshing import cloud_mesh, points_left_off, poisson
 
@@ -264,7 +264,6 @@ def test_a_point_clouds_mesh_keeps_a_part_that_wrong_normals_cut_off():
     wrong = N * np.where((P[:, 0] > 0) & (P[:, 0] < 0.4), -1.0, 1.0)[:, None]
     assert points_left_off(poisson(P, N), P) == 0.0
     assert points_left_off(poisson(P, wrong), P) > 0.3  # one ball is not in the mesh
-    assert points_left_off(cloud_mesh(P, wrong), P) > 0.3  # by default as Poisson gives it
-    V, F = cloud_mesh(P, wrong, complete=True)
+    V, F = cloud_mesh(P, wrong)
     assert points_left_off((V, F), P) == 0.0
     assert handles_and_holes(V, F) == (0, 0)
