@@ -264,87 +264,39 @@ def poisson(P: np.ndarray, N: np.ndarray, depth: int | None = None, trim: float 
     return V, F
 
 
-# the plane fits' sizes (neighbours) cloud_mesh also tries where a mesh leaves points off
-RETRY_NEIGHBOURS = (10, 14, 8)
-
-
 def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     """The mesh a raw point cloud P (p, 3) stands for: screened Poisson (:func:`poisson`)
     through its :func:`inliers`, with its normals N (given, or estimated and signed from
     outside: io.estimate_normals). Where ``toward`` (a mesh (V, F) near the points,
     consistently oriented: the generator's surface) is given, the normals are also turned
-    to agree with that mesh's at the nearest point. (Turned toward the generator's surface
-    always, as before, the template of a cloud run had 1.6-1.8x the body's area with
-    25-47 % of its vertices off the body, because a generator trained on clouds lies 3 % of
-    the height off half of the body; signed from outside, 0.84-0.90 and 1-9 %:
-    docs/benchmarks.md, "Point clouds: the template grew sheets".)
-
-    Poisson keeps its largest piece, and a few normals signed the wrong way where a part
-    joins the body (a wrist, a shoulder) cut the part off: on hard12's vertex clouds the
-    largest piece left a hand (9-12 % of the points) or both arms (28 %) off in 9 of 12
-    bodies, with the normals estimated from 30 neighbours, from the outside; their true
-    normals left nothing off. Where the mesh leaves more than 0.5 % of the points farther
-    than 10 spacings from it (:func:`points_left_off`), normals re-estimated from
-    ``RETRY_NEIGHBOURS`` neighbours are tried too, which cut elsewhere or not at all (8,
-    10 or 14 neighbours left nothing off on 7 of those 9; docs/benchmarks.md, "Point
-    clouds: the Poisson mesh left a hand off"). Of all the meshes tried the one that leaves
-    the fewest points off wins; among those that leave none (or equally many), the one that
-    stays on the points (:func:`off_points`: a patch of normals signed the wrong way grows
-    a sheet of surface where there are no points). -> (V, F), or None where Poisson gives
-    nothing."""
+    to agree with that mesh's at the nearest point, and of the two Poisson meshes the one
+    that stays on the points (:func:`off_points`) is kept: a patch of normals signed the
+    wrong way grows a sheet of surface where there are no points. (Turned toward the
+    generator's surface always, as before, the template of a cloud run had 1.6-1.8x the
+    body's area with 25-47 % of its vertices off the body, because a generator trained on
+    clouds lies 3 % of the height off half of the body; signed from outside, 0.84-0.90
+    and 1-9 %: docs/benchmarks.md, "Point clouds: the template grew sheets".)
+    -> (V, F), or None where Poisson gives nothing."""
+    from gencorres.geometry.mesh import vertex_normals
+    from gencorres.geometry.nearest import Nearest
     from gencorres.io import estimate_normals
 
     P = np.asarray(P, dtype=np.float64)
     N = estimate_normals(P) if N is None else np.asarray(N, dtype=np.float64)
     keep = inliers(P)
     P, N = P[keep], N[keep]
-    tried = []  # ((points left off, off_points), mesh)
-
-    def attempt(normals):
-        variants = [normals]
-        if toward is not None:
-            other = turned(P, normals, *toward)
-            if other is not normals:
-                variants.append(other)
-        for M in variants:
-            mesh = poisson(P, M)
-            if mesh is not None:
-                left = points_left_off(mesh, P)
-                tried.append(((left if left > 0.005 else 0.0, off_points(mesh, P)), mesh))
-
-    attempt(N)
-    if not tried or min(key for key, _ in tried)[0] > 0:
-        for k in RETRY_NEIGHBOURS:
-            if k < len(P):
-                attempt(estimate_normals(P, k))
-            if tried and min(key for key, _ in tried)[0] == 0:
-                break
-    if not tried:
-        return None
-    return min(tried, key=lambda t: t[0])[1]
-
-
-def turned(P: np.ndarray, N: np.ndarray, VD: np.ndarray, FD: np.ndarray) -> np.ndarray:
-    """The normals N (p, 3) of the points P, each turned to agree with the mesh (VD, FD)'s
-    vertex normal nearest it. -> (p, 3), N itself where none turns."""
-    from gencorres.geometry.mesh import vertex_normals
-    from gencorres.geometry.nearest import Nearest
-
-    j, _ = Nearest(VD)(P)
-    turn = np.einsum("ij,ij->i", N, vertex_normals(VD, FD)[j]) < 0  # (p,)
-    return np.where(turn[:, None], -N, N) if turn.any() else N
-
-
-def points_left_off(mesh: tuple, P: np.ndarray, spacings: float = 10.0) -> float:
-    """The share of the points P (p, 3) that a mesh (V (v, 3), F) made from them leaves
-    off: farther than ``spacings`` x their median spacing (distance to the nearest other
-    point) from its every vertex (a part Poisson cut off with its largest piece). -> float
-    in [0, 1]."""
-    from gencorres.geometry.nearest import Nearest
-
-    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
-    spacing = max(float(np.median(d[:, 1])), 1e-12)
-    return float((Nearest(mesh[0])(P)[1] > spacings * spacing).mean())
+    mesh = poisson(P, N)
+    if toward is not None:
+        VD, FD = toward
+        j, _ = Nearest(VD)(P)
+        N_D = vertex_normals(VD, FD)[j]  # (q, 3)
+        turn = np.einsum("ij,ij->i", N, N_D) < 0  # (q,)
+        if turn.any():
+            other = poisson(P, np.where(turn[:, None], -N, N))
+            if mesh is None or (other is not None and
+                                off_points(other, P) < off_points(mesh, P)):
+                mesh = other
+    return mesh
 
 
 def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int = 0):
