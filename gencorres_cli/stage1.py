@@ -64,6 +64,28 @@ def sald_target(V: np.ndarray, F: np.ndarray | None, N: np.ndarray | None,
     return V, F, N
 
 
+LEFT_OFF_WARN = 0.02  # the share of a cloud's points its Poisson mesh may leave off unsaid
+
+
+def left_off(name: str, P: np.ndarray, mesh: tuple) -> float:
+    """The share of a cloud's points P (p, 3) (normalized frame) that its Poisson mesh
+    (stage I's target) leaves off (models/meshing.points_left_off, stray points not
+    counted), with a warning naming the shape where that is more than ``LEFT_OFF_WARN``:
+    stage I then learns the shape without that part (a hand cut off at the wrist by
+    normals signed the wrong way there). -> float."""
+    from gencorres.geometry.points import inliers
+    from gencorres.models.meshing import points_left_off
+
+    share = points_left_off(mesh, P[inliers(P)])
+    if share > LEFT_OFF_WARN:
+        log.warning("%s: the Poisson surface of its points leaves %.0f %% of them off (a "
+                    "part cut off where it joins the body, such as a hand at the wrist, by "
+                    "normals signed the wrong way there); stage I learns the shape without "
+                    "that part. Outward normals in the file (PLY nx ny nz) avoid this",
+                    name, 100 * share)
+    return share
+
+
 def ensure_samples(run: Run, c: dict) -> dict:
     """SALD samples of every input and augmentation shape in the normalized frame, cached
     in stage1/samples/."""
@@ -87,8 +109,11 @@ def ensure_samples(run: Run, c: dict) -> dict:
             if N is not None:
                 N = norms[name].normals_to_unit(N)
             rng = np.random.default_rng([c["seed"], names.index(name)])
+            P = V
             V, F, N = sald_target(V, s.F, N, on_poisson, close_holes)
             data = sald_samples(V, F, N, c["n_surface"], c["n_query"], rng=rng)
+            if s.F is None and F is not None:  # a cloud seen through its Poisson mesh
+                data["left_off"] = np.float32(left_off(name, P, (V, F)))
             data["height"] = np.float32(np.ptp(s.V, axis=0).max())  # input units
             write_npz(folder / f"{name}.npz", **data)
             bar.update(1)
@@ -367,6 +392,8 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epoch
         ch = chamfer(V, P)
         per_shape[n] = {"chamfer": ch, "chamfer_pct_height": 100 * ch / float(
             samples[n]["height"]), "vertices": int(len(V))}
+        if "left_off" in samples[n]:  # a cloud: the share of its points its target left off
+            per_shape[n]["poisson_left_off"] = round(float(samples[n]["left_off"]), 4)
     bar.close()
     vals = [v["chamfer_pct_height"] for v in per_shape.values()]
     report = {"train_seconds": round(train_s, 1), "shapes": len(names),

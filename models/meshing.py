@@ -299,6 +299,21 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     return mesh
 
 
+def points_left_off(mesh: tuple, P: np.ndarray, spacings: float = 10.0) -> float:
+    """The share of the points P (p, 3) that a mesh (V (v, 3), F) made from them leaves
+    off: farther than ``spacings`` x their median spacing (distance to the nearest other
+    point) from its every vertex. Poisson keeps its largest piece, and a few normals
+    signed the wrong way where a part joins the body cut that part off as a piece of its
+    own (on 10 of hard12's 12 vertex clouds a hand at the wrist, 9-12 % of the points, or
+    both arms, 28 %; docs/benchmarks.md, "Point clouds: a Poisson mesh that keeps the
+    hand"). -> float in [0, 1]."""
+    from gencorres.geometry.nearest import Nearest
+
+    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
+    spacing = max(float(np.median(d[:, 1])), 1e-12)
+    return float((Nearest(mesh[0])(P)[1] > spacings * spacing).mean())
+
+
 def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int = 0):
     """A watertight surface through an open mesh (V (v, 3), F): screened Poisson
     (:func:`poisson`, at the depth of the samples' spacing) of ``per_vertex`` x v points

@@ -231,3 +231,48 @@ def test_a_scan_with_holes_gets_a_closed_surface_on_it():
     assert W[:, 2].max() > 0.9  # the cap is closed over, not left open
     W, G = closed_surface(V, F)  # nothing to close: the mesh itself
     assert W is V and G is F
+
+
+def test_a_cloud_whose_poisson_mesh_leaves_a_part_off_is_named():
+    """Two balls joined by a neck, sampled as a cloud: with the normals of the neck's middle
+    signed the wrong way, Poisson's largest piece is one ball (a hand cut off at the wrist on
+    anny's vertex clouds, where stage I then learns the body without it). stage1.left_off
+    gives the share of the points left off and warns with the shape's name; with the true
+    normals nothing is left off and nothing is said."""
+    import logging
+
+    from gencorres.models.meshing import poisson
+    from gencorres.stage1 import left_off
+
+    rng = np.random.default_rng(0)
+
+    def f(X):  # (n, 3) -> (n,) a signed distance to the dumbbell (balls of radius 1 at +-1.6)
+        balls = np.minimum(np.linalg.norm(X - [1.6, 0, 0], axis=1),
+                           np.linalg.norm(X + [1.6, 0, 0], axis=1)) - 1.0
+        neck = np.maximum(np.linalg.norm(X[:, 1:], axis=1) - 0.35, np.abs(X[:, 0]) - 1.6)
+        return np.minimum(balls, neck)
+
+    def grad(X):
+        return np.stack([f(X + 1e-4 * e) - f(X - 1e-4 * e) for e in np.eye(3)], axis=1) / 2e-4
+
+    X = rng.uniform([-2.7, -1.1, -1.1], [2.7, 1.1, 1.1], (160000, 3))
+    X = X[np.abs(f(X)) < 0.05]
+    for _ in range(5):  # onto the surface
+        g = grad(X)
+        X = X - f(X)[:, None] * g / np.maximum((g * g).sum(1, keepdims=True), 1e-12)
+    P = X[rng.choice(len(X), 4000, replace=False)]  # (4000, 3)
+    N = grad(P)
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    wrong = N * np.where((P[:, 0] > 0) & (P[:, 0] < 0.4), -1.0, 1.0)[:, None]
+    log = logging.getLogger("gencorres")
+    said = []
+    handler = logging.Handler()
+    handler.emit = lambda record: said.append(record.getMessage())
+    log.addHandler(handler)
+    try:
+        assert left_off("whole", P, poisson(P, N)) == 0.0
+        assert not said
+        assert left_off("dumbbell", P, poisson(P, wrong)) > 0.3  # one ball is not in it
+    finally:
+        log.removeHandler(handler)
+    assert len(said) == 1 and said[0].startswith("dumbbell: the Poisson surface")
