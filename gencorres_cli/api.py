@@ -212,7 +212,16 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
             for p in ("checkpoint.pt", "done.json", "report.json", "generator.pt"):
                 (run.stage(3) / p).unlink(missing_ok=True)
         distributed.barrier()
-        return stage3.refine(run, cfg, resume=resume, device=device)
+        t = time.perf_counter()
+        report = stage3.refine(run, cfg, resume=resume, device=device)
+        if distributed.is_main():
+            # the run's outputs (RUN/shapes, RUN/maps, RUN/report.json) are this stage III's:
+            # `match`, `eval` and `show` read them, and kept from the last one they would
+            # answer with a generator that is gone
+            old = run.report().get("seconds", {}) if (run.path / "report.json").is_file() else {}
+            pipeline.publish(run, 3, {**old, "stage3": round(time.perf_counter() - t, 1)})
+        distributed.barrier()
+        return report
 
 
 def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None = None,

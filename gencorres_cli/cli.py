@@ -498,7 +498,10 @@ def refine(run_dir, resume, force, device):
     on its latent Jacobian.
 
     Writes RUN/stage3/: hierarchy.npz, checkpoint.pt, loss.csv, generator.pt,
-    shapes/NAME.ply, maps/NAME.txt and report.json (Chamfer to the inputs, stage II vs III)."""
+    shapes/NAME.ply, maps/NAME.txt and report.json (Chamfer to the inputs, stage II vs III),
+    then makes them the run's outputs (RUN/shapes, RUN/maps, RUN/report.json), which
+    `match`, `eval` and `show` read: after `refine --force` with an edited
+    RUN/config.toml they answer with the new generator."""
     from gencorres import api
 
     report = api.refine(run_dir, resume=resume, force=force, device=device)

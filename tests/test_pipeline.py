@@ -419,3 +419,24 @@ def test_partial_auto_marks_maps_onto_a_mesh_with_a_rim_only(tmp_path):
     (tmp_path / "c.toml").write_text('[maps]\npartial = "sometimes"\n')
     with pytest.raises(GencorresError, match=r"c\.toml: \[maps\] partial = 'sometimes'"):
         resolve("tiny", tmp_path / "c.toml")
+
+
+def test_refine_alone_makes_its_generator_the_run_s_outputs(fitted, tmp_path):
+    """`refine RUN --force` after an edit of RUN/config.toml redoes stage III and publishes
+    it: RUN/shapes and RUN/maps are the new stage III's (which `match`, `eval` and `show`
+    read), not the last fit's."""
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    cfg = (run / "config.toml").read_text()
+    assert "refine_epochs = 20" in cfg
+    (run / "config.toml").write_text(cfg.replace("refine_epochs = 20", "refine_epochs = 3"))
+    res = invoke("-q", "refine", run, "--force")
+    assert res.exit_code == 0, res.output
+    name = sorted(p.name for p in (run / "stage3" / "shapes").iterdir())[0]
+    new = (run / "stage3" / "shapes" / name).read_bytes()
+    assert new != (fitted / "shapes" / name).read_bytes()  # another generator
+    assert (run / "shapes" / name).read_bytes() == new
+    stem = name.rsplit(".", 1)[0]
+    assert (run / "maps" / f"{stem}.txt").read_bytes() == (
+        run / "stage3" / "maps" / f"{stem}.txt").read_bytes()
+    assert json.loads((run / "report.json").read_text())["outputs_from"] == "stage3"
