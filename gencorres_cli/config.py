@@ -172,7 +172,10 @@ _STAGE3_QUICK = {
     "lr": 1e-3,
     "latent_lr": 1e-2,
     "lambda_d": 1.0,  # weight of r_d relative to the Chamfer term (see stage3.py)
-    "anchor": 0.0,  # weight of the regression to stage II kept during refinement
+    # weight of the regression to stage II kept during refinement. At 1 the generator's maps
+    # gain (hard12 meshes 2.95 -> 2.69, its clouds 8.97 -> 8.30), the final ones do not
+    # (1.96 -> 1.96, 4.01 -> 4.39; docs/benchmarks.md, "Stage III kept near stage II's fits")
+    "anchor": 0.0,
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code
     # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes
