@@ -309,9 +309,15 @@ def points_left_off(mesh: tuple, P: np.ndarray, spacings: float = 10.0) -> float
     hand"). -> float in [0, 1]."""
     from gencorres.geometry.nearest import Nearest
 
-    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
-    spacing = max(float(np.median(d[:, 1])), 1e-12)
-    return float((Nearest(mesh[0])(P)[1] > spacings * spacing).mean())
+    return float((Nearest(mesh[0])(P)[1] > spacings * median_spacing(P)).mean())
+
+
+def median_spacing(P: np.ndarray) -> float:
+    """The median distance from a point of P (p, 3) to the nearest other point (at least
+    1e-12). -> float."""
+    from gencorres.geometry.nearest import kth_distance
+
+    return max(float(np.median(kth_distance(P, 1))), 1e-12)
 
 
 def closed_surface(V: np.ndarray, F: np.ndarray, per_vertex: int = 3, seed: int = 0):
@@ -346,6 +352,4 @@ def off_points(mesh: tuple, P: np.ndarray) -> float:
     are no points (from normals signed the wrong way) raises it."""
     from gencorres.geometry.nearest import Nearest
 
-    _, d = Nearest(P).knn(P, 2)  # (p, 2), the point itself first
-    spacing = max(float(np.median(d[:, 1])), 1e-12)
-    return float(Nearest(P)(mesh[0])[1].mean()) / spacing
+    return float(Nearest(P)(mesh[0])[1].mean()) / median_spacing(P)
