@@ -128,8 +128,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
             work()
             timings[f"stage{k}"] = round(time.perf_counter() - t, 1)
         if distributed.is_main():
-            old = run.report().get("seconds", {}) if (out / "report.json").is_file() else {}
-            pipeline.publish(run, len(stages), {**old, **timings})
+            pipeline.publish(run, len(stages), timings)
         distributed.barrier()
     return run
 
@@ -218,8 +217,7 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
             # the run's outputs (RUN/shapes, RUN/maps, RUN/report.json) are this stage III's:
             # `match`, `eval` and `show` read them, and kept from the last one they would
             # answer with a generator that is gone
-            old = run.report().get("seconds", {}) if (run.path / "report.json").is_file() else {}
-            pipeline.publish(run, 3, {**old, "stage3": round(time.perf_counter() - t, 1)})
+            pipeline.publish(run, 3, {"stage3": round(time.perf_counter() - t, 1)})
         distributed.barrier()
         return report
 

@@ -44,7 +44,9 @@ STAGE_FILES = ("report.json", "config.toml")
 
 def publish(run: Run, stage: int, timings: dict) -> dict:
     """Copy stage ``stage``'s shapes and maps to RUN/shapes and RUN/maps (each file written
-    to a temporary name and renamed) and write RUN/report.json."""
+    to a temporary name and renamed) and write RUN/report.json, whose seconds per stage
+    are the last report's with ``timings`` (the stages run now) over them."""
+    old = run.report().get("seconds", {}) if (run.path / "report.json").is_file() else {}
     src = run.stage(stage)
     for sub in ("shapes", "maps"):
         for f in sorted((src / sub).iterdir()):
@@ -58,7 +60,7 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
               # shapes whose template fit failed: their maps are not to be trusted
               "failed": run.failed(),
               "augmentation_shapes": len(run.augment_names()),
-              "seconds": timings}
+              "seconds": {**old, **timings}}
     how = run.inputs().get("align")
     if how:  # the rigid pre-alignment: the reference, and which candidate placed each shape
         report["alignment"] = {k: how[k] for k in ("reference", "chosen", "second_opinions",
@@ -111,8 +113,7 @@ def generated(run: Run, name: str):
     """(input vertices, generated vertices, template faces, input faces or None) of a run's
     shape, in the input frame."""
     Y, F = run.generated(name)
-    entry = next(e for e in run.inputs()["shapes"] if e["name"] == name)
-    source = read_shape(entry["source"], name)
+    source = run.input_shape(name)
     return source.V, Y, F, source.F
 
 

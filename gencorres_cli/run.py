@@ -163,6 +163,12 @@ class Run:
                                  "finished)")
         return read_map(p)
 
+    def input_shape(self, name: str) -> Shape:
+        """Input ``name`` re-read from its source, unchecked (``load_shapes`` checks the
+        checksums)."""
+        entry = next(e for e in self.inputs()["shapes"] if e["name"] == name)
+        return read_shape(entry["source"], name)
+
     def load_shapes(self, augment: bool = False, only=None) -> list[Shape]:
         """The input shapes (and, with ``augment``, the augmentation shapes after them),
         re-read from their sources and checked against the checksums; with ``only`` (a set

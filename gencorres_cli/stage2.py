@@ -404,8 +404,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
         with np.load(W["run"].stage(2) / "fits" / f"{parent}.npz") as f:
             start = f["X"]
         z0 = mu[names.index(parent)]
-        p_entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == parent)
-        p_shape = read_shape(p_entry["source"], parent)
+        p_shape = W["run"].input_shape(parent)
         if p_shape.F is not None and len(p_shape.F):  # a mesh: its own map from scratch
             parent_surface = (W["norms"][parent].to_unit(p_shape.V), p_shape.F)
     z1 = mu[names.index(name)]
@@ -416,8 +415,7 @@ def _fit_job(name: str, parent: str | None, cfg: dict) -> dict:
         others = (np.linalg.norm(mu - z0, axis=1) > 1e-9) & (np.linalg.norm(mu - z1, axis=1)
                                                             > 1e-9)
         waypoints = latent_waypoints(mu[others], z0, z1, cfg["knn"])
-    entry = next(e for e in W["run"].inputs()["shapes"] if e["name"] == name)
-    shape = read_shape(entry["source"], name)
+    shape = W["run"].input_shape(name)
     res, missing, info = carry(W["model"], W["dev"], V, F, start, z0, z1,
                                target_of(shape, W["norms"][name]), cfg, shape.F, waypoints,
                                unoriented=normals_estimated(shape),
