@@ -120,6 +120,9 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         distributed.barrier()
         timings = {}
         for k, name, module, work in stages:
+            why = pipeline.clear_stale(run, k)
+            if why:
+                log.warning("%s; making it again", why)
             if module.stage_done(run):
                 progress.header(k, name, "done before, skipped")
                 continue
@@ -171,7 +174,12 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
             augment_mod.ensure(run, cfg)
             prealign.ensure(run, cfg)
         distributed.barrier()
-        return stage1.train(run, cfg, resume=resume, device=device)
+        report = stage1.train(run, cfg, resume=resume, device=device)
+        why = run.stale(2)
+        if why:
+            log.warning("%s: `gencorres fit SCANS --out %s` makes stages II and III again "
+                        "(they are kept until then)", why, run.path)
+        return report
 
 
 def register(run, *, template=None, workers: int | None = None, steps: int | None = None,
@@ -190,7 +198,19 @@ def register(run, *, template=None, workers: int | None = None, steps: int | Non
     if knn is not None:
         cfg["knn"] = knn
     with run.lock(), StopOnSignal():
-        return stage2.register(run, cfg, template, workers, device)
+        why = pipeline.clear_stale(run, 2)
+        if why:
+            log.warning("%s; making it again", why)
+        report = stage2.register(run, cfg, template, workers, device)
+        why = run.stale(3)
+        if why and distributed.is_main() and (run.path / "report.json").is_file():
+            # the published outputs were stage III's, made from the fits before these: the
+            # run's outputs become these fits until stage III is made again
+            pipeline.publish(run, 2, {"stage2": report["seconds"]})
+            log.warning("%s; RUN/shapes and RUN/maps are now stage II's, until `gencorres "
+                        "refine %s` (or `fit`) makes stage III again", why, run.path)
+        distributed.barrier()
+        return report
 
 
 def refine(run, *, resume: bool = False, force: bool = False, device: str = "auto") -> dict:
@@ -204,6 +224,9 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
     run.inputs()
     cfg = config_mod.for_run(run)
     with run.lock(), StopOnSignal():
+        why = pipeline.clear_stale(run, 3)
+        if why:
+            log.warning("%s; making it again", why)
         if stage3.stage_done(run) and not resume and not force:
             return {**stage3.stage_done(run), "already_done": True}
         distributed.barrier()

@@ -81,6 +81,21 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
     return report
 
 
+def clear_stale(run: Run, k: int) -> str | None:
+    """Remove stage k's folder where it was made from an earlier stage k - 1 (``Run.stale``:
+    its fits or generator belong to a model that is gone, and a resumed stage would mix
+    the two); returns why, or None where nothing was removed. Rank 0 removes, every rank
+    returns the same answer."""
+    from gencorres import distributed
+
+    why = run.stale(k)
+    distributed.barrier()  # every rank has looked before rank 0 removes it
+    if why and distributed.is_main():
+        shutil.rmtree(run.stage(k))
+    distributed.barrier()
+    return why
+
+
 def clear(run: Run):
     """Remove what a gencorres run wrote (only its own files and folders)."""
     for d in STAGE_DIRS:

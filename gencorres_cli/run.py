@@ -7,6 +7,9 @@
                          (rigid pre-alignment, gencorres/prealign.py), "align" how
     RUN/augment/         the synthetic shapes of `fit --augment N` (NAME.ply)
     RUN/stage1/          samples/NAME.npz, checkpoint.pt, loss.csv, latents.npz, report.json
+    RUN/stageK/made_from.json   (K = 2, 3) the digest of stage K-1 that stage K was made
+                         from (``Run.stale``: a stage made from an upstream that has changed
+                         since is made again, never published as if it were current)
     RUN/.lock            the pid of the command writing the folder
 """
 
@@ -15,12 +18,18 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
+
+import numpy as np
 
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json
 from gencorres.io import Normalization, Shape, fit_normalization, read_shape
+
+log = logging.getLogger("gencorres")
+MADE_FROM = "made_from.json"
 
 
 def sha256(path) -> str:
@@ -97,6 +106,53 @@ class Run:
             return json.loads(p.read_text())
         return None
 
+    def digest(self, k: int) -> str | None:
+        """Stage k's outputs in one hash, None while the stage is not finished: stage I's
+        done.json (it holds the id of that training), stage II's template and fits (their
+        arrays: an .npz file also holds the time it was written, and a repeated `register`
+        rewrites none of them)."""
+        if self.stage_report(k) is None:
+            return None
+        st = self.stage(k)
+        h = hashlib.sha256()
+        if k != 2:
+            h.update((st / "done.json").read_bytes())
+            return h.hexdigest()
+        for p in [st / "template.npz", *sorted((st / "fits").glob("*.npz"))]:
+            h.update(p.name.encode())
+            with np.load(p) as z:
+                for key in sorted(z.files):
+                    h.update(key.encode())
+                    h.update(np.ascontiguousarray(z[key]).tobytes())
+        return h.hexdigest()
+
+    def record_upstream(self, k: int):
+        """Stage k (2 or 3) starts: note the digest of stage k - 1 it is made from, once (a
+        resumed stage keeps what it started from)."""
+        p = self.stage(k) / MADE_FROM
+        if not p.is_file():
+            write_json(p, {"stage": k - 1, "digest": self.digest(k - 1)})
+
+    def stale(self, k: int) -> str | None:
+        """Why stage k (2 or 3) no longer belongs to stage k - 1, in words (None where it
+        does, where it has not started, and for runs made before gencorres recorded it):
+        stage k - 1 was made again since (`implicit --force`, a fit of stage II redone),
+        or is unfinished (made again and stopped)."""
+        from gencorres.progress import ROMAN
+
+        p = self.stage(k) / MADE_FROM
+        if k < 2 or not p.is_file():
+            return None
+        was = json.loads(p.read_text()).get("digest")
+        now = self.digest(k - 1)
+        if now == was:
+            return None
+        up, me = ROMAN.get(k - 1, k - 1), ROMAN.get(k, k)
+        if now is None:
+            return (f"stage {up} is being made again, so stage {me} (made from the last one) "
+                    "is out of date")
+        return f"stage {me} was made from an earlier stage {up}"
+
     def failed(self) -> dict:
         """{name: [what its stage II fit failed, in words]} for the shapes whose template fit
         failed the quality test even after every hypothesis: their maps are not to be
@@ -122,6 +178,11 @@ class Run:
         if not (self.path / "report.json").is_file() or not (self.path / "shapes").is_dir():
             raise GencorresError(f"{self.path}: the fit is not finished (no RUN/report.json "
                                  f"yet); {self._continue_hint()}")
+        why = self.stale(2) or self.stale(3)
+        if why:  # the outputs are a whole earlier fit: say so, every time they are read
+            log.warning("%s: %s; RUN/shapes and RUN/maps are still the earlier fit's until "
+                        "`gencorres fit SCANS --out %s` makes the stages after it again",
+                        self.path, why, self.path)
 
     def __repr__(self) -> str:
         return f"Run({str(self.path)!r})"

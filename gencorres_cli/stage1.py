@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import time
+import uuid
 
 import numpy as np
 import torch
@@ -403,7 +404,8 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epoch
               else None, "max_chamfer_pct_height": float(np.max(vals)) if vals else None,
               "per_shape": per_shape, "config": c}
     write_json(st / "report.json", report)
-    write_json(st / "done.json", {"epochs": epochs, "steps": steps})
+    # the id tells this training from any other (Run.digest: the stages made from it)
+    write_json(st / "done.json", {"epochs": epochs, "steps": steps, "id": uuid.uuid4().hex})
     return report
 
 

@@ -609,6 +609,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     st = run.stage(2)
     cfg = for_this_run(run, cfg)
     spectral_points(cfg)  # a bad value is refused before any work
+    if distributed.is_main():
+        run.record_upstream(2)  # the stage I it is made from (Run.stale)
     if not (st / "template.json").is_file() and distributed.is_main():  # written last
         choose_template(run, cfg, template_file, device)
     distributed.barrier()

@@ -125,6 +125,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     st = run.stage(3)
     dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
     names, X_init, P, V, F = _inputs(run)
+    if distributed.is_main():
+        run.record_upstream(3)  # the stage II fits it is made from (Run.stale)
     S = len(names)
     h = hierarchy(run, V, F, c["levels"])
     tied = c["codes"] == "encoder"

@@ -440,3 +440,46 @@ def test_refine_alone_makes_its_generator_the_run_s_outputs(fitted, tmp_path):
     assert (run / "maps" / f"{stem}.txt").read_bytes() == (
         run / "stage3" / "maps" / f"{stem}.txt").read_bytes()
     assert json.loads((run / "report.json").read_text())["outputs_from"] == "stage3"
+
+
+def test_a_stage_made_from_an_earlier_one_is_never_published_as_current(fitted, synth_set,
+                                                                         tmp_path, caplog):
+    """A stage II fit made again (here: one fit's vertices moved, as a refit would) leaves
+    stage III made from the earlier fits: reading the run's outputs warns, and `fit` makes
+    stage III again instead of skipping it and publishing the old generator. A stage I
+    made again (`implicit --force`) marks stage II out of date in the same way."""
+    import gencorres
+    from gencorres.io import read_shape as read
+    from gencorres.run import Run
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    r = Run(run)
+    assert r.stale(2) is None and r.stale(3) is None  # a finished fit is current
+    digest = r.digest(2)
+    assert digest == Run(fitted).digest(2)  # content, not the copy's file times
+    fit = sorted((run / "stage2" / "fits").glob("*.npz"))[1]
+    with np.load(fit) as f:
+        arrays = dict(f)
+    arrays["X"] = arrays["X"] + 0.01
+    np.savez(fit, **arrays)
+    assert r.digest(2) != digest
+    assert "stage III was made from an earlier stage II" in r.stale(3)
+    with caplog.at_level("WARNING", logger="gencorres"):
+        gencorres.match(run, "anny_000", "anny_001", refine="none")
+    assert "still the earlier fit's" in caplog.text
+    before = (run / "stage3" / "generator.pt").read_bytes()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="gencorres"):
+        res = invoke("fit", synth_set / "off", "--out", run)
+    assert res.exit_code == 0, res.output
+    assert "stage III was made from an earlier stage II; making it again" in caplog.text
+    assert (run / "stage3" / "generator.pt").read_bytes() != before
+    assert r.stale(3) is None
+    name = fit.stem
+    assert np.array_equal(read(run / "shapes" / f"{name}.ply").V,
+                          read(run / "stage3" / "shapes" / f"{name}.ply").V)
+    # stage I made again: stage II is out of date (kept until `fit` makes it again)
+    done = json.loads((run / "stage1" / "done.json").read_text())
+    (run / "stage1" / "done.json").write_text(json.dumps(done | {"id": "another training"}))
+    assert "stage II was made from an earlier stage I" in r.stale(2)
