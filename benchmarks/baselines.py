@@ -9,6 +9,10 @@ Every method has the same signature and the same output::
   about the vertical axis), then the nearest vertex of X for every moved vertex of Y.
 - ``zoomout``: functional maps (pyFM): WKS descriptors, a 30x30 map fitted with the
   orientation-preserving term, refined by ZoomOut to 100x100, converted to a vertex map.
+- ``zoomout_poisson``: ``zoomout`` for point clouds, the way a user without us would run
+  it: each cloud meshed by screened Poisson (Open3D, through ``models/meshing.cloud_mesh``:
+  normals estimated and signed from outside), the maps made between the meshes and read
+  at each point's nearest mesh vertex (meshes are used as they are).
 - ``nricp``: the rigid alignment, then trimesh's non-rigid ICP (Amberg et al. 2007)
   deforming Y onto X, then the nearest vertex of X for every deformed vertex of Y.
 
@@ -199,11 +203,36 @@ def decimate(V: np.ndarray, F: np.ndarray, n_target: int):
     return Vd, Fd, owner
 
 
-METHODS = {"rigid": rigid_icp, "zoomout": zoomout, "nricp": nricp}
+def zoomout_poisson(VY: np.ndarray, FY: np.ndarray | None, VX: np.ndarray,
+                    FX: np.ndarray | None) -> np.ndarray:
+    """``zoomout`` where Y or X may be a point cloud (F None or empty): a cloud is replaced
+    by its screened-Poisson mesh (``models/meshing.cloud_mesh``), the map is made between
+    the meshes, and each point of Y is sent where its nearest vertex of Y's mesh goes, then
+    to the point of X nearest that vertex of X's mesh.
+
+    Returns pred (n_Y,) int64: point (vertex) of X per point of Y."""
+    from gencorres.models.meshing import cloud_mesh
+
+    def as_mesh(V, F, label):
+        if F is not None and len(F):
+            return V, F
+        mesh = cloud_mesh(V)
+        if mesh is None:
+            raise ValueError(f"{label}: screened Poisson gave no surface")
+        return mesh
+
+    (MY, GY), (MX, GX) = as_mesh(VY, FY, "Y"), as_mesh(VX, FX, "X")
+    pred = zoomout(MY, GY, MX, GX)  # (n_MY,) vertex of X's mesh
+    return nearest_vertex(MX[pred[nearest_vertex(VY, MY)]], VX)
+
+
+METHODS = {"rigid": rigid_icp, "zoomout": zoomout, "nricp": nricp,
+           "zoomout_poisson": zoomout_poisson}
 
 # What each method imports on its first call (a worker imports them before it starts timing).
 IMPORTS = {
     "rigid": ("open3d",),
     "zoomout": ("pyFM.functional", "pyFM.mesh"),
     "nricp": ("open3d", "trimesh", "trimesh.registration", "rtree", "fast_simplification"),
+    "zoomout_poisson": ("pyFM.functional", "pyFM.mesh", "open3d"),
 }

@@ -2,7 +2,12 @@
 
     python benchmarks/run_baselines.py DATA --out OUT [--methods rigid,zoomout,nricp]
         [--shapes SPEC] [--pairs 190] [--geodesics heat] [--jobs 1] [--threads 1]
-        [--extra NAME=MAPDIR ...]
+        [--inputs DIR] [--extra NAME=MAPDIR ...]
+
+``--inputs DIR``: the methods get the shapes of DIR (by name: point clouds, say, such as
+``conditions.py``'s ``points/points``) instead of the ground truth's meshes, which still
+score the maps; each must have its mesh's vertex count (a vertex-only cloud of it).
+``zoomout_poisson`` takes clouds; the other methods need meshes.
 
 For every method and every pair (Y, X) of ``make_pairs`` the map Y -> X is written to
 OUT/<method>/Y__X.txt (one 0-based vertex of X per vertex of Y). Pairs whose file exists
@@ -78,7 +83,28 @@ def _rss_mb() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def run_shard(method: str, data: str, pairs: list, outdir: str) -> dict:
+def method_inputs(data, names: list, inputs=None) -> dict:
+    """name -> (V, F) as the methods get them: the ground truth's meshes, or the shapes of
+    the folder ``inputs`` (F None for a point cloud), each with its mesh's vertex count."""
+    meshes, _ = load_gt(data, names)
+    if inputs is None:
+        return meshes
+    from gencorres.io import SHAPE_EXTS, read_shape
+
+    out = {}
+    for n in names:
+        files = sorted(p for p in Path(inputs).glob(f"{n}.*") if p.suffix.lower() in SHAPE_EXTS)
+        if not files:
+            raise GencorresError(f"{Path(inputs) / n}.*: missing (--inputs)")
+        s = read_shape(files[0])
+        if len(s.V) != len(meshes[n][0]):
+            raise GencorresError(f"{files[0]}: {len(s.V)} points, its mesh has "
+                                 f"{len(meshes[n][0])} vertices (--inputs must index them)")
+        out[n] = (s.V, s.F)
+    return out
+
+
+def run_shard(method: str, data: str, pairs: list, outdir: str, inputs=None) -> dict:
     """Child process: compute, time and write the map of every pair of a shard.
 
     Returns dict(seconds={"Y__X": s}, failed={"Y__X": message}, peak_mb=peak RSS of this
@@ -87,7 +113,7 @@ def run_shard(method: str, data: str, pairs: list, outdir: str) -> dict:
         importlib.import_module(mod)
     fn = METHODS[method]
     names = sorted({n for p in pairs for n in p})
-    meshes, _ = load_gt(data, names)
+    meshes = method_inputs(data, names, inputs)
     base_mb = _rss_mb()
     seconds, failed = {}, {}
     for (Y, X) in pairs:
@@ -112,7 +138,8 @@ def run_shard(method: str, data: str, pairs: list, outdir: str) -> dict:
 
 # --------------------------------------------------------------------------- parent
 
-def run_method(method: str, data, pairs: list, outdir: Path, jobs: int, threads: int) -> dict:
+def run_method(method: str, data, pairs: list, outdir: Path, jobs: int, threads: int,
+               inputs=None) -> dict:
     """Compute the missing maps of one method in ``jobs`` fresh child processes and merge
     the timings into outdir/timings.json. Returns its content: dict(seconds={"Y__X": s},
     peak_mb, base_mb, failed={"Y__X": message}, settings=[{jobs, threads}, ...] of the runs
@@ -137,7 +164,8 @@ def run_method(method: str, data, pairs: list, outdir: Path, jobs: int, threads:
     shards = [todo[i::jobs] for i in range(min(jobs, len(todo)))]
     peaks, bases = [], []
     with ProcessPoolExecutor(max_workers=len(shards), mp_context=get_context("spawn")) as ex:
-        futures = [ex.submit(run_shard, method, str(data), s, str(outdir)) for s in shards]
+        futures = [ex.submit(run_shard, method, str(data), s, str(outdir),
+                             None if inputs is None else str(inputs)) for s in shards]
         for fut in as_completed(futures):
             res = fut.result()
             record["seconds"].update(res["seconds"])
@@ -225,6 +253,9 @@ def parse_args(argv=None):
     ap.add_argument("--jobs", type=int, default=1, choices=(1, 2),
                     help="child processes at a time (default 1: per-pair times stay clean)")
     ap.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child")
+    ap.add_argument("--inputs", type=Path, default=None,
+                    help="the shapes the methods get, by name (e.g. point clouds of the "
+                         "ground truth's meshes; default: those meshes)")
     ap.add_argument("--extra", action="append", default=[], metavar="NAME=MAPDIR",
                     help="also score the map files Y__X.txt of MAPDIR as row NAME (e.g. a "
                          "gencorres run), on the same pairs; repeatable")
@@ -264,7 +295,8 @@ def main(argv=None) -> int:
 
         rows, maps_by_method = {}, {}
         for m in args.methods:
-            rec = run_method(m, args.data, pairs, args.out / m, args.jobs, args.threads)
+            rec = run_method(m, args.data, pairs, args.out / m, args.jobs, args.threads,
+                             args.inputs)
             have = [p for p in pairs if map_path(args.out / m, *p) is not None]
             maps_by_method[m] = load_maps(args.out / m, have, meshes) if have else {}
             secs = [rec["seconds"][pair_key(p)] for p in have if pair_key(p) in rec["seconds"]]

@@ -146,3 +146,19 @@ def test_eval_faust_command_on_a_tiny_set(tmp_path):
     res = CliRunner().invoke(cli, ["eval", "faust", str(data), "--maps", str(maps),
                                    "--refine", "zoomout"])
     assert res.exit_code == 2 and "--refine applies to --model" in res.output
+
+
+def test_zoomout_baseline_on_point_clouds_maps_a_cloud_onto_itself(synth_set):
+    """`run_baselines.py --methods zoomout_poisson`: a cloud is meshed by Poisson, the map is
+    made between the meshes and read back at the points; a cloud onto itself comes back as
+    (nearly) the identity, through both lookups (points the Poisson mesh leaves off, a hand
+    cut at the wrist, come back at the wrist: the mean stays under a mirror's 0.2)."""
+    pytest.importorskip("pyFM")
+    from benchmarks.baselines import zoomout_poisson
+    from gencorres.io import read_shape
+
+    V = read_shape(synth_set / "off" / "anny_000.off").V
+    pred = zoomout_poisson(V, None, V, None)  # (n,)
+    assert pred.shape == (len(V),) and pred.dtype == np.int64
+    err = np.linalg.norm(V[pred] - V, axis=1) / np.ptp(V, axis=0).max()
+    assert np.median(err) < 0.01 and err.mean() < 0.05, (np.median(err), err.mean())
