@@ -43,8 +43,21 @@ def stage_done(run: Run) -> dict | None:
     return run.stage_report(3)
 
 
-def _inputs(run: Run):
-    """Stage II results X (S, n, 3) and the input surface samples (normalized frame)."""
+def _inputs(run: Run, seed: int = 0):
+    """Stage II results X (S, n, 3) and what the refinement's Chamfer term pulls each
+    generated mesh onto (normalized frame): a mesh's surface samples of stage I (by area,
+    on the closed surface where the scan had holes), a point cloud's own points (its
+    inliers, drawn by the surface each stands for, as many as stage I's samples; ``seed``).
+
+    Not a cloud's stage I samples: those lie on the Poisson mesh of its points, which on
+    10 of hard12's 12 vertex clouds cut a hand off at the wrist (both arms on one), and the
+    Chamfer term then pulled the template's hand into the wrist and the arm off the
+    points: 10-44 % of a cloud's points lay more than 3 % of the height from its
+    generated mesh, where its stage II fit left 0.2-11 % (docs/benchmarks.md, "Stage III
+    on clouds: the Chamfer term to the points")."""
+    from gencorres.geometry.points import inliers
+    from gencorres.models.sampling import draw_by_area
+
     names = run.names()
     st2 = run.stage(2)
     run.require_stage(2)
@@ -53,9 +66,16 @@ def _inputs(run: Run):
         with np.load(st2 / "fits" / f"{n}.npz") as f:
             X.append(f["X"])
     P = []
-    for n in names:
+    norms = run.normalizations()
+    for i, n in enumerate(names):
         with np.load(run.stage(1) / "samples" / f"{n}.npz") as s:
-            P.append((s["surface"].astype(np.float64), float(s["height"])))
+            p, height = s["surface"].astype(np.float64), float(s["height"])
+        shape = run.input_shape(n)
+        if shape.F is None:  # a cloud: its own points, not its Poisson mesh's
+            Q = norms[n].to_unit(shape.V)
+            Q = Q[inliers(Q)]
+            p = Q[draw_by_area(Q, len(p), np.random.default_rng([seed, i]))]
+        P.append((p, height))
     with np.load(st2 / "template.npz") as t:
         V, F = t["V"], t["F"]
     return names, np.stack(X), P, V, F
@@ -124,7 +144,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     choice("stage3", "codes", c["codes"])
     st = run.stage(3)
     dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
-    names, X_init, P, V, F = _inputs(run)
+    names, X_init, P, V, F = _inputs(run, c["seed"])
     if distributed.is_main():
         run.record_upstream(3)  # the stage II fits it is made from (Run.stale)
     S = len(names)

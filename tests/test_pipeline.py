@@ -483,3 +483,34 @@ def test_a_stage_made_from_an_earlier_one_is_never_published_as_current(fitted, 
     done = json.loads((run / "stage1" / "done.json").read_text())
     (run / "stage1" / "done.json").write_text(json.dumps(done | {"id": "another training"}))
     assert "stage II was made from an earlier stage I" in r.stale(2)
+
+
+def test_stage3_pulls_a_cloud_onto_its_own_points_not_its_stage1_surface(fitted, tmp_path):
+    """Stage III's Chamfer targets: a mesh input's stage I surface samples, a point cloud's
+    own points (not the Poisson mesh stage I learnt it through, which can cut a hand off):
+    here a cloud whose stage I samples were moved far away still gets its points."""
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.run import Run
+    from gencorres.stage3 import _inputs
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    inputs = json.loads((run / "inputs.json").read_text())
+    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
+    V_in = read_shape(entry["source"]).V
+    np.save(tmp_path / "anny_000.npy", V_in)  # the same vertices, as a cloud
+    entry["source"] = str(tmp_path / "anny_000.npy")
+    (run / "inputs.json").write_text(json.dumps(inputs))
+    samples = run / "stage1" / "samples" / "anny_000.npz"
+    with np.load(samples) as z:
+        data = dict(z)
+    data["surface"] = data["surface"] + 5.0  # a stage I surface nowhere near the points
+    np.savez(samples, **data)
+    r = Run(run)
+    names, _, P, _, _ = _inputs(r)
+    p, _ = P[names.index("anny_000")]
+    Q = r.normalization("anny_000").to_unit(V_in)
+    assert p.shape == data["surface"].shape
+    assert Nearest(Q)(p)[1].max() < 1e-6  # every target is one of the cloud's points
+    with np.load(run / "stage1" / "samples" / "anny_001.npz") as z:
+        assert np.array_equal(P[names.index("anny_001")][0], z["surface"].astype(np.float64))
