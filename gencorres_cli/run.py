@@ -108,7 +108,7 @@ class Run:
 
     def digest(self, k: int) -> str | None:
         """Stage k's outputs in one hash, None while the stage is not finished: stage I's
-        done.json (it holds the id of that training), stage II's template and fits (their
+        done.json (it holds a hash of the model's weights), stage II's template and fits (their
         arrays: an .npz file also holds the time it was written, and a repeated `register`
         rewrites none of them)."""
         if self.stage_report(k) is None:

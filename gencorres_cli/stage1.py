@@ -3,9 +3,9 @@ regularizers, checkpoints and resume, latents and the reconstruction report."""
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
-import uuid
 
 import numpy as np
 import torch
@@ -404,9 +404,20 @@ def finish(run: Run, cfg: dict, model, samples: dict, dev, train_s: float, epoch
               else None, "max_chamfer_pct_height": float(np.max(vals)) if vals else None,
               "per_shape": per_shape, "config": c}
     write_json(st / "report.json", report)
-    # the id tells this training from any other (Run.digest: the stages made from it)
-    write_json(st / "done.json", {"epochs": epochs, "steps": steps, "id": uuid.uuid4().hex})
+    # the id tells this model from any other (Run.digest: the stages made from it); taken
+    # from its weights, so a resumed run with nothing left to train keeps it
+    write_json(st / "done.json", {"epochs": epochs, "steps": steps, "id": weights_id(model)})
     return report
+
+
+def weights_id(model: torch.nn.Module) -> str:
+    """A hash of a model's parameters and buffers (names, values): the same weights, the
+    same id."""
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def load_model(run: Run, device: str = "auto"):

@@ -43,6 +43,12 @@ def test_implicit_trains_and_reports(ellipsoids, tmp_path):
     # a finished stage is skipped
     res = invoke("implicit", ellipsoids, "--out", run, "--profile", "tiny")
     assert res.exit_code == 0 and "already done" in res.output
+    # resumed with nothing left to train: the same model, the same id (the stages made
+    # from it stay current: Run.stale)
+    done = json.loads((st / "done.json").read_text())
+    res = invoke("-q", "implicit", ellipsoids, "--out", run, "--profile", "tiny", "--resume")
+    assert res.exit_code == 0, res.output
+    assert json.loads((st / "done.json").read_text())["id"] == done["id"]
     # interpolation writes meshes and one strip
     res = invoke("-q", "interpolate", run, "e0", "e1", "--steps", "3", "--out", tmp_path / "i")
     assert res.exit_code == 0, res.output
