@@ -468,6 +468,13 @@ def test_a_stage_made_from_an_earlier_one_is_never_published_as_current(fitted, 
     with caplog.at_level("WARNING", logger="gencorres"):
         gencorres.match(run, "anny_000", "anny_001", refine="none")
     assert "still the earlier fit's" in caplog.text
+    # `register` (stage II alone, nothing left to fit) makes the fits the run's outputs
+    # until stage III is made again
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="gencorres"):
+        gencorres.register(run)
+    assert json.loads((run / "report.json").read_text())["outputs_from"] == "stage2"
+    assert "RUN/shapes and RUN/maps are now stage II's" in caplog.text
     before = (run / "stage3" / "generator.pt").read_bytes()
     caplog.clear()
     with caplog.at_level("WARNING", logger="gencorres"):
