@@ -123,12 +123,25 @@ def zoomout(VY: np.ndarray, FY: np.ndarray, VX: np.ndarray, FX: np.ndarray,
     pyFM's direction: FM_12 (k2, k1) carries functions of mesh1 to mesh2, and the pointwise
     map it gives goes the other way, mesh2 -> mesh1 (``p2p_21``). So mesh1 = X, mesh2 = Y.
 
+    Vertices in no face (a scan's holes keep theirs, to index the truth) are left out, as
+    trimesh's loading would: pyFM gives them no area and its mass matrix divides by it. A
+    loose vertex of Y takes the map of its nearest used one.
+
     Returns pred (n_Y,) int64: vertex of X per vertex of Y."""
     from pyFM.functional import FunctionalMapping
     from pyFM.mesh import TriMesh
 
     if (k_final - k_init) % step:
         raise ValueError(f"k_final - k_init = {k_final - k_init} is not a multiple of {step}")
+    uY, uX = np.unique(FY), np.unique(FX)  # the vertices in some face
+    if len(uY) < len(VY) or len(uX) < len(VX):
+        inv_Y = np.full(len(VY), -1)
+        inv_Y[uY] = np.arange(len(uY))
+        inv_X = np.full(len(VX), -1)
+        inv_X[uX] = np.arange(len(uX))
+        pred = zoomout(VY[uY], inv_Y[FY], VX[uX], inv_X[FX], k_init, k_final, step, n_descr,
+                       w_orient)  # (|uY|,) into uX
+        return uX[pred[nearest_vertex(VY, VY[uY])]]
     mesh1 = TriMesh(np.asarray(VX, np.float64), np.asarray(FX, np.int64), normalize=True)
     mesh2 = TriMesh(np.asarray(VY, np.float64), np.asarray(FY, np.int64), normalize=True)
     model = FunctionalMapping(mesh1, mesh2)

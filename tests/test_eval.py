@@ -162,3 +162,24 @@ def test_zoomout_baseline_on_point_clouds_maps_a_cloud_onto_itself(synth_set):
     assert pred.shape == (len(V),) and pred.dtype == np.int64
     err = np.linalg.norm(V[pred] - V, axis=1) / np.ptp(V, axis=0).max()
     assert np.median(err) < 0.01 and err.mean() < 0.05, (np.median(err), err.mean())
+
+
+def test_zoomout_baseline_leaves_vertices_in_no_face_out(synth_set):
+    """A scan's holes keep their vertices (they index the truth) in no face; pyFM gives
+    them no area and divides by it. The baseline leaves them out, as trimesh's loading
+    would, and maps each by its nearest used vertex: the used ones still map onto
+    themselves."""
+    pytest.importorskip("pyFM")
+    from benchmarks.baselines import zoomout
+    from gencorres.io import read_shape
+
+    s = read_shape(synth_set / "off" / "anny_000.off")
+    V, F = s.V, s.F
+    keep = np.ones(len(F), bool)
+    keep[:50] = False  # a hole: its corners lose (some of) their faces
+    loose = np.setdiff1d(np.arange(len(V)), np.unique(F[keep]))
+    assert len(loose) > 0
+    pred = zoomout(V, F[keep], V, F)
+    assert pred.shape == (len(V),) and pred.min() >= 0 and pred.max() < len(V)
+    err = np.linalg.norm(V[pred] - V, axis=1) / np.ptp(V, axis=0).max()
+    assert np.median(err) < 0.01, np.median(err)
