@@ -120,9 +120,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         distributed.barrier()
         timings = {}
         for k, name, module, work in stages:
-            why = pipeline.clear_stale(run, k)
-            if why:
-                log.warning("%s; making it again", why)
+            pipeline.clear_stale(run, k)
             if module.stage_done(run):
                 progress.header(k, name, "done before, skipped")
                 continue
@@ -198,9 +196,7 @@ def register(run, *, template=None, workers: int | None = None, steps: int | Non
     if knn is not None:
         cfg["knn"] = knn
     with run.lock(), StopOnSignal():
-        why = pipeline.clear_stale(run, 2)
-        if why:
-            log.warning("%s; making it again", why)
+        pipeline.clear_stale(run, 2)
         report = stage2.register(run, cfg, template, workers, device)
         why = run.stale(3)
         if why and distributed.is_main() and (run.path / "report.json").is_file():
@@ -224,9 +220,7 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
     run.inputs()
     cfg = config_mod.for_run(run)
     with run.lock(), StopOnSignal():
-        why = pipeline.clear_stale(run, 3)
-        if why:
-            log.warning("%s; making it again", why)
+        pipeline.clear_stale(run, 3)
         if stage3.stage_done(run) and not resume and not force:
             return {**stage3.stage_done(run), "already_done": True}
         distributed.barrier()

@@ -84,13 +84,14 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
 def clear_stale(run: Run, k: int) -> str | None:
     """Remove stage k's folder where it was made from an earlier stage k - 1 (``Run.stale``:
     its fits or generator belong to a model that is gone, and a resumed stage would mix
-    the two); returns why, or None where nothing was removed. Rank 0 removes, every rank
-    returns the same answer."""
+    the two), saying why in a warning; returns why, or None where nothing was removed.
+    Rank 0 removes and warns, every rank returns the same answer."""
     from gencorres import distributed
 
     why = run.stale(k)
     distributed.barrier()  # every rank has looked before rank 0 removes it
     if why and distributed.is_main():
+        log.warning("%s; making it again", why)
         shutil.rmtree(run.stage(k))
     distributed.barrier()
     return why

@@ -26,7 +26,7 @@ from gencorres import distributed, progress, training
 from gencorres.config import choice
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
-from gencorres.io import read_shape, write_map, write_ply
+from gencorres.io import write_map, write_ply
 from gencorres.run import Run
 
 log = logging.getLogger("gencorres")
@@ -274,11 +274,10 @@ def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
     st = run.stage(3)
     norms = run.normalizations()
     per = {}
-    entries = {e["name"]: e for e in run.inputs()["shapes"]}
     for i, n in enumerate(names):
         norm = norms[n]
         write_ply(st / "shapes" / f"{n}.ply", norm.to_input(Y[i]), F)
-        shape = read_shape(entries[n]["source"], n)
+        shape = run.input_shape(n)
         idx, _ = Nearest(Y[i])(norm.to_unit(shape.V))
         write_map(st / "maps" / f"{n}.txt", idx)
         p, height = P[i]
