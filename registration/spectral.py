@@ -103,7 +103,13 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
 
 
 def _basis(V: np.ndarray, F: np.ndarray | None, k: int) -> Basis:
-    L, m = laplacian(V, F)
+    return eigenbasis(*laplacian(V, F), k)
+
+
+def eigenbasis(L, m: np.ndarray, k: int) -> Basis:
+    """The first ``k`` eigenpairs of L phi = lambda diag(m) phi for a stiffness L (n, n)
+    and lumped mass m (n,), as from :func:`laplacian` (or such a pair edited: a
+    benchmark's Laplacian with edges cut). -> Basis with Phi (n, min(k, n - 2))."""
     n = L.shape[0]
     k = min(k, n - 2)
     M = sp.diags(m)
