@@ -12,7 +12,9 @@ apart on the true surface, and more than 0.05 sqrt(area) (``truecut``, an oracle
 same test on the shape's generated mesh (RUN/shapes/NAME.ply, the points at their nearest
 vertices: ``fitcut``, with ``--run``); both ends' estimated normals within 45 degrees of
 the edge (``normalcut``). With ``--eval`` (an `eval` folder of RUN: maps/, generator/maps/)
-ZoomOut also starts from the generator's maps (15 -> k), as `eval` refines. Prints the mean
+ZoomOut also starts from the generator's maps (15 -> k), as `eval` refines. The bases are
+solved on every point (`spectral.basis` leaves a cloud's strays out): use it on clouds
+without outliers (`points`, `normals`, the point counts). Prints the mean
 geodesic error x100 per map set and per pair. Measured in docs/benchmarks.md, "Point
 clouds: what the refinement's basis could gain": on hard12's 5k clouds 3.09 (own basis),
 7.28 (Poisson mesh), 2.78 (oracle cut), 3.57 (normals), 4.05 (generated meshes).
@@ -113,6 +115,7 @@ def main():
         views[n] = (Nearest(M[0])(P[n])[0], Nearest(P[n])(M[0])[0])
     kinds = sorted({kind for kind, _ in bases})
     zo, zo_gen = spectral.schedule(30, 30, k, 5), spectral.schedule(15, 20, k, 5)
+    area = {n: surface_area(*meshes[n]) for n in used}
     maps = {}
     for a, b in pairs:
         T = ground_truth_map(gt[a], gt[b], P[a])  # (p_a,)
@@ -133,9 +136,8 @@ def main():
             if G is not None:
                 Z = spectral.zoomout(A, B, G, zo_gen)
                 maps[(a, b, f"{kind}_gen_zo")] = Z
-                area = surface_area(*meshes[b])
                 maps[(a, b, f"{kind}_gen_zo_smooth")] = spectral.zoomout_smooth(
-                    A, B, P[b] / np.sqrt(area), Z, 3.0, k, 10)
+                    A, B, P[b] / np.sqrt(area[b]), Z, 3.0, k, 10)
     res = score_pairs(meshes, gt, maps)
     for tag in sorted({key[2] for key in res}):
         v = [100 * float(np.nanmean(res[key]["err"])) for key in res if key[2] == tag]
