@@ -67,8 +67,9 @@ def main():
                            unoriented=normals_estimated(shape))  # as stage II fits it
         gt = read_vts(args.data / "corres" / f"{n}.vts")
         P, PF = target[0], shape.F
-        if PF is None:  # a point cloud: geodesics on the truth's mesh (same vertex order)
-            PF = read_shape(args.data / "off" / f"{n}.off").F
+        if PF is None:  # a point cloud: geodesics on the truth's mesh (same vertex order),
+            # every point of it (the target leaves a cloud's strays out)
+            P, PF = norms[n].to_unit(shape.V), read_shape(args.data / "off" / f"{n}.off").F
         D = geodesic_rows(P, PF, gt) / np.sqrt(surface_area(P, PF))  # (K, n_S)
         near = Nearest(P)
         errs = {}
