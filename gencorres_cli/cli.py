@@ -472,8 +472,10 @@ def interpolate(run_dir, a, b, steps, out, grid, device):
 @device_option
 def register(run_dir, template_file, workers, steps, knn, device):
     """Stage II: carry a template to every input of RUN along the implicit generator's
-    latent lines (after stage I), with the kNN-graph fallback for the shapes whose direct
-    path fails the quality test (residual, coverage, distortion).
+    latent lines (after stage I), each fit that passes the quality test (residual,
+    coverage, distortion, geodesic distortion, rival starts) refitted from its nearest
+    passed neighbours' fits ([stage2] neighbour_refits: a refit that passes and scores
+    lower replaces it), and the kNN-graph fallback for the shapes whose fit fails.
 
     Each shape's fit is written as soon as it is done; a stopped run resumes where it
     stopped. Writes RUN/stage2/: shapes/NAME.ply (template topology), maps/NAME.txt (each

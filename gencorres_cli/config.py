@@ -102,6 +102,12 @@ _STAGE2 = {
     # hard12's clouds a second round made the one named fit pass, but worse than the
     # failed one (true error 0.046 -> 0.101 sqrt(area)): not the default
     "fallback_rounds": 1,
+    # each fit that passed is refitted from the first-pass fits of this many passed shapes
+    # nearest its code; a refit that passes and scores lower replaces it (the template's
+    # starts can land a limb of a cloud whose arms touch the body on the torso, and the fit
+    # pass the test: docs/benchmarks.md, "Stage II: passed fits refitted from their
+    # neighbours"). 0: off. Each costs one fit per shape
+    "neighbour_refits": 2,
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template
@@ -287,7 +293,8 @@ PROFILES = {
                         "reg_start": 0.3, "reg_every": 1, "reg_grid": 16, "reg_faces": 300,
                         "grid": 24, "checkpoint_every": 2},
              "stage2": {**_STAGE2, "steps": 2, "grid": 32, "path_faces": 3000,
-                        "template_faces": 3000, "fallback_parents": 1},
+                        "template_faces": 3000, "fallback_parents": 1,
+                        "neighbour_refits": 0},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},

@@ -689,18 +689,46 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         save(r, "from template")
     distributed.barrier()
     stats = {n: _stats(fits / f"{n}.npz") for n in names}
-    # the fallback: through the kNN graph of the latents, for the shapes that failed.
-    # Round 1 refits each from passed shapes (the last hop of its shortest path from the
-    # template, then its nearest passed codes); each later round from the shapes the round
-    # before made pass, so a path can chain through several refitted neighbours. Every
-    # round is decided by the first pass (kept in first_pass.json) and the refits kept so
-    # far, so a resumed run takes the same rounds.
+    # Every later step is decided by the first pass (kept in first_pass.json) and the refits
+    # kept so far, so a resumed run takes the same steps.
     first = st / "first_pass.json"
     if not first.is_file() and distributed.is_main():  # (a run whose fallback ran before
         write_json(first, {n: bool(stats[n]["passed"]) for n in names})  # it: as it is)
     distributed.barrier()
     passed_first = json.loads(first.read_text())
     passed_first = {n: bool(passed_first.get(n, stats[n]["passed"])) for n in names}
+    # the neighbours' opinion: each passed fit refitted from the first-pass fits of the
+    # passed shapes nearest its code; a refit that passes and scores lower replaces it
+    # (see neighbour_parents)
+    k_nb = int(cfg.get("neighbour_refits", 0))
+    if k_nb > 0:
+        asked = st / "neighbours"  # each refit as it ends: a resumed run redoes none
+        asked.mkdir(exist_ok=True)
+        jobs = [(n, p) for n in names if passed_first[n] and n != tmpl_name
+                for p in neighbour_parents(names, mu, passed_first, n, k_nb, tmpl_name)]
+        mine = [j for j in distributed.shard(jobs)
+                if not (asked / f"{j[0]}__{j[1]}.npz").is_file()]
+        for r in run_jobs(mine, "neighbour refits"):
+            _write_fit(asked / f"{r['name']}__{r['parent']}.npz", r)
+        distributed.barrier()  # every refit ends before any kept fit changes: each started
+        if distributed.is_main():  # from a first-pass fit, however the run was resumed
+            for n in names:
+                route = stats[n]["route"]
+                if route.startswith("refit from"):
+                    continue  # replaced already (a resumed run)
+                best, best_score = None, _score(stats[n])
+                for p in (p for m, p in jobs if m == n):
+                    r = _read_fit(asked / f"{n}__{p}.npz")
+                    if not failures(r) and _score(r) < best_score:
+                        best, best_score = r, _score(r)
+                if best is not None:
+                    save(best, f"refit from {best['parent']}")
+        distributed.barrier()
+        stats = {n: _stats(fits / f"{n}.npz") for n in names}
+    # the fallback: through the kNN graph of the latents, for the shapes that failed.
+    # Round 1 refits each from passed shapes (the last hop of its shortest path from the
+    # template, then its nearest passed codes); each later round from the shapes the round
+    # before made pass, so a path can chain through several refitted neighbours.
     failed = [n for n in names if not passed_first[n]]
     rounds_run = 0
     if failed:
@@ -793,6 +821,27 @@ def replaces(r: dict, old: dict, r_failed: bool) -> bool:
             and r["scores"][r["hypothesis"]] < old_score)
 
 
+def neighbour_parents(names: list, mu: np.ndarray, passed: dict, name: str, k: int,
+                    template: str | None = None) -> list:
+    """The shapes whose first-pass fits a passed fit of ``name`` is refitted from
+    (``[stage2] neighbour_refits``): the ``k`` passed inputs (``passed``: name -> whether
+    its first-pass fit passed) nearest its code in ``mu`` (S, d), nearest first, neither
+    ``name`` nor the ``template`` (whose fit is the start the first pass took already).
+
+    The first pass starts every fit from the template, along the latent line (or straight
+    onto the input, or from a map from scratch); on point clouds of bodies whose arms
+    touch the body each of those starts can land a limb on the torso or the head on an arm,
+    and the fit passes the quality test, since the cloud's own geodesics take the same short
+    cuts (hard12's 5k clouds: three bodies wrong in all their pairs, none named, every
+    hypothesis wrong). Started from a nearby body's fit instead, the refit of one of them
+    lay at 0.035 sqrt(area) from the truth against 0.072 and scored lower (1.44 against
+    1.53); docs/benchmarks.md, "Stage II: passed fits refitted from their neighbours"."""
+    i = names.index(name)
+    order = np.argsort(np.linalg.norm(mu - mu[i], axis=1), kind="stable")
+    out = [names[j] for j in order if names[j] not in (name, template) and passed[names[j]]]
+    return out[:max(k, 0)]
+
+
 def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: list,
                      k: int, exclude=()) -> list:
     """The passed shapes a failed fit of ``name`` is refitted from: the last hop of its
@@ -829,6 +878,12 @@ def fit_failures(quality, res, edge: float, geodesic: float, rivals, missing: in
     by this one function."""
     out = quality.failures(res, edge, geodesic, rivals, points)
     return out + ([f"{missing} path shape(s) undecodable"] if missing else [])
+
+
+def _score(r: dict) -> float:
+    """A fit's score (``hypothesis_scores``: lower is better) under its kept hypothesis;
+    inf where it has none (the template's own fit)."""
+    return float(r.get("scores", {}).get(r.get("hypothesis"), np.inf))
 
 
 def _as_result(r: dict):

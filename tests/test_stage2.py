@@ -155,6 +155,72 @@ def test_a_later_fallback_round_chains_through_a_refitted_neighbour(trained, tmp
     assert B in report["failed"]
 
 
+def test_a_passed_fit_is_replaced_by_a_neighbours_refit_only_where_it_scores_lower(
+        trained, tmp_path, monkeypatch):
+    """[stage2] neighbour_refits: every passed fit is refitted from its nearest passed
+    shape's first-pass fit. Where the first-pass fit scores worse (here: A's, its score
+    made 10x worse) the refit replaces it; where the refit scores worse (B's refits) the
+    first pass stays. A resumed run fits nothing again and keeps the same fits."""
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off",
+               neighbour_refits=1)
+    run = _copy_run(trained, tmp_path)
+    stage2.choose_template(Run(run), cfg)
+    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    A, B = [f"e{k}" for k in range(4) if f"e{k}" != template][:2]
+    real = stage2._fit_job
+    calls = []
+
+    def worse(r):
+        return dict(r, scores={k: 10 * v for k, v in r["scores"].items()})
+
+    def fit(name, parent, cfg):
+        calls.append((name, parent))
+        r = real(name, parent, cfg)
+        if (name == A and parent is None) or (name == B and parent is not None):
+            return worse(r)
+        return r
+
+    monkeypatch.setattr(stage2, "_fit_job", fit)
+    report = stage2.register(Run(run), cfg, workers=1)
+    shapes = report["shapes"]
+    assert all(s["passed"] for s in shapes.values()), report["failed"]
+    refits = [(n, p) for n, p in calls if p is not None]
+    # each non-template shape once, from a passed shape that is neither itself nor the
+    # template (whose fit is the first pass's own start)
+    assert sorted(n for n, _ in refits) == sorted(n for n in shapes if n != template)
+    assert all(p not in (n, template) for n, p in refits)
+    assert shapes[A]["route"] == f"refit from {dict(refits)[A]}"
+    assert shapes[B]["route"] == "from template"
+    with np.load(run / "stage2" / "fits" / f"{A}.npz") as f:
+        X = f["X"].copy()
+    (run / "stage2" / "report.json").unlink()
+
+    def none(name, parent, cfg):
+        raise AssertionError(f"{name} from {parent} was fitted again")
+
+    monkeypatch.setattr(stage2, "_fit_job", none)
+    again = stage2.register(Run(run), cfg, workers=1)
+    assert {n: s["route"] for n, s in again["shapes"].items()} == \
+        {n: s["route"] for n, s in shapes.items()}
+    with np.load(run / "stage2" / "fits" / f"{A}.npz") as f:
+        assert np.array_equal(f["X"], X)
+
+
+def test_a_passed_fit_is_refitted_from_its_nearest_passed_codes_but_the_template():
+    from gencorres.stage2 import neighbour_parents
+
+    names = ["t", "a", "b", "c", "d"]
+    mu = np.array([[0.9], [1.0], [1.2], [3.0], [0.0]])  # (S, d) latent codes
+    passed = {n: n != "b" for n in names}
+    assert neighbour_parents(names, mu, passed, "a", 2, "t") == ["d", "c"]
+    assert neighbour_parents(names, mu, passed, "a", 1, "t") == ["d"]
+    assert neighbour_parents(names, mu, passed, "c", 5, "t") == ["a", "d"]
+    assert neighbour_parents(names, mu, passed, "a", 0, "t") == []
+
+
 def test_every_fit_says_which_hypothesis_won_and_failures_are_named(trained, tmp_path):
     from gencorres import stage2
     from gencorres.run import Run
