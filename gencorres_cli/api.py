@@ -183,7 +183,8 @@ def implicit(scans, out, *, profile: str = "quick", config=None, resume: bool = 
 def register(run, *, template=None, workers: int | None = None, steps: int | None = None,
              knn: int | None = None, device: str = "auto") -> dict:
     """Stage II alone (after stage I): the template carried to every input along the latent
-    lines, with the kNN-graph fallback. Returns the stage report."""
+    lines, each passed fit refitted from its nearest passed neighbours' fits, and the
+    kNN-graph fallback for the fits that fail. Returns the stage report."""
     from gencorres import stage2
 
     pick_device(device)  # --device cuda without CUDA: one line, before any work

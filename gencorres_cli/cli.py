@@ -486,7 +486,8 @@ def register(run_dir, template_file, workers, steps, knn, device):
                           knn=knn, device=device)
     echo(f"stage II done in {report['seconds']:.0f} s: {report['passed']} of {report['total']}"
          f" shapes pass the quality test; fallback tried for {report['fallback_tried']}, "
-         f"used for {report['fallback_used']}; template {report['template']}")
+         f"used for {report['fallback_used']}; refits from neighbours kept for "
+         f"{report.get('neighbour_refits_kept', 0)}; template {report['template']}")
 
 
 @cli.command()

@@ -103,7 +103,8 @@ _STAGE2 = {
     # failed one (true error 0.046 -> 0.101 sqrt(area)): not the default
     "fallback_rounds": 1,
     # each fit that passed is refitted from the first-pass fits of this many passed shapes
-    # nearest its code; a refit that passes and scores lower replaces it (the template's
+    # nearest its code; a refit that passes and scores lower replaces it, or one whose only
+    # failure is ambiguity that scores more than ambiguous_margin lower, named (the template's
     # starts can land a limb of a cloud whose arms touch the body on the torso, and the fit
     # pass the test: docs/benchmarks.md, "Stage II: passed fits refitted from their
     # neighbours"). 0: off. Each costs one fit per shape

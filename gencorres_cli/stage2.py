@@ -698,8 +698,8 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     passed_first = json.loads(first.read_text())
     passed_first = {n: bool(passed_first.get(n, stats[n]["passed"])) for n in names}
     # the neighbours' opinion: each passed fit refitted from the first-pass fits of the
-    # passed shapes nearest its code; a refit that passes and scores lower replaces it
-    # (see neighbour_parents)
+    # passed shapes nearest its code; a refit that passes and scores lower replaces it, or
+    # one in doubt that scores much lower (see neighbour_parents, outscored_by)
     k_nb = int(cfg.get("neighbour_refits", 0))
     if k_nb > 0:
         asked = st / "neighbours"  # each refit as it ends: a resumed run redoes none
@@ -716,11 +716,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
                 route = stats[n]["route"]
                 if route.startswith("refit from"):
                     continue  # replaced already (a resumed run)
-                best, best_score = None, _score(stats[n])
-                for p in (p for m, p in jobs if m == n):
-                    r = _read_fit(asked / f"{n}__{p}.npz")
-                    if not failures(r) and _score(r) < best_score:
-                        best, best_score = r, _score(r)
+                best = outscored_by(stats[n], [_read_fit(asked / f"{n}__{p}.npz")
+                                               for m, p in jobs if m == n],
+                                    failures, quality.ambiguous_margin)
                 if best is not None:
                     save(best, f"refit from {best['parent']}")
         distributed.barrier()
@@ -754,8 +752,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
         def rank(r):  # passes, then fails but trusted (see ``replaces``), then the score
             failed = bool(failures(r))
-            return (failed, failed and is_turn(r["hypothesis"]),
-                    r["scores"][r["hypothesis"]])
+            return (failed, failed and is_turn(r["hypothesis"]), _score(r))
 
         results = {}  # name -> the best refit by rank (a tie: the first in job order)
         done_pairs = set()
@@ -797,7 +794,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
                       fallback_tried=len(failed), fallback_rounds=rounds_run,
                       fallback_used=sum(
-                          s["route"].startswith("graph") for s in stats.values()))
+                          s["route"].startswith("graph") for s in stats.values()),
+                      neighbour_refits_kept=sum(
+                          s["route"].startswith("refit from") for s in stats.values()))
         write_json(st / "report.json", report)
     distributed.barrier()
     return run.stage_report(2)
@@ -816,9 +815,7 @@ def replaces(r: dict, old: dict, r_failed: bool) -> bool:
     (docs/benchmarks.md, "Stage II's fallback: a failed turn replaces nothing")."""
     if not r_failed or old.get("missing"):
         return True
-    old_score = old.get("scores", {}).get(old.get("hypothesis"), np.inf)
-    return (not is_turn(r["hypothesis"])
-            and r["scores"][r["hypothesis"]] < old_score)
+    return not is_turn(r["hypothesis"]) and _score(r) < _score(old)
 
 
 def neighbour_parents(names: list, mu: np.ndarray, passed: dict, name: str, k: int,
@@ -840,6 +837,27 @@ def neighbour_parents(names: list, mu: np.ndarray, passed: dict, name: str, k: i
     order = np.argsort(np.linalg.norm(mu - mu[i], axis=1), kind="stable")
     out = [names[j] for j in order if names[j] not in (name, template) and passed[names[j]]]
     return out[:max(k, 0)]
+
+
+def outscored_by(kept: dict, refits: list, fails, margin: float) -> dict | None:
+    """The neighbour refit (``neighbour_parents``) that replaces the passed first-pass fit
+    ``kept``, or None. The lowest-scoring refit that passes and scores lower (``fails``:
+    fit -> its failures in words); where none does, the lowest-scoring one whose only
+    failure is ambiguity and whose score lies more than ``margin`` (a share) below the kept
+    fit's: a first-pass fit that a nearby body's fit outscores by that much is no settled
+    fit either, so the better-scored one is kept, and named by its own failure. (hard12's
+    5k clouds: a body with both arms on the torso passed at 0.100 sqrt(area) from the
+    truth, score 1.696; its refit from a neighbour lay at 0.055, score 1.394, 18 % lower,
+    ambiguous against its own direct start 0.05 away. The ambiguous refits that scored
+    2.7-6.2 % lower were worse or about as good: 0.055 against 0.034, 0.055 / 0.053,
+    0.098 / 0.100, and 0.074 against 0.091 where a passing refit replaced the fit anyway.)"""
+    s0 = _score(kept)
+    better = [r for r in refits if _score(r) < s0 and not fails(r)]
+    if better:
+        return min(better, key=_score)
+    doubt = [r for r in refits if _score(r) < (1.0 - margin) * s0
+             and all(f.startswith("ambiguous") for f in fails(r))]
+    return min(doubt, key=_score) if doubt else None
 
 
 def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: list,

@@ -38,6 +38,19 @@ def _copy_run(trained, tmp_path):
     return run
 
 
+def _two_shapes(trained, tmp_path, cfg):
+    """A copy of the trained run with its template chosen: (run, template, A, B), A and B
+    two inputs that are not the template."""
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    run = _copy_run(trained, tmp_path)
+    stage2.choose_template(Run(run), cfg)
+    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
+    A, B = [f"e{k}" for k in range(4) if f"e{k}" != template][:2]
+    return run, template, A, B
+
+
 def test_register_writes_valid_maps_and_resumes(trained, tmp_path):
     run = _copy_run(trained, tmp_path)
     res = CliRunner().invoke(cli, ["-q", "register", str(run), "--workers", "1", "--steps",
@@ -126,10 +139,7 @@ def test_a_later_fallback_round_chains_through_a_refitted_neighbour(trained, tmp
     from gencorres.run import Run
 
     cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off")
-    run = _copy_run(trained, tmp_path)
-    stage2.choose_template(Run(run), cfg)
-    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
-    A, B = [f"e{k}" for k in range(4) if f"e{k}" != template][:2]
+    run, template, A, B = _two_shapes(trained, tmp_path, cfg)
     real = stage2._fit_job
     parents = []
 
@@ -166,10 +176,7 @@ def test_a_passed_fit_is_replaced_by_a_neighbours_refit_only_where_it_scores_low
 
     cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off",
                neighbour_refits=1)
-    run = _copy_run(trained, tmp_path)
-    stage2.choose_template(Run(run), cfg)
-    template = json.loads((run / "stage2" / "template.json").read_text())["source"]
-    A, B = [f"e{k}" for k in range(4) if f"e{k}" != template][:2]
+    run, template, A, B = _two_shapes(trained, tmp_path, cfg)
     real = stage2._fit_job
     calls = []
 
@@ -207,6 +214,30 @@ def test_a_passed_fit_is_replaced_by_a_neighbours_refit_only_where_it_scores_low
         {n: s["route"] for n, s in shapes.items()}
     with np.load(run / "stage2" / "fits" / f"{A}.npz") as f:
         assert np.array_equal(f["X"], X)
+
+
+def test_a_refit_replaces_a_passed_fit_by_passing_lower_or_by_scoring_much_lower_in_doubt():
+    """outscored_by: a refit that passes and scores lower wins; where none passes, one
+    whose only failure is ambiguity wins only by more than the margin, and one that fails
+    otherwise (residual, geodesic...) never does."""
+    from gencorres.stage2 import outscored_by
+
+    def fit(score, *fails):
+        return {"hypothesis": "path", "scores": {"path": score}, "fails": list(fails)}
+
+    kept = fit(1.70)
+    fails = lambda r: r["fails"]  # noqa: E731
+    amb = "ambiguous: direct scores within 6 % of it but lies 0.05 sqrt(area) away"
+    a, b = fit(1.60), fit(1.50)
+    assert outscored_by(kept, [a, b, fit(1.30, amb)], fails, 0.10) is b  # passing first
+    assert outscored_by(kept, [fit(1.80)], fails, 0.10) is None  # scores higher
+    c = fit(1.39, amb)
+    assert outscored_by(kept, [fit(1.65, amb), c], fails, 0.10) is c  # 18 % lower
+    assert outscored_by(kept, [fit(1.60, amb)], fails, 0.10) is None  # 6 % lower: no
+    assert outscored_by(kept, [fit(1.20, "residual 1.30 > 1.0 edge lengths")], fails,
+                        0.10) is None
+    assert outscored_by(kept, [fit(1.20, amb, "geodesic distortion 0.2 > 0.15")], fails,
+                        0.10) is None
 
 
 def test_a_passed_fit_is_refitted_from_its_nearest_passed_codes_but_the_template():
