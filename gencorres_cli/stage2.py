@@ -833,10 +833,7 @@ def neighbour_parents(names: list, mu: np.ndarray, passed: dict, name: str, k: i
     hypothesis wrong). Started from a nearby body's fit instead, the refit of one of them
     lay at 0.035 sqrt(area) from the truth against 0.072 and scored lower (1.44 against
     1.53); docs/benchmarks.md, "Stage II: passed fits refitted from their neighbours"."""
-    i = names.index(name)
-    order = np.argsort(np.linalg.norm(mu - mu[i], axis=1), kind="stable")
-    out = [names[j] for j in order if names[j] not in (name, template) and passed[names[j]]]
-    return out[:max(k, 0)]
+    return nearest_codes(names, mu, name, lambda n: passed[n] and n != template)[:max(k, 0)]
 
 
 def outscored_by(kept: dict, refits: list, fails, margin: float) -> dict | None:
@@ -870,17 +867,20 @@ def fallback_parents(names: list, mu: np.ndarray, stats: dict, name: str, path: 
     composes along the best path; here the last hop is registered from each candidate and
     the best score kept, and a later round starts from the shapes the round before made
     pass (``register``)."""
-    i = names.index(name)
     last = names[path[-2] - 1] if len(path) > 2 else None
     out = [last] if last is not None and stats[last]["passed"] and last not in exclude else []
-    order = np.argsort(np.linalg.norm(mu - mu[i], axis=1))
-    for j in order:
-        if len(out) >= k:
-            break
-        if (j != i and stats[names[j]]["passed"] and names[j] not in out
-                and names[j] not in exclude):
-            out.append(names[j])
+    out += nearest_codes(names, mu, name,
+                         lambda n: stats[n]["passed"] and n not in exclude and n != last)
     return out[:max(k, 0)]
+
+
+def nearest_codes(names: list, mu: np.ndarray, name: str, keep) -> list:
+    """The other inputs for which ``keep(name) -> bool`` holds, nearest ``name``'s code in
+    ``mu`` (S, d) first: the parents of stage II's refits (``fallback_parents``,
+    ``neighbour_parents``)."""
+    i = names.index(name)
+    order = np.argsort(np.linalg.norm(mu - mu[i], axis=1))
+    return [names[j] for j in order if j != i and keep(names[j])]
 
 
 def stage_done(run: Run) -> dict | None:
