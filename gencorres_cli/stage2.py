@@ -726,7 +726,11 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
     # the fallback: through the kNN graph of the latents, for the shapes that failed.
     # Round 1 refits each from passed shapes (the last hop of its shortest path from the
     # template, then its nearest passed codes); each later round from the shapes the round
-    # before made pass, so a path can chain through several refitted neighbours.
+    # before made pass, so a path can chain through several refitted neighbours. A shape
+    # that passed the first pass but whose kept refit fails (named by ``outscored_by``'s
+    # second rule) is no parent and no node of a path; it is not refitted again either
+    # (its refits from its nearest passed shapes were the fallback's own jobs).
+    parent_ok = {n: passed_first[n] and bool(stats[n]["passed"]) for n in names}
     failed = [n for n in names if not passed_first[n]]
     rounds_run = 0
     if failed:
@@ -756,9 +760,9 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
 
         results = {}  # name -> the best refit by rank (a tie: the first in job order)
         done_pairs = set()
-        newly = {n for n in names if passed_first[n]}
+        newly = {n for n in names if parent_ok[n]}
         for _ in range(max(1, int(cfg.get("fallback_rounds", 1)))):
-            passed = {n: passed_first[n] or (n in results and not failures(results[n]))
+            passed = {n: parent_ok[n] or (n in results and not failures(results[n]))
                       for n in names}
             allowed = np.array([True] + [passed[n] for n in names])
             pred = shortest_path_parents(W, 0, allowed)

@@ -216,6 +216,42 @@ def test_a_passed_fit_is_replaced_by_a_neighbours_refit_only_where_it_scores_low
         assert np.array_equal(f["X"], X)
 
 
+def test_a_shape_named_after_its_neighbour_refit_is_no_parent_of_the_fallback(
+        trained, tmp_path, monkeypatch):
+    """A fails the first pass; B passes it, then its refit from a neighbour scores half as
+    much but is ambiguous and replaces it (outscored_by's second rule): B is named, and
+    A's fallback is refitted from the shapes that still pass, never from B."""
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    cfg = dict(config.resolve("quick")["stage2"], steps=2, direct=False, hypotheses="off",
+               neighbour_refits=1)
+    run, template, A, B = _two_shapes(trained, tmp_path, cfg)
+    real = stage2._fit_job
+    calls = []
+
+    def fit(name, parent, cfg):
+        calls.append((name, parent))
+        if name == A and parent is None:  # the direct path cannot be decoded
+            with monkeypatch.context() as m:
+                m.setattr(stage2, "decode_points", lambda *a, **k: None)
+                return real(name, parent, cfg)
+        r = real(name, parent, cfg)
+        if name == B and parent is not None:  # in doubt: a rival within 2 %, far away
+            return dict(r, scores={k: 0.5 * v for k, v in r["scores"].items()},
+                        rivals=[{"hypothesis": "direct", "margin": 0.02, "apart": 0.5}])
+        return r
+
+    monkeypatch.setattr(stage2, "_fit_job", fit)
+    report = stage2.register(Run(run), cfg, workers=1)
+    shapes = report["shapes"]
+    assert shapes[B]["route"].startswith("refit from ") and not shapes[B]["passed"]
+    assert B in report["failed"] and report["failed"][B][0].startswith("ambiguous")
+    fallback = [p for n, p in calls if n == A and p is not None]
+    assert fallback and B not in fallback, fallback
+    assert (B, None) in calls and sum(n == B for n, _ in calls) == 2  # no fallback for B
+
+
 def test_a_refit_replaces_a_passed_fit_by_passing_lower_or_by_scoring_much_lower_in_doubt():
     """outscored_by: a refit that passes and scores lower wins; where none passes, one
     whose only failure is ambiguity wins only by more than the margin, and one that fails
