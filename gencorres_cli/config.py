@@ -95,7 +95,8 @@ _STAGE2 = {
     "template_candidates": 4,
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     # a failed fit is refitted from this many passed shapes (the last hop of its shortest
-    # path in that graph, then its nearest passed codes), the best score kept
+    # path in that graph, then its nearest passed codes; a shape that its neighbour refit
+    # made fail is none of them), the best score kept
     "fallback_parents": 3,
     # rounds of that fallback: each later one refits what still fails from the shapes the
     # round before made pass (a path through several refitted neighbours). 1: one hop. On
