@@ -569,8 +569,17 @@ def refinement_summary(done: list[dict]) -> dict:
     synced = [d for d in done if d.get("via")]
     out = {"pairs": len(done), "zoomout_kept": int(sum(bool(d.get("kept")) for d in done))}
     if synced:
+        from gencorres.registration.synchronize import disagreeing
+
         out["consensus_paths"] = int(max(d["via"] for d in synced) + 1)
         out["consensus_moved"] = float(np.mean([d["changed"] for d in synced]))
+        # per shape, how far its maps land from the paths through the others (median over
+        # these pairs); the shapes named for it ([maps] disagree, over every pair mapped)
+        median, _ = disagreeing({(d["source"], d["target"]): d for d in synced}, 0.0)
+        out["disagreement"] = {n: round(m, 5) for n, m in median.items()}
+        named = sorted({n for d in done for n in str(d.get("disagree") or "").split(";") if n})
+        if named:
+            out["disagreeing"] = named
     return out
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import shlex
+import statistics
 import sys
 import traceback
 from pathlib import Path
@@ -313,6 +314,16 @@ def _print_score(summary: dict):
              + (f"; consensus of {ref['consensus_paths']} paths per pair, "
                 f"{ref['consensus_moved']:.0%} of the vertices moved"
                 if "consensus_paths" in ref else "") + f" (per pair: {summary['out']}/refine.csv)")
+    if ref.get("disagreeing"):
+        med = ref.get("disagreement", {})
+        typical = statistics.median(med.values()) if med else float("nan")
+        click.secho(f"warning: the maps of {plural(len(ref['disagreeing']), 'shape')} "
+                    "disagree with the paths through the other shapes: a fit wrong in silence? "
+                    "(no path of the consensus; [maps] disagree)", fg="yellow",
+                    err=True)
+        for n in ref["disagreeing"]:
+            click.secho(f"  {n}: {med.get(n, float('nan')):.3f} of the diagonal (the "
+                        f"collection's median {typical:.3f})", fg="yellow", err=True)
     echo(f"  report: {summary['out']}/report.json, pairs.csv, curve.png, worst_pairs.png")
 
 
@@ -379,7 +390,12 @@ def eval_run(run_dir, data, geodesics, refine, pairs, seed, out):
     """Template-to-all and all-pairs errors of a fitted RUN against the ground truth DIR.
 
     Template-to-all: every shape mapped to the template input (the paper's DFAUST protocol);
-    all pairs: the unordered pairs i < j of the shapes with ground truth (map i -> j)."""
+    all pairs: the unordered pairs i < j of the shapes with ground truth (map i -> j).
+
+    Every refined map is replaced by the consensus of the paths through the other shapes;
+    a shape whose maps disagree with those paths ([maps] disagree: the median over its
+    pairs, in bounding-box diagonals) is named on stderr and left out of the paths, as a
+    shape whose fit failed is (report.json: refinement.disagreement per shape)."""
     from gencorres import api
 
     try:

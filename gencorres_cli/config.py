@@ -263,6 +263,13 @@ _MAPS = {
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,
+    # a shape whose maps disagree with the paths through the other shapes (the median over
+    # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
+    # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.
+    # On hard12's 5k clouds the bodies whose fits passed wrong scored 0.067-0.089, the
+    # right ones 0.054 at most (docs/benchmarks.md, "Maps that disagree with the
+    # collection"). 0: off
+    "disagree": 0.06,
     # partial scans: mark with -1 (map files, `eval` skips them and reports coverage) the
     # vertices of A whose point on B's generated mesh lies farther than partial_share x
     # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch).

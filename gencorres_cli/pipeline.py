@@ -161,6 +161,7 @@ class Refiner:
         k0 = min(20, self.k_max)  # the map from scratch: fitted at 20, then ZoomOut
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
+        self.disagree = float(cfg_maps.get("disagree", 0.0))  # 0: no shape named by its maps
         self.partial = cfg_maps.get("partial", "auto")
         if self.partial not in (True, False, "auto"):
             raise GencorresError(f"[maps] partial = {self.partial!r}: choose true, false or "
@@ -401,7 +402,7 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "smoothed", "no_counterpart", "why")
+                 "smoothed", "no_counterpart", "disagree", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -445,15 +446,19 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
             infos[(Y, X)] = {"source": Y, "target": X, **info}
             bar.update(1)
     if refiner.sync:
-        from gencorres.registration.synchronize import synchronize
+        from gencorres.registration.synchronize import consensus
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept)
         cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
-        fixed = synchronize(maps, {n: c[0] for n, c in cache.items()}, cost, avoid=failed)
+        # no path through a failed fit, nor through a shape whose maps disagree with the
+        # collection ([maps] disagree; named in each of its pairs' infos)
+        fixed, doubted = consensus(maps, {n: c[0] for n, c in cache.items()}, cost,
+                                   avoid=failed, disagree=refiner.disagree)
         for p, r in fixed.items():
             maps[p] = r["T"]
             infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
                                                "consistency_after")})
+            infos[p]["disagree"] = ";".join(n for n in p if n in doubted)
     partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}
     if any(partial.values()):  # last: -1 where B lacks the part (the maps above need all rows)
         for (Y, X) in (p for p in pairs if partial[p[1]]):

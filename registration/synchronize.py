@@ -84,6 +84,26 @@ def disagreement(X: np.ndarray, P: np.ndarray, diag: float) -> float:
     return float(np.median(np.linalg.norm(P - X[None], axis=2).mean(1)) / diag)
 
 
+def disagreeing(stats: dict, threshold: float) -> tuple[dict, dict]:
+    """The shapes whose maps disagree with the rest of the collection. ``stats``: (A, B) ->
+    ``synchronize``'s result for that pair (its "consistency_before": how far the direct
+    map lands from the paths through the other shapes, in B's bounding-box diagonals;
+    nan where no path voted). Per name, the median of that over the pairs it is in (as A
+    or as B). A shape whose fit went wrong in one part (an arm laid on the torso) passes
+    that error to every map it is in, each refined on its own, so its maps disagree with
+    the paths through the right shapes wherever it is; a right shape's maps disagree only
+    where its partner is wrong. Returns ({name: median}, {name: median} of those above
+    ``threshold``; none where it is 0 or less)."""
+    per: dict = {}
+    for (A, B), r in stats.items():
+        c = float(r.get("consistency_before", np.nan))
+        if np.isfinite(c):
+            per.setdefault(A, []).append(c)
+            per.setdefault(B, []).append(c)
+    median = {n: float(np.median(v)) for n, v in sorted(per.items())}
+    return median, {n: m for n, m in median.items() if threshold > 0 and m > threshold}
+
+
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
                 min_via: int = 2, avoid=()) -> dict:
     """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
@@ -134,3 +154,22 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
                        "consistency_before": disagreement(P[0], P[1:], diag),
                        "consistency_after": disagreement(V[B][T], P[1:], diag)}
     return out
+
+
+def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
+              disagree: float = 0.0) -> tuple[dict, dict]:
+    """``synchronize`` with the shapes of ``avoid`` (failed fits) no intermediates, and,
+    where ``disagree`` > 0, also the shapes whose maps disagree with the collection
+    (``disagreeing`` above it, measured with every path but ``avoid``'s): the consensus is
+    made again without them. Each result's "consistency_before" stays the one measured with
+    those paths. Returns (the results as ``synchronize``'s, {name: median disagreement} of
+    the shapes left out for it, none of ``avoid``)."""
+    avoid = set(avoid)
+    fixed = synchronize(maps, V, cost, avoid=avoid)
+    _, doubted = disagreeing(fixed, disagree)
+    doubted = {n: m for n, m in doubted.items() if n not in avoid}
+    if doubted:
+        again = synchronize(maps, V, cost, avoid=avoid | set(doubted))
+        fixed = {p: r | {"consistency_before": fixed[p]["consistency_before"]}
+                 for p, r in again.items()}
+    return fixed, doubted

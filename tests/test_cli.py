@@ -108,3 +108,21 @@ def test_quiet_prints_only_errors(tmp_path):
     (tmp_path / "bad.off").write_bytes(b"")
     r = run("-q", "inspect", str(tmp_path))
     assert r.returncode == 1 and "bad.off" in r.stdout and "a.off" not in r.stdout
+
+
+def test_eval_names_on_stderr_the_shapes_whose_maps_disagree(capsys):
+    from gencorres.cli import _print_score
+
+    summary = {"mean_x100": 7.1, "median_x100": 3.0, "share_above_10": 0.12, "out": "ev",
+               "refinement": {"pairs": 66, "zoomout_kept": 45, "consensus_paths": 9,
+                              "consensus_moved": 0.41, "disagreeing": ["anny_007"],
+                              "disagreement": {"anny_001": 0.040, "anny_007": 0.086,
+                                               "anny_009": 0.046}}}
+    _print_score(summary)
+    out, err = capsys.readouterr()
+    assert "consensus of 9 paths" in out and "anny_007" not in out
+    assert "maps of 1 shape disagree" in err
+    assert "anny_007: 0.086 of the diagonal (the collection's median 0.046)" in err
+    del summary["refinement"]["disagreeing"]  # none named: no warning
+    _print_score(summary)
+    assert capsys.readouterr().err == ""

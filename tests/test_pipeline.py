@@ -192,11 +192,18 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
 
     failed = set(Run(run).failed())
     assert set(ours.get("failed_shapes", [])) == failed
+    # nor through a shape whose maps disagree with the paths through the others ([maps]
+    # disagree): each shape's median disagreement is reported, those above it named
+    ref = ours["refinement"]
+    assert set(ref["disagreement"]) == set(ours["shapes"])
+    doubted = set(ref.get("disagreeing", []))
+    assert doubted == {n for n, m in ref["disagreement"].items() if m > 0.06} - failed
     col = rows[0].split(",").index("via")
     src, dst = rows[0].split(",").index("source"), rows[0].split(",").index("target")
     for r in rows[1:]:
         f = r.split(",")
-        assert int(f[col]) == len(set(ours["shapes"]) - {f[src], f[dst]} - failed), r
+        assert int(f[col]) == len(set(ours["shapes"]) - {f[src], f[dst]} - failed
+                                  - doubted), r
     if failed:  # the errors are also given without the pairs that touch them
         assert ours["without_failed"]["pairs"] == sum(
             not set(p) & failed for p in make_pairs(sorted(ours["shapes"]), "190"))

@@ -3,7 +3,7 @@
 import numpy as np
 from conftest import sphere
 
-from gencorres.registration.synchronize import compose, invert, synchronize
+from gencorres.registration.synchronize import compose, consensus, disagreeing, invert, synchronize
 
 
 def collection(n_shapes=6, seed=0):
@@ -84,3 +84,38 @@ def test_costs_keep_a_good_map_that_unreliable_paths_outnumber():
         cost[("0", c)] = 1.0
     assert not np.array_equal(synchronize(maps, V)[("0", "1")]["T"], truth[("0", "1")])
     assert np.array_equal(synchronize(maps, V, cost)[("0", "1")]["T"], truth[("0", "1")])
+
+
+def test_a_shape_whose_maps_each_go_wrong_their_own_way_is_named_by_disagreement():
+    """Five copies of one point set, every map the identity but those of w: each of its
+    maps has its own 30 % of the points scrambled (a fit wrong in one part, refined pair by
+    pair). w's maps disagree with the paths through the others in every pair it is in; a
+    right shape's only in its pair with w, so its median stays at zero."""
+    rng = np.random.default_rng(0)
+    names = ["a", "b", "c", "d", "w"]
+    X = rng.random((200, 3))  # (n, 3)
+    V = {n: X for n in names}
+    maps = {}
+    for i, A in enumerate(names):
+        for B in names[i + 1:]:
+            T = np.arange(200)
+            if "w" in (A, B):
+                part = rng.choice(200, 60, replace=False)
+                T[part] = rng.permutation(T[part])
+            maps[(A, B)] = T
+    stats = synchronize(maps, V)
+    assert stats[("a", "b")]["via"] == 3  # c, d and w
+    median, named = disagreeing(stats, 0.05)
+    assert list(named) == ["w"] and named["w"] == median["w"] > 0.05
+    assert all(median[n] == 0.0 for n in "abcd")
+    assert disagreeing(stats, 0.0)[1] == {}  # 0: off
+    # pairs with fewer than two paths have no consensus and do not count
+    two = {("a", "b"): np.arange(200)}
+    assert disagreeing(synchronize(two, V), 0.05) == ({}, {})
+    # the consensus without it: w is no path of the others' maps, its own measure stays
+    fixed, doubted = consensus(maps, V, disagree=0.05)
+    assert list(doubted) == ["w"] and fixed[("a", "b")]["via"] == 2
+    assert fixed[("a", "w")]["consistency_before"] == stats[("a", "w")]["consistency_before"]
+    # a shape left out already (a failed fit) is not named again, and nothing is redone
+    fixed, doubted = consensus(maps, V, avoid={"w"}, disagree=0.05)
+    assert doubted == {} and fixed[("a", "b")]["via"] == 2
