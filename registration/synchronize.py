@@ -24,6 +24,11 @@ clouds too.
 
 What it gains, and the variants that were tried: docs/benchmarks.md, "Consensus".
 
+The same votes tell a shape whose fit went wrong (``disagreeing``): its error passes into
+every map it is in, each refined on its own, so its direct maps land far from the paths in
+all its pairs; ``consensus`` names such shapes and votes again without paths through them
+(docs/benchmarks.md, "Maps that disagree with the collection").
+
 Conventions: a map A -> B is an (n_A,) integer array, vertex a of A to vertex T[a] of B;
 ``maps`` is a dict (A, B) -> T over names; ``V`` a dict name -> (n, 3) vertices.
 """
