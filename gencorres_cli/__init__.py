@@ -3,7 +3,7 @@
 
 The Python API (``gencorres.api``, imported on first use so that the command line starts
 fast): ``fit``, ``match``, ``evaluate``, ``evaluate_protocol``, ``implicit``, ``register``,
-``refine``, ``interpolate``, ``show``, ``open_run`` and the ``Run`` folder object.
+``refine``, ``check``, ``interpolate``, ``show``, ``open_run`` and the ``Run`` folder object.
 
 Subpackages: ``gencorres.models`` (the generators, regularizers, meshing),
 ``gencorres.registration`` (ARAP ICP, guided fitting, ZoomOut, consensus),
@@ -14,7 +14,7 @@ nearest-neighbour helpers).
 __version__ = "0.3.0"
 
 _API = ("fit", "match", "evaluate", "evaluate_protocol", "implicit", "register", "refine",
-        "interpolate", "show", "open_run", "Run", "Interrupted")
+        "check", "interpolate", "show", "open_run", "Run", "Interrupted")
 
 
 def __getattr__(name):

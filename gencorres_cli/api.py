@@ -102,7 +102,7 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
     if not implicit_only:
         stages.append((3, "mesh generator", stage3,
                        lambda: stage3.refine(run, cfg, resume=resume, device=device)))
-    with run.lock(), StopOnSignal(), progress.stages(len(stages)):
+    with run.lock(), StopOnSignal(), progress.stages(len(stages) + 1):
         if stored.is_file():
             # how many cores a run uses may change between calls, and how maps between
             # its shapes are refined (used after the fit); nothing else may
@@ -130,6 +130,12 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
             timings[f"stage{k}"] = round(time.perf_counter() - t, 1)
         if distributed.is_main():
             pipeline.publish(run, len(stages), timings)
+            # the outputs' maps checked against each other: the shapes wrong in silence
+            if run.check_report() is None:
+                progress.header(len(stages) + 1, "check of the maps")
+                _check(run)
+            else:
+                progress.header(len(stages) + 1, "check of the maps", "done before, skipped")
         distributed.barrier()
     return run
 
@@ -240,6 +246,37 @@ def refine(run, *, resume: bool = False, force: bool = False, device: str = "aut
         return report
 
 
+def check(run, *, force: bool = False) -> dict:
+    """The check after a fit (``pipeline.check``): each shape's maps to a few others voted
+    on, and the shapes whose maps disagree with the collection named, without ground
+    truth. Writes RUN/check/report.json and refine.csv, and the named shapes into
+    RUN/report.json ("disagreeing"); `match` then flags their maps as it flags a failed
+    fit's. A check of the outputs the run has now is kept (``already_done`` set in the
+    report returned) unless ``force``."""
+    run = open_run(run)
+    run.require_finished()
+    with run.lock(), StopOnSignal():
+        done = run.check_report()
+        if done is not None and not force:
+            return {**done, "already_done": True}
+        return _check(run)
+
+
+def _check(run: Run) -> dict:
+    """``check``'s work, in a run already locked."""
+    report = pipeline.check(run, config_mod.for_run(run)["maps"])
+    infos = report.pop("infos", [])
+    if infos:
+        write_text(run.path / "check" / "refine.csv", pipeline.refine_csv(infos))
+    write_json(run.path / "check" / "report.json", report)
+    top = run.report()
+    top["disagreeing"] = report.get("disagreeing", {})
+    if "seconds" in report:
+        top.setdefault("seconds", {})["check"] = report["seconds"]
+    write_json(run.path / "report.json", top)
+    return report
+
+
 def interpolate(run, a: str, b: str, steps: int = 8, out=None, grid: int | None = None,
                 device: str = "auto") -> list[tuple[float, np.ndarray, np.ndarray]]:
     """Shapes decoded on stage I's latent line from shape ``a`` to ``b`` (input frame):
@@ -322,7 +359,7 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
         info["no_counterpart"] = float(gone.mean())
     info["failed"] = {k: v for k, v in (("A", bad_A), ("B", bad_B)) if v}
     for k, v in info["failed"].items():
-        log.warning("%s (%s): its template fit failed (%s); this map is not to be trusted",
+        log.warning("%s (%s): %s; this map is not to be trusted",
                     k, specs[0 if k == "A" else 1].key, "; ".join(v))
     T = np.asarray(T, dtype=np.int64)
     return (T, info) if return_info else T
@@ -569,14 +606,15 @@ def refinement_summary(done: list[dict]) -> dict:
     synced = [d for d in done if d.get("via")]
     out = {"pairs": len(done), "zoomout_kept": int(sum(bool(d.get("kept")) for d in done))}
     if synced:
-        from gencorres.registration.synchronize import disagreeing
-
         out["consensus_paths"] = int(max(d["via"] for d in synced) + 1)
         out["consensus_moved"] = float(np.mean([d["changed"] for d in synced]))
-        # per shape, how far its maps land from the paths through the others (median over
-        # these pairs); the shapes named for it ([maps] disagree, over every pair mapped)
-        median, _ = disagreeing({(d["source"], d["target"]): d for d in synced}, 0.0)
-        out["disagreement"] = {n: round(m, 5) for n, m in median.items()}
+    # per shape, how far its maps land from the paths through the others, and the shapes
+    # named for it ([maps] disagree): as the consensus measured them over every pair mapped
+    median = {d[k]: d.get(f"disagreement_{k}") for d in done for k in ("source", "target")}
+    median = {n: round(float(m), 5) for n, m in sorted(median.items())
+              if m is not None and np.isfinite(m)}
+    if median:
+        out["disagreement"] = median
         named = sorted({n for d in done for n in str(d.get("disagree") or "").split(";") if n})
         if named:
             out["disagreeing"] = named

@@ -66,7 +66,7 @@ def cli(verbose: int, quiet: bool, debug: bool, threads: int | None):
       gencorres eval faust data/ --maps maps/   score map files Y__X.txt
     \b
     One stage at a time (what `fit` runs in order):
-      gencorres implicit, gencorres register, gencorres refine
+      gencorres implicit, gencorres register, gencorres refine, gencorres check
 
     Run `gencorres COMMAND --help` for the options of each command. A fit stopped by
     Ctrl-C saves a checkpoint; the same command with --resume continues it.
@@ -314,16 +314,8 @@ def _print_score(summary: dict):
              + (f"; consensus of {ref['consensus_paths']} paths per pair, "
                 f"{ref['consensus_moved']:.0%} of the vertices moved"
                 if "consensus_paths" in ref else "") + f" (per pair: {summary['out']}/refine.csv)")
-    if ref.get("disagreeing"):
-        med = ref.get("disagreement", {})
-        typical = statistics.median(med.values()) if med else float("nan")
-        click.secho(f"warning: the maps of {plural(len(ref['disagreeing']), 'shape')} "
-                    "disagree with the paths through the other shapes: a fit wrong in silence? "
-                    "(no path of the consensus; [maps] disagree)", fg="yellow",
-                    err=True)
-        for n in ref["disagreeing"]:
-            click.secho(f"  {n}: {med.get(n, float('nan')):.3f} of the diagonal (the "
-                        f"collection's median {typical:.3f})", fg="yellow", err=True)
+    _warn_disagreeing(ref.get("disagreeing", []), ref.get("disagreement", {}),
+                      "no path of the consensus; [maps] disagree")
     echo(f"  report: {summary['out']}/report.json, pairs.csv, curve.png, worst_pairs.png")
 
 
@@ -563,13 +555,17 @@ def refine(run_dir, resume, force, device):
 def fit(scans, out, profile, config_file, template_file, resume, force, device, workers,
         no_geo, no_cycle, arap_only, implicit_only, augment, augment_from, epochs):
     """Correspond every shape of SCANS: stages I (implicit generator), II (template fitting
-    along its latent lines) and III (mesh generator), skipping what is finished.
+    along its latent lines) and III (mesh generator), then the check of the maps (`gencorres
+    check`: the shapes whose maps disagree with the collection, named on stderr), skipping
+    what is finished.
 
     \b
     Writes, besides the stage folders:
       RUN/shapes/NAME.ply   the generated mesh of each input, in template topology
       RUN/maps/NAME.txt     for each input vertex, its template vertex (0-based)
-      RUN/report.json       the stage the outputs come from and the time of each stage
+      RUN/report.json       the stage the outputs come from, the time of each stage, the
+                            shapes whose fit failed and those the check named
+      RUN/check/            the check's report.json and refine.csv
     Every file of SCANS is validated before any work. Ctrl-C (or SIGTERM) saves a
     checkpoint and stops; the same command with --resume continues, and ends with the
     maps an uninterrupted fit would have made."""
@@ -583,6 +579,8 @@ def fit(scans, out, profile, config_file, template_file, resume, force, device, 
 
 
 def _fit_summary(out: Path, report: dict):
+    from gencorres.run import Run
+
     aug = report.get("augmentation_shapes")
     echo(f"gencorres fit: {plural(report['shapes'], 'shape')} in {out} (outputs from "
          f"{report['outputs_from']}; template {report['template']}"
@@ -611,6 +609,10 @@ def _fit_summary(out: Path, report: dict):
             hyp.items(), key=lambda kv: -kv[1])) + f" (per shape: {out}/stage2/report.json)")
     echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
     _warn_failed(report.get("failed") or {}, out)
+    chk = Run(out).check_report()
+    if chk is not None and not chk.get("skipped"):
+        echo(f"  check: {chk['pairs']} maps voted on ({out}/check/report.json)")
+        _report_check(chk, out)
     echo(f"  next: gencorres match A B a2b.txt --model {out}")
 
 
@@ -623,6 +625,65 @@ def _warn_failed(failed: dict, out: Path):
                 f"{out}/stage2/report.json):", fg="yellow", err=True)
     for name, why in failed.items():
         click.secho(f"  {name}: {'; '.join(why)}", fg="yellow", err=True)
+
+
+def _warn_disagreeing(named, median: dict, where: str):
+    """Name every shape whose maps disagree with the paths through the other shapes, with
+    its median and the collection's, on stderr."""
+    if not named:
+        return
+    typical = statistics.median(median.values()) if median else float("nan")
+    click.secho(f"warning: the maps of {plural(len(named), 'shape')} disagree with the paths "
+                f"through the other shapes: a fit wrong in silence? ({where})", fg="yellow",
+                err=True)
+    for n in named:
+        click.secho(f"  {n}: {median.get(n, float('nan')):.3f} of the diagonal (the "
+                    f"collection's median {typical:.3f})", fg="yellow", err=True)
+
+
+# ----------------------------------------------------------------------------- check
+
+@cli.command()
+@run_argument
+@click.option("--force", is_flag=True, help="Check again though the outputs were checked.")
+def check(run_dir, force):
+    """Check a fitted run's maps against each other, without ground truth (`fit` runs it
+    last): each shape is mapped to a few others, every map refined as `eval`'s are and
+    voted on by the paths through the other shapes; a shape whose maps land far from those
+    paths in most of its pairs ([maps] disagree, in bounding-box diagonals) is named, a
+    fit wrong in silence. `match` then warns about its maps as about a failed fit's.
+
+    \b
+    Which pairs: every pair among [maps] check_hubs shapes spread over the collection
+    (stage I's codes), and each other shape with its check_links nearest of them (12
+    shapes: 44 maps; a few seconds each). Writes RUN/check/report.json (every shape's
+    median, the named ones, the shapes too few pairs could judge) and refine.csv, and the
+    named shapes into RUN/report.json. Exit status 0 whatever it finds; the names go to
+    stderr."""
+    from gencorres import api
+
+    report = api.check(run_dir, force=force)
+    if report.get("skipped"):
+        echo(f"check skipped: {report['skipped']}")
+        return
+    if report.get("already_done"):
+        echo(f"check already done for these outputs of {run_dir}; --force to redo")
+    else:
+        echo(f"check done in {report['seconds']:.0f} s: {report['pairs']} pairs over "
+             f"{plural(len(report['disagreement']), 'shape')} ({run_dir}/check/report.json)")
+    _report_check(report, run_dir)
+
+
+def _report_check(report: dict, out: Path):
+    """The check's findings: the named shapes (stderr), the shapes it could not judge."""
+    named = report.get("disagreeing") or {}
+    if not named and report.get("disagreement"):
+        echo(f"  maps consistent: no shape above {report['threshold']:g} of the diagonal "
+             f"(highest {max(report['disagreement'].values()):.3f})")
+    if report.get("unchecked"):
+        echo(f"  not judged (too few maps voted on): {', '.join(report['unchecked'])}")
+    _warn_disagreeing(sorted(named), report.get("disagreement", {}),
+                      f"`gencorres check`; {out}/check/report.json")
 
 
 # ----------------------------------------------------------------------------- match

@@ -270,6 +270,15 @@ _MAPS = {
     # right ones 0.054 at most (docs/benchmarks.md, "Maps that disagree with the
     # collection"). 0: off
     "disagree": 0.06,
+    # the check after every fit (`gencorres check`): without ground truth, each shape
+    # mapped to a few others and voted on as above, the shapes whose maps disagree named
+    # (RUN/check/report.json; `match` flags their maps). Every pair among check_hubs shapes
+    # spread over the collection, each other shape with its check_links nearest hubs:
+    # S x check_links + check_hubs^2 / 2 maps (44 instead of 66 for 12 shapes, about 8 s a
+    # pair on 5k vertices). On hard12's 5k clouds it named the three bodies that all 66
+    # pairs named, and no other (docs/benchmarks.md). check_hubs = 0: no check
+    "check_hubs": 8,
+    "check_links": 4,
     # partial scans: mark with -1 (map files, `eval` skips them and reports coverage) the
     # vertices of A whose point on B's generated mesh lies farther than partial_share x
     # sqrt(area) from B's own surface (B lacks that part: a hand, a foot, a patch).

@@ -11,7 +11,9 @@ nearest vertex of B is the answer. Then (``[maps] refine = "zoomout"``, the defa
 map starts ZoomOut between A and B (registration/spectral.py), once per first basis size
 of ``k_init``, and a geodesic test picks among these candidates and the generator's map.
 Over a collection of pairs (``eval``), ``[maps] sync`` then replaces each map by the
-consensus of the paths through the other shapes (registration/synchronize.py).
+consensus of the paths through the other shapes (registration/synchronize.py); the same
+votes name a shape whose maps disagree with the collection, which ``check`` looks for after
+every fit, with a few maps per shape.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from gencorres.run import Run
 
 log = logging.getLogger("gencorres")
 
-STAGE_DIRS = ("stage1", "stage2", "stage3", "shapes", "maps", "eval", "augment")
+STAGE_DIRS = ("stage1", "stage2", "stage3", "shapes", "maps", "check", "eval", "augment")
 STAGE_FILES = ("report.json", "config.toml")
 
 
@@ -59,6 +61,8 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
               "template": run.template_name(),
               # shapes whose template fit failed: their maps are not to be trusted
               "failed": run.failed(),
+              # shapes whose maps disagree with the collection (`gencorres check`)
+              "disagreeing": run.disagreeing(),
               "augmentation_shapes": len(run.augment_names()),
               "seconds": {**old, **timings}}
     how = run.inputs().get("align")
@@ -402,7 +406,8 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "smoothed", "no_counterpart", "disagree", "why")
+                 "smoothed", "no_counterpart", "disagreement_source", "disagreement_target",
+                 "disagree", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -414,59 +419,167 @@ def refine_csv(done: list[dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
-def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict]:
-    """Maps between run shapes for (Y, X) pairs: each source located once, each target's
-    KNN index (and Laplacian basis) built once; refined pair by pair, then (``[maps] sync``)
-    each replaced by the consensus of the paths through the other shapes
-    (registration/synchronize.py).
+class PairMaps:
+    """Maps between run shapes, refined pair by pair and voted on (``pair_maps``), with what
+    they share made once: each shape's generated mesh, each source located once, each
+    target's KNN index (and the refiner's Laplacian bases). ``stoppable``: a stop asked
+    for (Ctrl-C under ``training.StopOnSignal``) raises ``Interrupted`` after the pair at
+    hand (nothing is kept: the maps are made again from the start)."""
 
-    Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
-    generator's own map (n_Y,), before any refinement})."""
+    def __init__(self, run: Run, refiner: Refiner, stoppable: bool = False):
+        self.run, self.refiner, self.stoppable = run, refiner, stoppable
+        self.failed = set(run.failed())
+        self.cache, self.where, self.near, self.snap = {}, {}, {}, {}
+        self.maps, self.infos, self.raw = {}, {}, {}  # refined (no vote), per (Y, X)
 
-    pairs = list(dict.fromkeys(pairs))
-    failed = set(run.failed())
-    from gencorres.geometry.mesh import surface_vertex
+    def refine(self, pairs: list):
+        """The generator's map of each (Y, X) of ``pairs`` not made yet, and its refinement."""
+        from gencorres.geometry.mesh import surface_vertex
+        from gencorres.training import Interrupted, stop_requested
 
-    cache, where, near, maps, infos, raw, snap = {}, {}, {}, {}, {}, {}, {}
-    with progress.bar(len(pairs), "maps", unit="pair") as bar:
-        for Y, X in pairs:
-            for n in (Y, X):
-                if n not in cache:
-                    cache[n] = generated(run, n)
-            if Y not in where:
-                where[Y] = Located(*cache[Y][:3])
-            if X not in near:
-                near[X] = Nearest(cache[X][0])
-                # a map never points at a loose vertex of X (no surface there)
-                snap[X] = surface_vertex(cache[X][0], cache[X][3])
-            raw[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
-            T, info = refiner(Y, cache[Y], X, cache[X], raw[(Y, X)],
-                              doubt=Y in failed or X in failed)
-            maps[(Y, X)] = snap[X][T]
-            infos[(Y, X)] = {"source": Y, "target": X, **info}
-            bar.update(1)
-    if refiner.sync:
+        todo = [p for p in dict.fromkeys(pairs) if p not in self.maps]
+        cache, where, near, snap = self.cache, self.where, self.near, self.snap
+        with progress.bar(len(todo), "maps", unit="pair") as bar:
+            for k, (Y, X) in enumerate(todo):
+                for n in (Y, X):
+                    if n not in cache:
+                        cache[n] = generated(self.run, n)
+                if Y not in where:
+                    where[Y] = Located(*cache[Y][:3])
+                if X not in near:
+                    near[X] = Nearest(cache[X][0])
+                    # a map never points at a loose vertex of X (no surface there)
+                    snap[X] = surface_vertex(cache[X][0], cache[X][3])
+                self.raw[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
+                T, info = self.refiner(Y, cache[Y], X, cache[X], self.raw[(Y, X)],
+                                       doubt=Y in self.failed or X in self.failed)
+                self.maps[(Y, X)] = snap[X][T]
+                self.infos[(Y, X)] = {"source": Y, "target": X, **info}
+                bar.update(1)
+                if self.stoppable and stop_requested():
+                    raise Interrupted(f"stopped after {k + 1} of {len(todo)} maps (none "
+                                      "kept); the same command makes them again")
+
+    def vote(self) -> tuple[dict, dict]:
+        """Every map made so far replaced by the consensus of the paths through the other
+        shapes (registration/synchronize.consensus): no path through a failed fit, nor
+        through a shape whose maps disagree with the collection ([maps] disagree; named in
+        each of its pairs' infos, with both shapes' medians). The refined maps are kept
+        as they were (a later ``refine`` and ``vote`` votes again over all of them).
+        Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
         from gencorres.registration.synchronize import consensus
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept)
-        cost = {p: i["distortion_after"] for p, i in infos.items() if "distortion_after" in i}
-        # no path through a failed fit, nor through a shape whose maps disagree with the
-        # collection ([maps] disagree; named in each of its pairs' infos)
-        fixed, doubted = consensus(maps, {n: c[0] for n, c in cache.items()}, cost,
-                                   avoid=failed, disagree=refiner.disagree)
+        cost = {p: i["distortion_after"] for p, i in self.infos.items()
+                if "distortion_after" in i}
+        fixed, median, doubted = consensus(self.maps, {n: c[0] for n, c in self.cache.items()},
+                                           cost, avoid=self.failed,
+                                           disagree=self.refiner.disagree)
+        maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]
-            infos[p].update({k: r[k] for k in ("via", "changed", "consistency_before",
-                                               "consistency_after")})
-            infos[p]["disagree"] = ";".join(n for n in p if n in doubted)
+            infos[p] = {**self.infos[p], **{k: r[k] for k in (
+                "via", "changed", "consistency_before", "consistency_after")},
+                # each shape's median over every pair mapped (one number, whatever the group)
+                "disagreement_source": median.get(p[0], float("nan")),
+                "disagreement_target": median.get(p[1], float("nan")),
+                "disagree": ";".join(n for n in p if n in doubted)}
+        return maps, infos
+
+
+def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict]:
+    """Maps between run shapes for (Y, X) pairs (``PairMaps``): refined pair by pair, then
+    (``[maps] sync``) each replaced by the consensus of the paths through the other shapes
+    (registration/synchronize.py); last, -1 where B lacks A's part ([maps] partial).
+
+    Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
+    generator's own map (n_Y,), before any refinement})."""
+    pairs = list(dict.fromkeys(pairs))
+    made = PairMaps(run, refiner)
+    made.refine(pairs)
+    maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
+    raw, cache = dict(made.raw), made.cache
     partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}
     if any(partial.values()):  # last: -1 where B lacks the part (the maps above need all rows)
         for (Y, X) in (p for p in pairs if partial[p[1]]):
-            gone = no_counterpart(cache[Y], cache[X], where[Y], refiner.partial_share)
+            gone = no_counterpart(cache[Y], cache[X], made.where[Y], refiner.partial_share)
             maps[(Y, X)] = np.where(gone, -1, maps[(Y, X)])
             raw[(Y, X)] = np.where(gone, -1, raw[(Y, X)])
             infos[(Y, X)]["no_counterpart"] = float(gone.mean())
     return maps, infos, raw
+
+
+def check(run: Run, cfg_maps: dict) -> dict:
+    """The outputs' maps checked against each other without ground truth: each shape mapped
+    to a few others (``synchronize.hub_pairs`` over stage I's codes: ``[maps] check_hubs``
+    shapes spread over the collection paired with each other, every other shape with its
+    ``check_links`` nearest of them), refined and voted on as ``eval``'s maps are
+    (``PairMaps``); the shapes whose maps disagree with the paths through the others
+    (``[maps] disagree``) are named. A shape left with too few paths (its hubs named) is
+    paired with more hubs and all is voted on again. On hard12's 5k clouds, 44 pairs
+    instead of 66 named the three bodies that the all-pairs vote named, and no other
+    (docs/benchmarks.md, "Maps that disagree with the collection").
+
+    Returns the report: "pairs", "disagreement" {name: median}, "disagreeing" {name:
+    median} of the named shapes, "unchecked" (shapes with no pair voted on: too few maps,
+    or every partner named or failed), "outputs_digest" (``Run.outputs_digest``: which
+    outputs it checked), "seconds", "infos" (``pair_maps``'s, per pair); "skipped" (why)
+    where the configuration turns the check off."""
+    from gencorres.registration.synchronize import hub_pairs, spread
+    from gencorres.stage1 import latents
+
+    refiner = Refiner(cfg_maps)
+    hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
+    base = {"outputs_digest": run.outputs_digest(), "threshold": refiner.disagree,
+            "hubs": hubs, "links": links}
+    if not refiner.sync or refiner.disagree <= 0 or hubs <= 0:
+        return {**base, "skipped": "[maps] refine = 'none', sync = false, disagree = 0 or "
+                                   "check_hubs = 0"}
+    names, failed = run.names(), run.failed()
+    every, mu = latents(run)
+    mu = mu[[every.index(n) for n in names]]  # (S, d) the inputs' codes
+    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
+    pairs = [(names[i], names[j])
+             for i, j in hub_pairs(D, hubs, links, [names.index(n) for n in failed])]
+    t = time.perf_counter()
+    made = PairMaps(run, refiner, stoppable=True)
+    made.refine(pairs)
+    _, infos = made.vote()
+    median, named = _verdicts(infos)
+    # a shape whose partners were named or failed has too few paths left: it is paired
+    # with its nearest hubs (then other shapes) that were neither, until `links` of them,
+    # and all is voted on again (hubs are paired with each other: each new pair has paths)
+    hub = {names[i] for i in spread(D, hubs, [names.index(n) for n in failed])}
+    right = {n for n in names if n not in failed and n not in named}
+    extra = []
+    for n in sorted(set(names) - set(median) - set(failed)):
+        i = names.index(n)
+        have = {m for p in pairs for m in p if n in p}
+        more = sorted((m for m in right - have - {n}),
+                      key=lambda m: (m not in hub, D[i, names.index(m)], m))
+        extra += [tuple(sorted((n, m))) for m in more[:max(links - len(have & right), 0)]]
+    if extra:
+        pairs = pairs + sorted(set(extra))
+        made.refine(pairs)
+        _, infos = made.vote()
+        median, named = _verdicts(infos)
+    return {**base, "pairs": len(pairs), "disagreement": dict(sorted(median.items())),
+            "disagreeing": {n: median[n] for n in sorted(named)},
+            "unchecked": sorted(set(names) - set(median) - set(failed)),
+            "seconds": round(time.perf_counter() - t, 1),
+            "infos": [infos[p] for p in pairs]}
+
+
+def _verdicts(infos: dict) -> tuple[dict, set]:
+    """From ``PairMaps.vote``'s infos: ({name: median disagreement}, the named shapes)."""
+    median = {}
+    for d in infos.values():
+        for k in ("source", "target"):
+            m = d.get(f"disagreement_{k}", float("nan"))
+            if np.isfinite(m):
+                median[d[k]] = round(float(m), 5)
+    named = {n for d in infos.values() for n in str(d.get("disagree") or "").split(";") if n}
+    return median, named
 
 
 def write_maps(maps: dict, pairs: list, out: Path):
@@ -576,10 +689,15 @@ def shape_for_match(run: Run, spec: Spec, device: str):
     faces or None), what its fit failed in words ([] if nothing)); a new shape is fitted to
     the run first, a run shape's failures come from stage II's report."""
     if spec.name is not None:
-        return generated(run, spec.name), run.failed().get(spec.name, [])
+        why = [f"its template fit failed ({w})" for w in run.failed().get(spec.name, [])]
+        d = run.disagreeing().get(spec.name)
+        if d is not None:
+            why.append(f"its maps disagree with the paths through the other shapes ({d:.3f} "
+                       "of the diagonal: `gencorres check`)")
+        return generated(run, spec.name), why
     shape = spec.shape
     t0 = time.perf_counter()
     Y, F, failures = fit_new(run, shape, device, label=spec.key)
     log.info("%s fitted in %.1f s", spec.key, time.perf_counter() - t0)
-    return (shape.V, Y, F, shape.F), failures
+    return (shape.V, Y, F, shape.F), [f"its template fit failed ({w})" for w in failures]
 

@@ -10,6 +10,9 @@
     RUN/stageK/made_from.json   (K = 2, 3) the digest of stage K-1 that stage K was made
                          from (``Run.stale``: a stage made from an upstream that has changed
                          since is made again, never published as if it were current)
+    RUN/check/           report.json, refine.csv: the outputs' maps between a few shapes
+                         each, and the shapes whose maps disagree with the collection
+                         (`gencorres check`; ``Run.check_report``)
     RUN/.lock            the pid of the command writing the folder
 """
 
@@ -160,6 +163,31 @@ class Run:
         0.3 (their quality test failed most good fits: its verdicts are not used)."""
         r = self.stage_report(2) or {}
         return dict(r.get("failed", {}))
+
+    def outputs_digest(self) -> str | None:
+        """The digest (``digest``) of the stage the published outputs come from; None before
+        the fit has published any."""
+        p = self.path / "report.json"
+        if not p.is_file():
+            return None
+        src = str(json.loads(p.read_text()).get("outputs_from", ""))
+        return self.digest(int(src[len("stage"):])) if src.startswith("stage") else None
+
+    def check_report(self) -> dict | None:
+        """RUN/check/report.json (`gencorres check`) where it checked the outputs the run
+        has now, else None (not made, or made for outputs that have been made again)."""
+        p = self.path / "check" / "report.json"
+        if not p.is_file():
+            return None
+        r = json.loads(p.read_text())
+        now = self.outputs_digest()
+        return r if now is not None and r.get("outputs_digest") == now else None
+
+    def disagreeing(self) -> dict:
+        """{name: its median disagreement} of the shapes whose maps the current check
+        found to disagree with the collection: fits wrong in silence, to be trusted no
+        more than failed ones (empty where there is no current check)."""
+        return dict((self.check_report() or {}).get("disagreeing", {}))
 
     def _continue_hint(self) -> str:
         return f"continue the fit with `gencorres fit SCANS --out {self.path} --resume`"

@@ -109,6 +109,52 @@ def disagreeing(stats: dict, threshold: float) -> tuple[dict, dict]:
     return median, {n: m for n, m in median.items() if threshold > 0 and m > threshold}
 
 
+def spread(D: np.ndarray, k: int, avoid=()) -> np.ndarray:
+    """k shapes spread over a collection: farthest-point sampling from the medoid on the
+    distances D (S, S), never one of the indices in ``avoid``. -> sorted indices (at most
+    k: fewer where fewer are allowed)."""
+    D = np.asarray(D, dtype=np.float64)
+    ok = np.array([i not in set(avoid) for i in range(len(D))])
+    cand = np.flatnonzero(ok)
+    if not len(cand) or k <= 0:
+        return np.zeros(0, dtype=int)
+    chosen = [int(cand[np.argmin(D[np.ix_(cand, cand)].sum(1))])]  # the medoid
+    far = D[chosen[0]].copy()  # (S,) distance to the nearest chosen
+    while len(chosen) < min(int(k), len(cand)):
+        far_ok = np.where(ok, far, -np.inf)
+        far_ok[chosen] = -np.inf
+        chosen.append(int(np.argmax(far_ok)))
+        far = np.minimum(far, D[chosen[-1]])
+    return np.array(sorted(chosen))
+
+
+def hub_pairs(D: np.ndarray, hubs: int = 8, links: int = 4, avoid=()) -> list:
+    """Pairs of shapes that let ``disagreeing`` judge every shape of a collection with far
+    fewer maps than all S (S - 1) / 2 of them: every pair among ``hubs`` shapes spread over
+    the collection, and each other shape paired with its ``links`` nearest hubs. A pair of
+    a shape and a hub then has links - 1 paths through the other hubs it is linked with
+    (their median outvotes one wrong leg at links = 4), a pair of hubs hubs - 2 and more.
+    S x (links) + hubs^2 / 2 maps: linear in S.
+
+    D (S, S): distances between the shapes (their latent codes'); the hubs are ``spread``
+    over them, never from the indices in ``avoid`` (failed fits: no path goes through
+    them, so a hub among them gives none). All pairs where they
+    are no more than that, or where fewer than 3 shapes can be hubs. Returns sorted (i, j)
+    index pairs, i < j."""
+    D = np.asarray(D, dtype=np.float64)
+    S = len(D)
+    every = [(i, j) for i in range(S) for j in range(i + 1, S)]
+    H = spread(D, hubs, avoid)
+    hubs, links = len(H), min(int(links), len(H))
+    if hubs < 3 or links < 2 or hubs * (hubs - 1) // 2 + (S - hubs) * links >= len(every):
+        return every
+    pairs = {(int(a), int(b)) for k, a in enumerate(H) for b in H[k + 1:]}
+    for i in sorted(set(range(S)) - set(H.tolist())):
+        for h in H[np.argsort(D[i, H], kind="stable")[:links]]:
+            pairs.add((min(i, int(h)), max(i, int(h))))
+    return sorted(pairs)
+
+
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
                 min_via: int = 2, avoid=()) -> dict:
     """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
@@ -162,19 +208,31 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
 
 
 def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
-              disagree: float = 0.0) -> tuple[dict, dict]:
+              disagree: float = 0.0) -> tuple[dict, dict, dict]:
     """``synchronize`` with the shapes of ``avoid`` (failed fits) no intermediates, and,
-    where ``disagree`` > 0, also the shapes whose maps disagree with the collection
-    (``disagreeing`` above it, measured with every path but ``avoid``'s): the consensus is
-    made again without them. Each result's "consistency_before" stays the one measured with
-    those paths. Returns (the results as ``synchronize``'s, {name: median disagreement} of
-    the shapes left out for it, none of ``avoid``)."""
-    avoid = set(avoid)
+    where ``disagree`` > 0, also the shapes whose maps disagree with the collection, named
+    one at a time, the worst first: each round, every shape's median disagreement
+    (``disagreeing``) over its pairs with neither a named shape nor one of ``avoid``; the
+    highest, if above ``disagree``, is named and the consensus made again without paths
+    through it. A wrong shape raises its partners' medians too (their pairs with it are
+    wrong, and so are their paths through it), so with several wrong shapes, or few pairs
+    per shape (``hub_pairs``), a right shape could rise above the threshold; once the
+    wrong ones are named it falls back (hard12's 5k clouds, three bodies wrong: the right
+    ones 0.054 at most over all the pairs, 0.035 after the naming).
+
+    Returns (the results as ``synchronize``'s, of the last round; {name: median
+    disagreement}: a named shape's when it was named, every other's over its pairs of the
+    last round with no named shape and none of ``avoid``, none where no such pair had a
+    path; {name: median} of the named shapes, none of ``avoid``)."""
+    avoid, named = set(avoid), {}
     fixed = synchronize(maps, V, cost, avoid=avoid)
-    _, doubted = disagreeing(fixed, disagree)
-    doubted = {n: m for n, m in doubted.items() if n not in avoid}
-    if doubted:
-        again = synchronize(maps, V, cost, avoid=avoid | set(doubted))
-        fixed = {p: r | {"consistency_before": fixed[p]["consistency_before"]}
-                 for p, r in again.items()}
-    return fixed, doubted
+    while True:
+        left = avoid | set(named)
+        median, _ = disagreeing({p: r for p, r in fixed.items() if not set(p) & left}, 0.0)
+        median.update({n: m for n, m in disagreeing(fixed, 0.0)[0].items()
+                       if n in avoid})  # a failed fit's, with every path but avoid's
+        worst = max((n for n in median if n not in left), key=median.get, default=None)
+        if disagree <= 0 or worst is None or median[worst] <= disagree:
+            return fixed, {**median, **named}, named
+        named[worst] = median[worst]
+        fixed = synchronize(maps, V, cost, avoid=avoid | set(named))

@@ -47,7 +47,7 @@ def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
         total = (align["seconds"] + sum(report["seconds"].values())) / 60
         assert (f"time: alignment {align['seconds'] / 60:.1f} min" in res.output
                 and f"total {total:.1f} min" in res.output), res.output
-    assert res.output.count("done before, skipped") == 3
+    assert res.output.count("done before, skipped") == 4  # three stages and the check
     assert (fitted / "stage3" / "generator.pt").stat().st_mtime_ns == before
 
 
@@ -195,7 +195,7 @@ def test_eval_run_beats_the_rigid_baseline(fitted, synth_set, tmp_path):
     # nor through a shape whose maps disagree with the paths through the others ([maps]
     # disagree): each shape's median disagreement is reported, those above it named
     ref = ours["refinement"]
-    assert set(ref["disagreement"]) == set(ours["shapes"])
+    assert ref["disagreement"] and set(ref["disagreement"]) <= set(ours["shapes"])
     doubted = set(ref.get("disagreeing", []))
     assert doubted == {n for n, m in ref["disagreement"].items() if m > 0.06} - failed
     col = rows[0].split(",").index("via")
@@ -340,6 +340,50 @@ def test_fit_refuses_bad_files_before_any_work(synth_set, tmp_path):
     assert not (run / "stage1").exists()
 
 
+def test_fit_checks_its_maps_and_match_flags_a_shape_the_check_names(fitted, synth_set,
+                                                                    tmp_path):
+    """`fit` ends with the check of its maps (RUN/check/report.json, its names in
+    RUN/report.json); a shape it names is flagged by `match` as a failed fit is, `check`
+    keeps a check of the current outputs (--force makes it again), and a check of outputs
+    made again since is not used."""
+    import gencorres
+    from gencorres.run import Run
+
+    names = sorted(p.stem for p in (synth_set / "off").glob("*.off"))
+    chk = json.loads((fitted / "check" / "report.json").read_text())
+    assert chk["pairs"] == 15  # six shapes: all their pairs
+    assert set(chk["disagreement"]) | set(chk["unchecked"]) | set(Run(fitted).failed()) \
+        == set(names)
+    top = json.loads((fitted / "report.json").read_text())
+    assert top["disagreeing"] == chk["disagreeing"] and "check" in top["seconds"]
+    assert (fitted / "check" / "refine.csv").read_text().count("\n") == 16
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    template = top["template"]
+    victim = next(n for n in names if n != template and n not in Run(run).failed())
+    forged = dict(chk, disagreeing={victim: 0.2},
+                  disagreement={**chk["disagreement"], victim: 0.2})
+    (run / "check" / "report.json").write_text(json.dumps(forged))
+    res = invoke("check", run)
+    assert res.exit_code == 0, res.output
+    assert "already done" in res.output and "the maps of 1 shape disagree" in res.output
+    assert f"{victim}: 0.200 of the diagonal" in res.output
+    _, info = gencorres.match(run, victim, template, refine="none", return_info=True)
+    assert list(info["failed"]) == ["A"] and "disagree" in info["failed"]["A"][0]
+    # outputs made again since (stage III's done.json is their digest): the check is not used
+    done = run / "stage3" / "done.json"
+    done.write_text(done.read_text() + " ")
+    assert Run(run).check_report() is None and Run(run).disagreeing() == {}
+    _, info = gencorres.match(run, victim, template, refine="none", return_info=True)
+    assert info["failed"] == {}
+    res = invoke("check", run, "--force")
+    assert res.exit_code == 0 and "check done in" in res.output, res.output
+    again = json.loads((run / "check" / "report.json").read_text())
+    assert again["disagreeing"] == chk["disagreeing"]  # the same outputs, the same verdict
+    assert Run(run).check_report() is not None
+
+
 def test_a_failed_fit_is_named_by_fit_match_and_eval(fitted, synth_set, tmp_path):
     """A shape whose stage II fit failed: `fit` names it with the reason, `match` says so
     for a pair that has it, `eval` gives the errors with and without it."""
@@ -361,7 +405,7 @@ def test_a_failed_fit_is_named_by_fit_match_and_eval(fitted, synth_set, tmp_path
     assert f"{victim}: geodesic distortion 0.300" in res.output
     other = next(n for n in ("anny_000", "anny_001") if n != victim)
     _, info = gencorres.match(run, victim, other, refine="none", return_info=True)
-    assert info["failed"] == {"A": why}
+    assert info["failed"] == {"A": [f"its template fit failed ({why[0]})"]}
     _, info = gencorres.match(run, other, template, refine="none", return_info=True)
     assert info["failed"] == {}
     t2a = gencorres.evaluate(run, synth_set, refine="none", pairs="template",

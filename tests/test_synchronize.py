@@ -3,7 +3,14 @@
 import numpy as np
 from conftest import sphere
 
-from gencorres.registration.synchronize import compose, consensus, disagreeing, invert, synchronize
+from gencorres.registration.synchronize import (
+    compose,
+    consensus,
+    disagreeing,
+    hub_pairs,
+    invert,
+    synchronize,
+)
 
 
 def collection(n_shapes=6, seed=0):
@@ -86,23 +93,31 @@ def test_costs_keep_a_good_map_that_unreliable_paths_outnumber():
     assert np.array_equal(synchronize(maps, V, cost)[("0", "1")]["T"], truth[("0", "1")])
 
 
+def _scrambled(right: list, wrong: list, n: int = 200, seed: int = 0):
+    """Copies of one point set (n, 3), every map between them the identity but those with
+    a shape of ``wrong``: each of those maps has its own 30 % of the points scrambled (a fit
+    wrong in one part, refined pair by pair). -> (names, V, maps over i < j)."""
+    rng = np.random.default_rng(seed)
+    names = right + wrong
+    X = rng.random((n, 3))  # (n, 3)
+    V = {m: X for m in names}
+    maps = {}
+    for i, A in enumerate(names):
+        for B in names[i + 1:]:
+            T = np.arange(n)
+            if A in wrong or B in wrong:
+                part = rng.choice(n, int(0.3 * n), replace=False)
+                T[part] = rng.permutation(T[part])
+            maps[(A, B)] = T
+    return names, V, maps
+
+
 def test_a_shape_whose_maps_each_go_wrong_their_own_way_is_named_by_disagreement():
     """Five copies of one point set, every map the identity but those of w: each of its
     maps has its own 30 % of the points scrambled (a fit wrong in one part, refined pair by
     pair). w's maps disagree with the paths through the others in every pair it is in; a
     right shape's only in its pair with w, so its median stays at zero."""
-    rng = np.random.default_rng(0)
-    names = ["a", "b", "c", "d", "w"]
-    X = rng.random((200, 3))  # (n, 3)
-    V = {n: X for n in names}
-    maps = {}
-    for i, A in enumerate(names):
-        for B in names[i + 1:]:
-            T = np.arange(200)
-            if "w" in (A, B):
-                part = rng.choice(200, 60, replace=False)
-                T[part] = rng.permutation(T[part])
-            maps[(A, B)] = T
+    names, V, maps = _scrambled(["a", "b", "c", "d"], ["w"])
     stats = synchronize(maps, V)
     assert stats[("a", "b")]["via"] == 3  # c, d and w
     median, named = disagreeing(stats, 0.05)
@@ -113,9 +128,49 @@ def test_a_shape_whose_maps_each_go_wrong_their_own_way_is_named_by_disagreement
     two = {("a", "b"): np.arange(200)}
     assert disagreeing(synchronize(two, V), 0.05) == ({}, {})
     # the consensus without it: w is no path of the others' maps, its own measure stays
-    fixed, doubted = consensus(maps, V, disagree=0.05)
+    fixed, median, doubted = consensus(maps, V, disagree=0.05)
     assert list(doubted) == ["w"] and fixed[("a", "b")]["via"] == 2
     assert fixed[("a", "w")]["consistency_before"] == stats[("a", "w")]["consistency_before"]
-    # a shape left out already (a failed fit) is not named again, and nothing is redone
-    fixed, doubted = consensus(maps, V, avoid={"w"}, disagree=0.05)
-    assert doubted == {} and fixed[("a", "b")]["via"] == 2
+    assert median == {"a": 0.0, "b": 0.0, "c": 0.0, "d": 0.0, "w": doubted["w"]}
+    # a shape left out already (a failed fit) is not named again
+    fixed, median, doubted = consensus(maps, V, avoid={"w"}, disagree=0.05)
+    assert doubted == {} and fixed[("a", "b")]["via"] == 2 and median["w"] > 0.05
+
+
+def test_two_wrong_shapes_are_named_one_at_a_time_and_clear_the_right_ones():
+    """Two scrambled shapes among six: half the paths of every right pair go through one of
+    them, so every right shape's median rises above the threshold as well; named the worst
+    first, each with the consensus made again without it, only the two are named and the
+    right ones fall back to zero."""
+    names, V, maps = _scrambled(["a", "b", "c", "d"], ["w", "x"])
+    median, named = disagreeing(synchronize(maps, V), 0.05)
+    assert set(named) == set(names)  # one vote over every path names them all
+    fixed, median, doubted = consensus(maps, V, disagree=0.05)
+    assert set(doubted) == {"w", "x"} and all(doubted[n] > 0.05 for n in doubted)
+    assert all(median[n] == 0.0 for n in "abcd")
+    assert fixed[("a", "b")]["via"] == 2  # c and d
+    assert np.array_equal(fixed[("a", "b")]["T"], np.arange(200))
+
+
+def test_hub_pairs_link_every_shape_to_its_nearest_hubs():
+    """30 shapes on a line (distances |i - j|): the hubs spread over it, every other shape
+    paired with its nearest hubs only, never a failed fit as a hub, and every pair of a
+    shape and a hub has paths through the shape's other hubs; a small collection gets all
+    its pairs."""
+    x = np.arange(30.0)
+    D = np.abs(x[:, None] - x[None])  # (30, 30)
+    pairs = hub_pairs(D, hubs=6, links=3, avoid=[0, 29])
+    hubs = {i for i in range(30) if sum(i in p for p in pairs) >= 5}
+    assert len(hubs) == 6 and not hubs & {0, 29}
+    assert len(pairs) == 15 + 24 * 3 and pairs == sorted(set(pairs))
+    assert all(i < j for i, j in pairs)
+    for i in set(range(30)) - hubs:
+        mine = sorted(h for p in pairs if i in p for h in p if h != i)
+        assert set(mine) <= hubs and len(mine) == 3
+        assert mine == sorted(sorted(hubs, key=lambda h: (abs(h - i), h))[:3])
+        for h in mine:  # pair (i, h): paths through i's two other hubs
+            assert sum(1 for g in mine if g != h and (min(g, h), max(g, h)) in pairs) == 2
+    every = [(i, j) for i in range(6) for j in range(i + 1, 6)]
+    assert hub_pairs(D[:6, :6], hubs=8, links=4) == every  # as many hubs as shapes: all
+    assert len(hub_pairs(D[:8, :8], hubs=6, links=4)) == 15 + 2 * 4  # of 28
+    assert hub_pairs(D, hubs=2, links=3) == [(i, j) for i in range(30) for j in range(i + 1, 30)]
