@@ -290,9 +290,12 @@ _MAPS = {
     # mesh only where the shape's own topology differs from the template's ("auto": point
     # clouds, scans whose limbs merged or with holes, whose bases the broken surface bends)
     "domain": "input",
-    # larger shapes keep the generator's map: the dense spectral nearest-neighbour step
-    # costs n_A x n_B x k_final
+    # larger shapes are refined on a subsample of `subsample` vertices (a mesh decimated,
+    # a cloud's farthest points), the map carried back to every vertex through nearest
+    # vertices: the dense spectral nearest-neighbour step costs n_A x n_B x k_final.
+    # subsample = 0: larger shapes keep the generator's map
     "max_vertices": 20000,
+    "subsample": 6000,
 }
 
 PROFILES = {

@@ -172,6 +172,8 @@ class Refiner:
                                  "'auto'")
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
+        # shapes above max_vertices: refined on this many of their vertices (0: they keep T0)
+        self.subsample = min(int(cfg_maps.get("subsample", 0)), self.max_vertices)
         self.smooth_w = float(cfg_maps.get("smooth", 0.0))
         self.smooth_steps = int(cfg_maps.get("smooth_steps", 10))
         if self.smooth_w < 0 or self.smooth_steps < 1:
@@ -230,7 +232,28 @@ class Refiner:
             return T, info
         VA, FA, VB, FB = src[0], src[3], dst[0], dst[3]
         if max(len(VA), len(VB)) > self.max_vertices:
-            return T0, {"kept": False, "why": f"more than {self.max_vertices} vertices"}
+            a_sub, b_sub = self.subsampled_view(key_A, src), self.subsampled_view(key_B, dst)
+            if a_sub is None and b_sub is None:
+                return T0, {"kept": False, "why": f"more than {self.max_vertices} vertices"}
+            # refined between the subsamples (T0 carried there through nearest vertices),
+            # then each vertex of A sent where its nearest subsample vertices go (their
+            # images averaged by inverse distance, the nearest vertex of B to that): finer
+            # than the subsample's spacing on both sides
+            full_B = dst[0]
+            if a_sub is not None:
+                src, key_A, T0 = a_sub[0], ("subsample", key_A), T0[a_sub[2]]
+            if b_sub is not None:
+                dst, key_B, T0 = b_sub[0], ("subsample", key_B), b_sub[1][T0]
+            T, info = self(key_A, src, key_B, dst, T0, doubt)
+            if a_sub is not None:
+                nb, w = a_sub[3]  # (n_A, 3) subsample vertices of each vertex, weights
+                P = np.einsum("nk,nkd->nd", w, dst[0][T[nb]])  # (n_A, 3) on B
+                T = self.nearest_on(("full", key_B[1] if b_sub is not None else key_B),
+                                    full_B)(P)[0]
+            else:
+                T = b_sub[2][T]
+            info["subsample"] = "+".join(k for k, v in (("A", a_sub), ("B", b_sub)) if v)
+            return T, info
         try:
             A, B = self.basis(key_A, VA, FA), self.basis(key_B, VB, FB)
         except spectral.SpectralError as exc:
@@ -316,13 +339,54 @@ class Refiner:
         from gencorres.geometry.mesh import handles_and_holes
 
         V, Y, F, FV = shape
-        if self.domain == "input" or (isinstance(key, tuple) and key[0] == "generated"):
-            return None
+        if self.domain == "input" or (isinstance(key, tuple)
+                                      and key[0] in ("generated", "subsample")):
+            return None  # a view is not viewed again
         if key not in self.views:
             use = (self.domain == "generated" or FV is None
                    or handles_and_holes(V, FV) != handles_and_holes(Y, F))
             self.views[key] = (Nearest(Y)(V)[0], Nearest(V)(Y)[0]) if use else None
         return self.views[key]
+
+    def subsampled_view(self, key, shape: tuple):
+        """A shape with more than ``max_vertices`` vertices as ZoomOut sees it (its dense
+        nearest-neighbour step costs n_A x n_B x k_final): a mesh decimated to about
+        ``[maps] subsample`` vertices (fast-simplification), a point cloud's farthest
+        points; None where it is small enough or ``subsample`` is 0 (the generator's map is
+        kept). shape: as from ``generated``. -> None, or ((V_s, Y, F, F_s: the view as
+        ``generated`` gives a shape), in (n,) the view's vertex nearest each vertex, out
+        (n_s,) the vertex nearest each of the view's, (the 3 view vertices nearest each
+        vertex (n, 3), their inverse-distance weights (n, 3))), computed once."""
+        V, Y, F, FV = shape
+        if len(V) <= self.max_vertices or self.subsample <= 0:
+            return None
+        if ("subsample", key) not in self.views:
+            if FV is None:
+                from gencorres.geometry.mesh import farthest_points
+
+                Vs, Fs = V[farthest_points(V, self.subsample)], None
+            else:
+                from gencorres.models.meshing import simplify
+
+                Vs, Fs = simplify(V, FV, 2 * self.subsample)
+                used = np.unique(Fs)  # decimation can leave unreferenced points
+                remap = np.full(len(Vs), -1, dtype=np.int64)
+                remap[used] = np.arange(len(used))
+                Vs, Fs = Vs[used], remap[Fs]
+            near = Nearest(Vs)
+            nb, d = near.knn(V, 3)  # (n, 3) each vertex's nearest subsample vertices
+            w = 1.0 / np.maximum(d, 1e-12 * (1.0 + float(np.abs(V).max())))
+            w = np.where(d[:, :1] <= 0, (np.arange(3) == 0).astype(float), w)  # on one
+            w /= w.sum(1, keepdims=True)
+            self.views[("subsample", key)] = ((Vs, Y, F, Fs), near(V)[0], Nearest(V)(Vs)[0],
+                                              (nb, w))
+        return self.views[("subsample", key)]
+
+    def nearest_on(self, key, V: np.ndarray) -> Nearest:
+        """A nearest-vertex index of V, built once per key."""
+        if ("nearest", key) not in self.views:
+            self.views[("nearest", key)] = Nearest(V)
+        return self.views[("nearest", key)]
 
     def mesh_of(self, key, shape: tuple):
         """A shape as a mesh for the map from scratch: itself, or for a point cloud a

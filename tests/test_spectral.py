@@ -232,7 +232,7 @@ def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
     T0 = perm.copy()
     T0[::7] = T0[::-7][: len(T0[::7])]  # some wrong vertices
     src, dst = (V, None, None, F), (V_B, None, None, F_B)
-    cfg = {**PROFILES["tiny"]["maps"], "max_vertices": len(V) - 1}
+    cfg = {**PROFILES["tiny"]["maps"], "max_vertices": len(V) - 1, "subsample": 0}
     T, info = Refiner(cfg)("a", src, "b", dst, T0)
     assert T is T0 and "more than" in info["why"]
 
@@ -245,6 +245,35 @@ def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
     monkeypatch.undo()
     T, info = Refiner(PROFILES["tiny"]["maps"])("a", src, "b", dst, T0)
     assert info["kept"] and (T == perm).mean() > max(0.95, (T0 == perm).mean())
+
+
+def test_a_pair_above_max_vertices_is_refined_on_subsamples():
+    """Shapes above [maps] max_vertices are refined between subsamples of them (a mesh
+    decimated, a cloud's farthest points) and the map carried back to every vertex: most
+    of the generator's wrong vertices are repaired, and each vertex is sent where its
+    nearest subsample vertices go (their images averaged), finer than the subsample's
+    spacing: half the vertices land within half a full-size edge of their true image."""
+    from gencorres.config import PROFILES
+    from gencorres.geometry.mesh import mean_edge_length
+    from gencorres.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    T0 = perm.copy()
+    T0[::7] = T0[::-7][: len(T0[::7])]  # some wrong vertices
+    err0 = np.linalg.norm(V_B[T0] - V_B[perm], axis=1)  # (n,)
+    edge = mean_edge_length(V, F)
+    cfg = {**PROFILES["tiny"]["maps"], "max_vertices": len(V) - 1, "subsample": len(V) // 3}
+    for FA, FB in ((F, F_B), (None, None)):  # meshes, then the same as point clouds
+        src, dst = (V, V, F, FA), (V_B, V_B, F_B, FB)
+        refiner = Refiner(cfg)
+        T, info = refiner("a", src, "b", dst, T0)
+        assert info["subsample"] == "A+B" and T.shape == T0.shape
+        view = refiner.subsampled_view("a", src)[0][0]
+        assert len(view) <= len(V) // 3 + 5
+        err = np.linalg.norm(V_B[T] - V_B[perm], axis=1)
+        assert err.mean() < 0.4 * err0.mean(), (err.mean(), err0.mean())
+        assert np.median(err) < 0.5 * edge, np.median(err) / edge
 
 
 def test_a_map_from_scratch_finds_the_isometry_and_not_its_mirror():
