@@ -131,11 +131,16 @@ def fit(scans, out, *, profile: str | None = None, config=None, template=None,
         if distributed.is_main():
             pipeline.publish(run, len(stages), timings)
             # the outputs' maps checked against each other: the shapes wrong in silence
-            if run.check_report() is None:
+            if run.check_report() is not None:
+                progress.header(len(stages) + 1, "check of the maps", "done before, skipped")
+            elif distributed.world_size() > 1:
+                # one process's work (minutes per hundred maps): the other ranks would wait
+                # at the barrier past its timeout
+                progress.header(len(stages) + 1, "check of the maps",
+                                f"not under torchrun; run `gencorres check {run.path}`")
+            else:
                 progress.header(len(stages) + 1, "check of the maps")
                 _check(run)
-            else:
-                progress.header(len(stages) + 1, "check of the maps", "done before, skipped")
         distributed.barrier()
     return run
 
