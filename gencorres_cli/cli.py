@@ -291,7 +291,7 @@ def _score_line(s: dict) -> str:
     return line + (f"  coverage {100 * cover:.1f}%" if cover < 1.0 else "")
 
 
-def _print_score(summary: dict):
+def _print_score(summary: dict, warn: bool = True):
     gen = summary.get("generator")
     echo(("  final maps:       " if gen else "") + _score_line(summary))
     if gen:
@@ -314,8 +314,9 @@ def _print_score(summary: dict):
              + (f"; consensus of {ref['consensus_paths']} paths per pair, "
                 f"{ref['consensus_moved']:.0%} of the vertices moved"
                 if "consensus_paths" in ref else "") + f" (per pair: {summary['out']}/refine.csv)")
-    _warn_disagreeing(ref.get("disagreeing", []), ref.get("disagreement", {}),
-                      "no path of the consensus; [maps] disagree")
+    if warn:  # every group of one eval names the same shapes (measured over all its maps)
+        _warn_disagreeing(ref.get("disagreeing", []), ref.get("disagreement", {}),
+                          "no path of the consensus; [maps] disagree")
     echo(f"  report: {summary['out']}/report.json, pairs.csv, curve.png, worst_pairs.png")
 
 
@@ -395,9 +396,9 @@ def eval_run(run_dir, data, geodesics, refine, pairs, seed, out):
                                pairs=pairs, seed=seed)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--pairs")
-    for group, summary in results.items():
+    for k, (group, summary) in enumerate(results.items()):
         echo(f"{group} ({summary['pairs']} pairs):")
-        _print_score(summary)
+        _print_score(summary, warn=k == len(results) - 1)
 
 
 # ----------------------------------------------------------------------------- stages
