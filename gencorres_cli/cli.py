@@ -56,7 +56,7 @@ def cli(verbose: int, quiet: bool, debug: bool, threads: int | None):
     \b
     Typical session:
       gencorres inspect scans/                  check every file before any work
-      gencorres fit scans/ --out run/           stages I, II, III; run/shapes, run/maps
+      gencorres fit scans/ --out run/           stages I-III, the check; run/shapes, maps
       gencorres match a b a2b.txt --model run/  the map between two shapes (or new files)
       gencorres show run/ --out show.png        the correspondences as colours
     \b
