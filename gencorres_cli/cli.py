@@ -678,9 +678,12 @@ def check(run_dir, force):
 def _report_check(report: dict, out: Path):
     """The check's findings: the named shapes (stderr), the shapes it could not judge."""
     named = report.get("disagreeing") or {}
-    if not named and report.get("disagreement"):
+    failed = set(report.get("failed", []))
+    rest = [m for n, m in report.get("disagreement", {}).items() if n not in failed]
+    if not named and rest:
         echo(f"  maps consistent: no shape above {report['threshold']:g} of the diagonal "
-             f"(highest {max(report['disagreement'].values()):.3f})")
+             f"(highest {max(rest):.3f}" + (", not counting the failed fits named above)"
+                                            if failed else ")"))
     if report.get("unchecked"):
         echo(f"  not judged (too few maps voted on): {', '.join(report['unchecked'])}")
     _warn_disagreeing(sorted(named), report.get("disagreement", {}),

@@ -585,8 +585,9 @@ def check(run: Run, cfg_maps: dict) -> dict:
     (docs/benchmarks.md, "Maps that disagree with the collection").
 
     Returns the report: "pairs", "disagreement" {name: median}, "disagreeing" {name:
-    median} of the named shapes, "unchecked" (shapes with no pair voted on: too few maps,
-    or every partner named or failed), "outputs_digest" (``Run.outputs_digest``: which
+    median} of the named shapes, "failed" (stage II's failed fits: never named again, their
+    medians only reported), "unchecked" (shapes with no pair voted on: too few maps, or
+    every partner named or failed), "outputs_digest" (``Run.outputs_digest``: which
     outputs it checked), "seconds", "infos" (``pair_maps``'s, per pair); "skipped" (why)
     where the configuration turns the check off."""
     from gencorres.registration.synchronize import hub_pairs, spread
@@ -628,7 +629,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
         _, infos = made.vote()
         median, named = _verdicts(infos)
     return {**base, "pairs": len(pairs), "disagreement": dict(sorted(median.items())),
-            "disagreeing": {n: median[n] for n in sorted(named)},
+            "disagreeing": {n: median[n] for n in sorted(named)}, "failed": sorted(failed),
             "unchecked": sorted(set(names) - set(median) - set(failed)),
             "seconds": round(time.perf_counter() - t, 1),
             "infos": [infos[p] for p in pairs]}

@@ -165,13 +165,18 @@ class Run:
         return dict(r.get("failed", {}))
 
     def outputs_digest(self) -> str | None:
-        """The digest (``digest``) of the stage the published outputs come from; None before
-        the fit has published any."""
-        p = self.path / "report.json"
-        if not p.is_file():
+        """One hash of the published outputs (RUN/shapes/*.ply, RUN/maps/*.txt, names and
+        bytes): what a check was made for. None before the fit has published any. (Not a
+        stage's ``digest``: stage III's done.json is the same for every generator.)"""
+        files = sorted((self.path / "shapes").glob("*.ply")) + sorted(
+            (self.path / "maps").glob("*.txt"))
+        if not (self.path / "report.json").is_file() or not files:
             return None
-        src = str(json.loads(p.read_text()).get("outputs_from", ""))
-        return self.digest(int(src[len("stage"):])) if src.startswith("stage") else None
+        h = hashlib.sha256()
+        for p in files:
+            h.update(f"{p.parent.name}/{p.name}".encode())
+            h.update(p.read_bytes())
+        return h.hexdigest()
 
     def check_report(self) -> dict | None:
         """RUN/check/report.json (`gencorres check`) where it checked the outputs the run

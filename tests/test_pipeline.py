@@ -371,12 +371,16 @@ def test_fit_checks_its_maps_and_match_flags_a_shape_the_check_names(fitted, syn
     assert f"{victim}: 0.200 of the diagonal" in res.output
     _, info = gencorres.match(run, victim, template, refine="none", return_info=True)
     assert list(info["failed"]) == ["A"] and "disagree" in info["failed"]["A"][0]
-    # outputs made again since (stage III's done.json is their digest): the check is not used
-    done = run / "stage3" / "done.json"
-    done.write_text(done.read_text() + " ")
+    # outputs made again since (another map file): the check is not used
+    out_map = run / "maps" / f"{victim}.txt"
+    kept = out_map.read_bytes()
+    lines = kept.decode().splitlines()
+    out_map.write_text("\n".join(["1" if lines[0] == "0" else "0", *lines[1:]]) + "\n")
     assert Run(run).check_report() is None and Run(run).disagreeing() == {}
     _, info = gencorres.match(run, victim, template, refine="none", return_info=True)
     assert info["failed"] == {}
+    out_map.write_bytes(kept)
+    assert Run(run).check_report() is not None  # the same outputs: the (forged) check again
     res = invoke("check", run, "--force")
     assert res.exit_code == 0 and "check done in" in res.output, res.output
     again = json.loads((run / "check" / "report.json").read_text())
