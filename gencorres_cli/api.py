@@ -615,12 +615,9 @@ def refinement_summary(done: list[dict]) -> dict:
         out["consensus_moved"] = float(np.mean([d["changed"] for d in synced]))
     # per shape, how far its maps land from the paths through the others, and the shapes
     # named for it ([maps] disagree): as the consensus measured them over every pair mapped
-    median = {d[k]: d.get(f"disagreement_{k}") for d in done for k in ("source", "target")}
-    median = {n: round(float(m), 5) for n, m in sorted(median.items())
-              if m is not None and np.isfinite(m)}
+    median, named = pipeline.verdicts(done)
     if median:
         out["disagreement"] = median
-        named = sorted({n for d in done for n in str(d.get("disagree") or "").split(";") if n})
         if named:
             out["disagreeing"] = named
     return out

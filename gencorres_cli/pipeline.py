@@ -239,7 +239,7 @@ class Refiner:
             # then each vertex of A sent where its nearest subsample vertices go (their
             # images averaged by inverse distance, the nearest vertex of B to that): finer
             # than the subsample's spacing on both sides
-            full_B = dst[0]
+            full_B, full_key_B = dst[0], key_B
             if a_sub is not None:
                 src, key_A, T0 = a_sub[0], ("subsample", key_A), T0[a_sub[2]]
             if b_sub is not None:
@@ -248,8 +248,7 @@ class Refiner:
             if a_sub is not None:
                 nb, w = a_sub[3]  # (n_A, 3) subsample vertices of each vertex, weights
                 P = np.einsum("nk,nkd->nd", w, dst[0][T[nb]])  # (n_A, 3) on B
-                T = self.nearest_on(("full", key_B[1] if b_sub is not None else key_B),
-                                    full_B)(P)[0]
+                T = self.nearest_on(full_key_B, full_B)(P)[0]
             else:
                 T = b_sub[2][T]
             info["subsample"] = "+".join(k for k, v in (("A", a_sub), ("B", b_sub)) if v)
@@ -588,7 +587,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
     median} of the named shapes, "failed" (stage II's failed fits: never named again, their
     medians only reported), "unchecked" (shapes with no pair voted on: too few maps, or
     every partner named or failed), "outputs_digest" (``Run.outputs_digest``: which
-    outputs it checked), "seconds", "infos" (``pair_maps``'s, per pair); "skipped" (why)
+    outputs it checked), "seconds", "infos" (``PairMaps.vote``'s, per pair); "skipped" (why)
     where the configuration turns the check off."""
     from gencorres.registration.synchronize import hub_pairs, spread
     from gencorres.stage1 import latents
@@ -610,7 +609,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
     made = PairMaps(run, refiner, stoppable=True)
     made.refine(pairs)
     _, infos = made.vote()
-    median, named = _verdicts(infos)
+    median, named = verdicts(infos.values())
     # a shape whose partners were named or failed has too few paths left: it is paired
     # with its nearest hubs (then other shapes) that were neither, until `links` of them,
     # and all is voted on again (hubs are paired with each other: each new pair has paths)
@@ -627,24 +626,26 @@ def check(run: Run, cfg_maps: dict) -> dict:
         pairs = pairs + sorted(set(extra))
         made.refine(pairs)
         _, infos = made.vote()
-        median, named = _verdicts(infos)
-    return {**base, "pairs": len(pairs), "disagreement": dict(sorted(median.items())),
-            "disagreeing": {n: median[n] for n in sorted(named)}, "failed": sorted(failed),
+        median, named = verdicts(infos.values())
+    return {**base, "pairs": len(pairs), "disagreement": median,
+            "disagreeing": {n: median[n] for n in named}, "failed": sorted(failed),
             "unchecked": sorted(set(names) - set(median) - set(failed)),
             "seconds": round(time.perf_counter() - t, 1),
             "infos": [infos[p] for p in pairs]}
 
 
-def _verdicts(infos: dict) -> tuple[dict, set]:
-    """From ``PairMaps.vote``'s infos: ({name: median disagreement}, the named shapes)."""
+def verdicts(infos) -> tuple[dict, list]:
+    """What the vote said of each shape, from ``PairMaps.vote``'s infos of some pairs (the
+    check's, or a group of `eval`'s): ({name: median disagreement, rounded; sorted by
+    name}, the named shapes, sorted)."""
     median = {}
-    for d in infos.values():
+    for d in infos:
         for k in ("source", "target"):
-            m = d.get(f"disagreement_{k}", float("nan"))
-            if np.isfinite(m):
+            m = d.get(f"disagreement_{k}")
+            if m is not None and np.isfinite(m):
                 median[d[k]] = round(float(m), 5)
-    named = {n for d in infos.values() for n in str(d.get("disagree") or "").split(";") if n}
-    return median, named
+    named = sorted({n for d in infos for n in str(d.get("disagree") or "").split(";") if n})
+    return dict(sorted(median.items())), named
 
 
 def write_maps(maps: dict, pairs: list, out: Path):

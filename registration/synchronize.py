@@ -218,7 +218,7 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
     wrong, and so are their paths through it), so with several wrong shapes, or few pairs
     per shape (``hub_pairs``), a right shape could rise above the threshold; once the
     wrong ones are named it falls back (hard12's 5k clouds, three bodies wrong: the right
-    ones 0.054 at most over all the pairs, 0.035 after the naming).
+    ones 0.054 at most over all the pairs, 0.036 after the naming).
 
     Returns (the results as ``synchronize``'s, of the last round; {name: median
     disagreement}: a named shape's when it was named, every other's over its pairs of the
@@ -229,10 +229,10 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
     while True:
         left = avoid | set(named)
         median, _ = disagreeing({p: r for p, r in fixed.items() if not set(p) & left}, 0.0)
-        median.update({n: m for n, m in disagreeing(fixed, 0.0)[0].items()
-                       if n in avoid})  # a failed fit's, with every path but avoid's
         worst = max((n for n in median if n not in left), key=median.get, default=None)
         if disagree <= 0 or worst is None or median[worst] <= disagree:
-            return fixed, {**median, **named}, named
+            # a failed fit's median too, over all its pairs (every path but avoid's)
+            failed = {n: m for n, m in disagreeing(fixed, 0.0)[0].items() if n in avoid}
+            return fixed, {**median, **failed, **named}, named
         named[worst] = median[worst]
         fixed = synchronize(maps, V, cost, avoid=avoid | set(named))
