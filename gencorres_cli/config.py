@@ -263,6 +263,14 @@ _MAPS = {
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,
+    # how the paths vote: "equal", or weighted by "distortion" (1 / cost^2, cost the sum of
+    # the legs' isometric distortions); and how many rounds (each round's maps the legs of
+    # the next). Refined maps of finished runs, all pairs, x100, distortion / equal, one
+    # round -> equal, two rounds: merged-limb scans 2.70 / 2.63 -> 2.57, 5k vertex clouds
+    # 5.00 / 4.53 -> 4.36, clean meshes 1.94 / 1.93 -> 1.95 (docs/benchmarks.md, "The
+    # consensus: equal votes, two rounds")
+    "sync_votes": "equal",
+    "sync_rounds": 2,
     # a shape whose maps disagree with the paths through the other shapes (the median over
     # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
     # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.
@@ -338,6 +346,7 @@ CHOICES = {
     ("maps", "refine"): ("zoomout", "none"),
     ("maps", "scratch"): ("doubt", "always", "off"),
     ("maps", "domain"): ("input", "generated", "auto"),
+    ("maps", "sync_votes"): ("equal", "distortion"),
 }
 
 

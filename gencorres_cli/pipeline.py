@@ -166,6 +166,11 @@ class Refiner:
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
         self.disagree = float(cfg_maps.get("disagree", 0.0))  # 0: no shape named by its maps
+        self.sync_votes = choice("maps", "sync_votes", cfg_maps.get("sync_votes", "equal"))
+        self.sync_rounds = int(cfg_maps.get("sync_rounds", 2))
+        if self.sync_rounds < 1:
+            raise GencorresError(f"[maps] sync_rounds = {self.sync_rounds}: give 1 or more "
+                                 "(sync = false turns the consensus off)")
         self.partial = cfg_maps.get("partial", "auto")
         if self.partial not in (True, False, "auto"):
             raise GencorresError(f"[maps] partial = {self.partial!r}: choose true, false or "
@@ -532,12 +537,14 @@ class PairMaps:
         Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
         from gencorres.registration.synchronize import consensus
 
-        # the returned map's distortion (best = 0, T0, where no candidate was kept)
-        cost = {p: i["distortion_after"] for p, i in self.infos.items()
-                if "distortion_after" in i}
+        # the returned map's distortion (best = 0, T0, where no candidate was kept), for
+        # votes weighted by it ([maps] sync_votes = "distortion"); else equal votes
+        cost = None if self.refiner.sync_votes == "equal" else {
+            p: i["distortion_after"] for p, i in self.infos.items() if "distortion_after" in i}
         fixed, median, doubted = consensus(self.maps, {n: c[0] for n, c in self.cache.items()},
                                            cost, avoid=self.failed,
-                                           disagree=self.refiner.disagree)
+                                           disagree=self.refiner.disagree,
+                                           rounds=self.refiner.sync_rounds)
         maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]

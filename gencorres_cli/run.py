@@ -167,16 +167,24 @@ class Run:
     def outputs_digest(self) -> str | None:
         """One hash of the published outputs (RUN/shapes/*.ply, RUN/maps/*.txt, names and
         bytes): what a check was made for. None before the fit has published any. (Not a
-        stage's ``digest``: stage III's done.json is the same for every generator.)"""
+        stage's ``digest``: stage III's done.json is the same for every generator.) Hashed
+        once per state of the files (names, sizes, times and inodes: a file published
+        again is a new inode), however often a command asks."""
         files = sorted((self.path / "shapes").glob("*.ply")) + sorted(
             (self.path / "maps").glob("*.txt"))
         if not (self.path / "report.json").is_file() or not files:
             return None
+        state = tuple((p.parent.name, p.name, st.st_size, st.st_mtime_ns, st.st_ino)
+                      for p in files for st in [p.stat()])
+        cached = getattr(self, "_outputs_digest", None)
+        if cached is not None and cached[0] == state:
+            return cached[1]
         h = hashlib.sha256()
         for p in files:
             h.update(f"{p.parent.name}/{p.name}".encode())
             h.update(p.read_bytes())
-        return h.hexdigest()
+        self._outputs_digest = (state, h.hexdigest())
+        return self._outputs_digest[1]
 
     def check_report(self) -> dict | None:
         """RUN/check/report.json (`gencorres check`) where it checked the outputs the run

@@ -10,13 +10,15 @@ other and not with it; and where every map is right, each still carries its own 
 noise. So every map is replaced by the consensus of all of them:
 
     S_AB       = {T_AB} + {T_CB o T_AC : C an intermediate shape}     (maps A -> B)
-    w_T        = 1 / cost(T)^2, cost = the sum of the legs' distortions   (optional)
+    w_T        = 1, or 1 / cost(T)^2, cost = the sum of the legs' distortions   (optional)
     x_a        = argmin_x sum over T in S_AB of w_T |x - V_B[T a]|    (geometric median)
     T'_AB[a]   = the vertex of B nearest x_a
 
 The geometric median (Weiszfeld's iterations) ignores a minority of paths that have a
 wrong leg, and averages the noise of the others; the weights let a reliable direct map
-stand where a shape has more unreliable maps than reliable ones. This is map
+stand where a shape has more unreliable maps than reliable ones (on today's refined maps
+equal votes do better: the pipeline's default, ``[maps] sync_votes``). Made again from its
+own result (``consensus``'s ``rounds``), the paths' legs are consensus maps. This is map
 synchronization by cycle consistency in a simple robust form (compare Nguyen et al. 2011,
 "An optimization approach to improving collections of shape maps", and Huang et al.
 2019, Consistent ZoomOut). Positions are compared in space on B, so it works for point
@@ -208,10 +210,10 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
 
 
 def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
-              disagree: float = 0.0) -> tuple[dict, dict, dict]:
+              disagree: float = 0.0, rounds: int = 1) -> tuple[dict, dict, dict]:
     """``synchronize`` with the shapes of ``avoid`` (failed fits) no intermediates, and,
     where ``disagree`` > 0, also the shapes whose maps disagree with the collection, named
-    one at a time, the worst first: each round, every shape's median disagreement
+    one at a time, the worst first: each pass, every shape's median disagreement
     (``disagreeing``) over its pairs with neither a named shape nor one of ``avoid``; the
     highest, if above ``disagree``, is named and the consensus made again without paths
     through it. A wrong shape raises its partners' medians too (their pairs with it are
@@ -220,9 +222,18 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
     wrong ones are named it falls back (hard12's 5k clouds, three bodies wrong: the right
     ones 0.054 at most over all the pairs, 0.036 after the naming).
 
-    Returns (the results as ``synchronize``'s, of the last round; {name: median
+    ``rounds`` > 1: the consensus made again, ``rounds`` - 1 times, each with the last
+    round's maps as the direct maps and the legs (the same shapes avoided and named): a
+    path's legs are then themselves consensus maps, so fewer paths carry a wrong leg (on
+    the refined maps of finished runs, all pairs, x100, equal votes: merged-limb scans
+    2.63 -> 2.57, 5k vertex clouds 4.53 -> 4.36, clean meshes 1.93 -> 1.95; a third round
+    changes nothing measurable). The shapes are named and the disagreements measured on
+    the first round only, from the maps as given; "changed" counts against them too.
+
+    Returns (the results as ``synchronize``'s, of the last naming pass, with the maps
+    ("T", "changed", "consistency_after") of the last round; {name: median
     disagreement}: a named shape's when it was named, every other's over its pairs of the
-    last round with no named shape and none of ``avoid``, none where no such pair had a
+    last pass with no named shape and none of ``avoid``, none where no such pair had a
     path; {name: median} of the named shapes, none of ``avoid``)."""
     avoid, named = set(avoid), {}
     fixed = synchronize(maps, V, cost, avoid=avoid)
@@ -233,6 +244,13 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
         if disagree <= 0 or worst is None or median[worst] <= disagree:
             # a failed fit's median too, over all its pairs (every path but avoid's)
             failed = {n: m for n, m in disagreeing(fixed, 0.0)[0].items() if n in avoid}
+            for _ in range(int(rounds) - 1):
+                again = synchronize({p: r["T"] for p, r in fixed.items()}, V, cost,
+                                    avoid=avoid | set(named))
+                for p, r in again.items():
+                    fixed[p] = {**fixed[p], "T": r["T"],
+                                "consistency_after": r["consistency_after"],
+                                "changed": float((r["T"] != maps[p]).mean())}
             return fixed, {**median, **failed, **named}, named
         named[worst] = median[worst]
         fixed = synchronize(maps, V, cost, avoid=avoid | set(named))

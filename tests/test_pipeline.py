@@ -375,7 +375,11 @@ def test_fit_checks_its_maps_and_match_flags_a_shape_the_check_names(fitted, syn
     out_map = run / "maps" / f"{victim}.txt"
     kept = out_map.read_bytes()
     lines = kept.decode().splitlines()
+    same = Run(run)  # one Run hashes the outputs once, and again when a file changes
+    digest = same.outputs_digest()
+    assert same.outputs_digest() == digest
     out_map.write_text("\n".join(["1" if lines[0] == "0" else "0", *lines[1:]]) + "\n")
+    assert same.outputs_digest() != digest
     assert Run(run).check_report() is None and Run(run).disagreeing() == {}
     _, info = gencorres.match(run, victim, template, refine="none", return_info=True)
     assert info["failed"] == {}

@@ -152,6 +152,37 @@ def test_two_wrong_shapes_are_named_one_at_a_time_and_clear_the_right_ones():
     assert np.array_equal(fixed[("a", "b")]["T"], np.arange(200))
 
 
+def test_a_second_round_repairs_what_paths_with_a_wrong_leg_left():
+    """Seven copies of one point set, every map with its own 20 % of the points scrambled:
+    a path of two legs is wrong at about a third of the points, so one round of the
+    consensus leaves some wrong where the paths' wrong legs pile up; a second round, whose
+    legs are the first round's maps, leaves fewer. The naming and the disagreement belong
+    to the maps as given, whatever the rounds."""
+    rng = np.random.default_rng(0)
+    n, names = 300, [str(i) for i in range(7)]
+    X = rng.random((n, 3))  # (n, 3)
+    V = {m: X for m in names}
+    maps = {}
+    for i, A in enumerate(names):
+        for B in names[i + 1:]:
+            T = np.arange(n)
+            part = rng.choice(n, int(0.2 * n), replace=False)
+            T[part] = rng.permutation(T[part])
+            maps[(A, B)] = T
+
+    def wrong(fixed):
+        return np.mean([np.mean(r["T"] != np.arange(n)) for r in fixed.values()])
+
+    one, median1, _ = consensus(maps, V)
+    two, median2, _ = consensus(maps, V, rounds=2)
+    before = np.mean([np.mean(T != np.arange(n)) for T in maps.values()])
+    assert wrong(two) < 0.8 * wrong(one) < 0.8 * before
+    assert median1 == median2
+    p = ("0", "1")
+    assert two[p]["consistency_before"] == one[p]["consistency_before"]
+    assert two[p]["changed"] == np.mean(two[p]["T"] != maps[p])
+
+
 def test_hub_pairs_link_every_shape_to_its_nearest_hubs():
     """30 shapes on a line (distances |i - j|): the hubs spread over it, every other shape
     paired with its nearest hubs only, never a failed fit as a hub, and every pair of a
