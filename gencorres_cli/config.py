@@ -263,14 +263,24 @@ _MAPS = {
     # over a collection of pairs (eval): each map replaced by the consensus (per vertex,
     # the geometric median) of itself and the maps composed through the other shapes
     "sync": True,
-    # how the paths vote: "equal", or weighted by "distortion" (1 / cost^2, cost the sum of
-    # the legs' isometric distortions); and how many rounds (each round's maps the legs of
-    # the next). Refined maps of finished runs, all pairs, x100, distortion / equal, one
-    # round -> equal, two rounds: merged-limb scans 2.70 / 2.63 -> 2.57, 5k vertex clouds
-    # 5.00 / 4.53 -> 4.36, clean meshes 1.94 / 1.93 -> 1.95 (docs/benchmarks.md, "The
-    # consensus: equal votes, two rounds")
-    "sync_votes": "equal",
+    # how the paths vote: "equal", weighted by "distortion" (1 / cost^2, cost the sum of
+    # the legs' isometric distortions), or "auto": weighted, but a pair with a point cloud
+    # in a leg (its distortion is measured on a kNN graph) votes equally; and how many
+    # rounds (each round's maps the legs of the next). Refined maps of finished runs, all
+    # pairs, x100, one round -> two, weighted: clean meshes 1.94 -> 1.92, faust20 (12
+    # shapes) 1.38 -> 1.37, merged-limb scans 2.70 -> 2.62; 5k clouds equal votes, two
+    # rounds 4.36 against 5.00 weighted once (docs/benchmarks.md, "The consensus: equal
+    # votes on clouds, two rounds")
+    "sync_votes": "auto",
     "sync_rounds": 2,
+    # then the pairs with a point cloud ("points"; "all", "off") refined again from the
+    # consensus maps (ZoomOut from again_from eigenfunctions to k_final, smoothed) and voted
+    # on again: a cloud's ZoomOut depends on its start, and the consensus is a better one.
+    # 5k vertex clouds 4.36 -> 4.34 and 4.63 -> 4.23 all pairs (right shapes 3.34 -> 3.07,
+    # 3.56 -> 3.03); meshes nothing (clean 1.95 -> 1.96, merged 2.57 -> 2.58), so "points"
+    # (docs/benchmarks.md, "The consensus: equal votes, two rounds"). About 3 s a pair
+    "sync_again": "points",
+    "again_from": 30,
     # a shape whose maps disagree with the paths through the other shapes (the median over
     # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
     # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.
@@ -346,7 +356,8 @@ CHOICES = {
     ("maps", "refine"): ("zoomout", "none"),
     ("maps", "scratch"): ("doubt", "always", "off"),
     ("maps", "domain"): ("input", "generated", "auto"),
-    ("maps", "sync_votes"): ("equal", "distortion"),
+    ("maps", "sync_votes"): ("auto", "equal", "distortion"),
+    ("maps", "sync_again"): ("points", "all", "off"),
 }
 
 

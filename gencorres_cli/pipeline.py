@@ -166,8 +166,12 @@ class Refiner:
         self.scratch_ks = spectral.schedule(k0, k0, self.k_max, cfg_maps["step"])
         self.sync = self.on and bool(cfg_maps.get("sync", True))
         self.disagree = float(cfg_maps.get("disagree", 0.0))  # 0: no shape named by its maps
-        self.sync_votes = choice("maps", "sync_votes", cfg_maps.get("sync_votes", "equal"))
+        self.sync_votes = choice("maps", "sync_votes", cfg_maps.get("sync_votes", "auto"))
         self.sync_rounds = int(cfg_maps.get("sync_rounds", 2))
+        # after the consensus, which pairs are refined again from its maps and voted on
+        self.sync_again = choice("maps", "sync_again", cfg_maps.get("sync_again", "points"))
+        k1 = min(int(cfg_maps.get("again_from", 30)), self.k_max)
+        self.again_ks = spectral.schedule(k1, k1, self.k_max, cfg_maps["step"])
         if self.sync_rounds < 1:
             raise GencorresError(f"[maps] sync_rounds = {self.sync_rounds}: give 1 or more "
                                  "(sync = false turns the consensus off)")
@@ -211,9 +215,12 @@ class Refiner:
         return self.bases[key]
 
     def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray,
-                 doubt: bool = False):
+                 doubt: bool = False, again: bool = False):
         """-> (the map to keep (n_A,), a dict saying what was done). ``doubt``: a shape of
-        the pair failed its fit (a map from scratch is tried whatever the distortion)."""
+        the pair failed its fit (a map from scratch is tried whatever the distortion).
+        ``again``: T0 is a consensus map, refined once more from it (ZoomOut from
+        ``[maps] again_from`` eigenfunctions to k_final, then smoothed; no candidates, no
+        check: ``PairMaps.vote``)."""
         from gencorres.registration import spectral
 
         if not self.on:
@@ -228,7 +235,7 @@ class Refiner:
             if b_out is not None:
                 dst, key_B, T0 = (dst[1], dst[1], dst[2], dst[2]), ("generated", key_B), \
                     b_out[0][T0]
-            T, info = self(key_A, src, key_B, dst, T0, doubt)
+            T, info = self(key_A, src, key_B, dst, T0, doubt, again)
             if a_in is not None:
                 T = T[a_in[0]]
             if b_out is not None:
@@ -249,7 +256,7 @@ class Refiner:
                 src, key_A, T0 = a_sub[0], ("subsample", key_A), T0[a_sub[2]]
             if b_sub is not None:
                 dst, key_B, T0 = b_sub[0], ("subsample", key_B), b_sub[1][T0]
-            T, info = self(key_A, src, key_B, dst, T0, doubt)
+            T, info = self(key_A, src, key_B, dst, T0, doubt, again)
             if a_sub is not None:
                 nb, w = a_sub[3]  # (n_A, 3) subsample vertices of each vertex, weights
                 P = np.einsum("nk,nkd->nd", w, dst[0][T[nb]])  # (n_A, 3) on B
@@ -263,7 +270,10 @@ class Refiner:
         except spectral.SpectralError as exc:
             log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
             return T0, {"kept": False, "why": str(exc)}
-        T, info = self._zoomout(key_A, src, key_B, dst, T0, A, B, doubt)
+        if again:
+            T, info = spectral.zoomout(A, B, T0, self.again_ks), {"again": True}
+        else:
+            T, info = self._zoomout(key_A, src, key_B, dst, T0, A, B, doubt)
         if self.smooth_w > 0:
             # last: the map smoothed in space (registration/spectral.zoomout_smooth), B's
             # coordinates scaled by its area (a point cloud's: its generated mesh's)
@@ -474,8 +484,8 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "smoothed", "no_counterpart", "disagreement_source", "disagreement_target",
-                 "disagree", "why")
+                 "smoothed", "again", "no_counterpart", "disagreement_source",
+                 "disagreement_target", "disagree", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -528,28 +538,64 @@ class PairMaps:
                     raise Interrupted(f"stopped after {k + 1} of {len(todo)} maps (none "
                                       "kept); the same command makes them again")
 
-    def vote(self) -> tuple[dict, dict]:
+    def vote(self, again: bool = True) -> tuple[dict, dict]:
         """Every map made so far replaced by the consensus of the paths through the other
         shapes (registration/synchronize.consensus): no path through a failed fit, nor
         through a shape whose maps disagree with the collection ([maps] disagree; named in
-        each of its pairs' infos, with both shapes' medians). The refined maps are kept
-        as they were (a later ``refine`` and ``vote`` votes again over all of them).
-        Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
+        each of its pairs' infos, with both shapes' medians). Then, where ``again`` and
+        ``[maps] sync_again`` say (the pairs with a point cloud, by default), those pairs
+        refined once more from their consensus maps (``Refiner``'s ``again``) and the
+        consensus made again over them and the others' refined maps, the same shapes
+        avoided (the naming and the disagreements stay the first vote's). The refined maps
+        are kept as they were (a later ``refine`` and ``vote`` votes again over all of
+        them). Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
         from gencorres.registration.synchronize import consensus
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
-        # votes weighted by it ([maps] sync_votes = "distortion"); else equal votes
-        cost = None if self.refiner.sync_votes == "equal" else {
-            p: i["distortion_after"] for p, i in self.infos.items() if "distortion_after" in i}
-        fixed, median, doubted = consensus(self.maps, {n: c[0] for n, c in self.cache.items()},
-                                           cost, avoid=self.failed,
+        # votes weighted by it ([maps] sync_votes = "distortion"; "auto": not a map with a
+        # point cloud, whose distortion on its kNN graph ranks maps little better than
+        # chance: a pair with such a leg votes equally); "equal": none
+        def cloud(n):
+            return self.cache[n][3] is None or not len(self.cache[n][3])
+
+        votes = self.refiner.sync_votes
+        cost = None if votes == "equal" else {
+            p: i["distortion_after"] for p, i in self.infos.items() if "distortion_after" in i
+            and not (votes == "auto" and (cloud(p[0]) or cloud(p[1])))}
+        V = {n: c[0] for n, c in self.cache.items()}
+        fixed, median, doubted = consensus(self.maps, V, cost, avoid=self.failed,
                                            disagree=self.refiner.disagree,
                                            rounds=self.refiner.sync_rounds)
+        redo = [p for p in fixed if again and self.refiner.sync_again != "off" and (
+            self.refiner.sync_again == "all"
+            or cloud(p[0]) or cloud(p[1]))]
+        if redo:  # pairs with a point cloud (no faces), or all
+            from gencorres.training import Interrupted, stop_requested
+
+            Z = dict(self.maps)
+            with progress.bar(len(redo), "maps again", unit="pair") as bar:
+                for k, (Y, X) in enumerate(redo):
+                    T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X],
+                                        fixed[(Y, X)]["T"], again=True)
+                    Z[(Y, X)] = self.snap[X][T]
+                    bar.update(1)
+                    if self.stoppable and stop_requested():
+                        raise Interrupted(f"stopped after {k + 1} of {len(redo)} maps made "
+                                          "again (none kept); the same command makes them "
+                                          "again")
+            last, _, _ = consensus(Z, V, cost, avoid=self.failed | set(doubted),
+                                   rounds=self.refiner.sync_rounds)
+            redone = set(redo)
+            for p, r in last.items():
+                fixed[p] = {**fixed[p], "T": r["T"], "again": p in redone,
+                            "consistency_after": r["consistency_after"],
+                            "changed": float((r["T"] != self.maps[p]).mean())}
         maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]
             infos[p] = {**self.infos[p], **{k: r[k] for k in (
-                "via", "changed", "consistency_before", "consistency_after")},
+                "via", "changed", "consistency_before", "consistency_after") if k in r},
+                "again": bool(r.get("again", False)),
                 # each shape's median over every pair mapped (one number, whatever the group)
                 "disagreement_source": median.get(p[0], float("nan")),
                 "disagreement_target": median.get(p[1], float("nan")),
@@ -615,7 +661,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
     t = time.perf_counter()
     made = PairMaps(run, refiner, stoppable=True)
     made.refine(pairs)
-    _, infos = made.vote()
+    _, infos = made.vote(again=False)  # the naming is the first vote's: no maps made again
     median, named = verdicts(infos.values())
     # a shape whose partners were named or failed has too few paths left: it is paired
     # with its nearest hubs (then other shapes) that were neither, until `links` of them,
@@ -632,7 +678,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
     if extra:
         pairs = pairs + sorted(set(extra))
         made.refine(pairs)
-        _, infos = made.vote()
+        _, infos = made.vote(again=False)
         median, named = verdicts(infos.values())
     return {**base, "pairs": len(pairs), "disagreement": median,
             "disagreeing": {n: median[n] for n in named}, "failed": sorted(failed),

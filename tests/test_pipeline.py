@@ -580,3 +580,41 @@ def test_stage3_pulls_a_cloud_onto_its_own_points_not_its_stage1_surface(fitted,
     assert Nearest(Q)(p)[1].max() < 1e-6  # every target is one of the cloud's points
     with np.load(run / "stage1" / "samples" / "anny_001.npz") as z:
         assert np.array_equal(P[names.index("anny_001")][0], z["surface"].astype(np.float64))
+
+
+def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted):
+    """[maps] sync_again: after the consensus, the pairs it names ("points": those with a
+    point cloud; "all") are refined once more from their consensus maps and voted on
+    again. A collection of meshes under "points" gets exactly the maps of "off"; under
+    "all" every pair is made again and some map moves; the naming and the disagreements
+    are the first vote's whatever the setting. (And [maps] sync_votes = "auto" weighs a
+    mesh run's votes by distortion.)"""
+    import itertools
+
+    from gencorres import config, pipeline
+    from gencorres.run import Run
+
+    run = Run(fitted)
+    names = [n for n in run.names() if n not in run.failed()][:4]
+    pairs = list(itertools.combinations(names, 2))  # 6 pairs, two paths each
+    made = pipeline.PairMaps(run, pipeline.Refiner(dict(config.for_run(run)["maps"])))
+    made.refine(pairs)
+    votes = {}
+    for mode in ("off", "points", "all"):
+        made.refiner.sync_again = mode
+        votes[mode] = made.vote()
+    (off, i_off), (pts, i_pts), (every, i_all) = votes["off"], votes["points"], votes["all"]
+    assert all(np.array_equal(pts[p], off[p]) and not i_pts[p]["again"] for p in pairs)
+    assert all(i_all[p]["again"] for p in pairs)
+    assert any(not np.array_equal(every[p], off[p]) for p in pairs)
+    for p in pairs:
+        assert i_all[p]["via"] == 2
+        assert np.allclose(i_all[p]["consistency_before"], i_off[p]["consistency_before"],
+                           equal_nan=True)
+        assert i_all[p]["disagree"] == i_off[p]["disagree"]
+    assert made.vote(again=False)[1][pairs[0]]["again"] is False
+    # "auto" weighs the votes of meshes by their distortion, as "distortion" does
+    made.refiner.sync_again = "off"
+    made.refiner.sync_votes = "distortion"
+    weighted = made.vote()[0]
+    assert all(np.array_equal(weighted[p], off[p]) for p in pairs)

@@ -93,10 +93,10 @@ def test_costs_keep_a_good_map_that_unreliable_paths_outnumber():
     assert np.array_equal(synchronize(maps, V, cost)[("0", "1")]["T"], truth[("0", "1")])
 
 
-def _scrambled(right: list, wrong: list, n: int = 200, seed: int = 0):
+def _scrambled(right: list, wrong: list, n: int = 200, seed: int = 0, share: float = 0.3):
     """Copies of one point set (n, 3), every map between them the identity but those with
-    a shape of ``wrong``: each of those maps has its own 30 % of the points scrambled (a fit
-    wrong in one part, refined pair by pair). -> (names, V, maps over i < j)."""
+    a shape of ``wrong``: each of those maps has its own ``share`` of the points scrambled
+    (a fit wrong in one part, refined pair by pair). -> (names, V, maps over i < j)."""
     rng = np.random.default_rng(seed)
     names = right + wrong
     X = rng.random((n, 3))  # (n, 3)
@@ -106,7 +106,7 @@ def _scrambled(right: list, wrong: list, n: int = 200, seed: int = 0):
         for B in names[i + 1:]:
             T = np.arange(n)
             if A in wrong or B in wrong:
-                part = rng.choice(n, int(0.3 * n), replace=False)
+                part = rng.choice(n, int(share * n), replace=False)
                 T[part] = rng.permutation(T[part])
             maps[(A, B)] = T
     return names, V, maps
@@ -158,17 +158,8 @@ def test_a_second_round_repairs_what_paths_with_a_wrong_leg_left():
     consensus leaves some wrong where the paths' wrong legs pile up; a second round, whose
     legs are the first round's maps, leaves fewer. The naming and the disagreement belong
     to the maps as given, whatever the rounds."""
-    rng = np.random.default_rng(0)
-    n, names = 300, [str(i) for i in range(7)]
-    X = rng.random((n, 3))  # (n, 3)
-    V = {m: X for m in names}
-    maps = {}
-    for i, A in enumerate(names):
-        for B in names[i + 1:]:
-            T = np.arange(n)
-            part = rng.choice(n, int(0.2 * n), replace=False)
-            T[part] = rng.permutation(T[part])
-            maps[(A, B)] = T
+    n = 300
+    names, V, maps = _scrambled([], [str(i) for i in range(7)], n=n, share=0.2)
 
     def wrong(fixed):
         return np.mean([np.mean(r["T"] != np.arange(n)) for r in fixed.values()])
