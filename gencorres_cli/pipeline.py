@@ -549,7 +549,7 @@ class PairMaps:
         avoided (the naming and the disagreements stay the first vote's). The refined maps
         are kept as they were (a later ``refine`` and ``vote`` votes again over all of
         them). Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
-        from gencorres.registration.synchronize import consensus
+        from gencorres.registration.synchronize import consensus, more_rounds
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
         # votes weighted by it ([maps] sync_votes = "distortion"; "auto": not a map with a
@@ -566,10 +566,10 @@ class PairMaps:
         fixed, median, doubted = consensus(self.maps, V, cost, avoid=self.failed,
                                            disagree=self.refiner.disagree,
                                            rounds=self.refiner.sync_rounds)
-        redo = [p for p in fixed if again and self.refiner.sync_again != "off" and (
-            self.refiner.sync_again == "all"
-            or cloud(p[0]) or cloud(p[1]))]
-        if redo:  # pairs with a point cloud (no faces), or all
+        mode = self.refiner.sync_again if again else "off"
+        redo = [] if mode == "off" else [  # the pairs with a point cloud (no faces), or all
+            p for p in fixed if mode == "all" or cloud(p[0]) or cloud(p[1])]
+        if redo:
             from gencorres.training import Interrupted, stop_requested
 
             Z = dict(self.maps)
@@ -583,18 +583,15 @@ class PairMaps:
                         raise Interrupted(f"stopped after {k + 1} of {len(redo)} maps made "
                                           "again (none kept); the same command makes them "
                                           "again")
-            last, _, _ = consensus(Z, V, cost, avoid=self.failed | set(doubted),
-                                   rounds=self.refiner.sync_rounds)
-            redone = set(redo)
-            for p, r in last.items():
-                fixed[p] = {**fixed[p], "T": r["T"], "again": p in redone,
-                            "consistency_after": r["consistency_after"],
-                            "changed": float((r["T"] != self.maps[p]).mean())}
+            fixed = more_rounds(fixed, self.maps, Z, V, cost, self.failed | set(doubted),
+                                self.refiner.sync_rounds)
+            for p in redo:
+                fixed[p]["again"] = True
         maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]
             infos[p] = {**self.infos[p], **{k: r[k] for k in (
-                "via", "changed", "consistency_before", "consistency_after") if k in r},
+                "via", "changed", "consistency_before", "consistency_after")},
                 "again": bool(r.get("again", False)),
                 # each shape's median over every pair mapped (one number, whatever the group)
                 "disagreement_source": median.get(p[0], float("nan")),

@@ -46,6 +46,7 @@ def sha256(path) -> str:
 class Run:
     def __init__(self, path):
         self.path = Path(path)
+        self._outputs_digest = None  # (the outputs' file state, its hash): outputs_digest
 
     @property
     def inputs_file(self) -> Path:
@@ -176,9 +177,8 @@ class Run:
             return None
         state = tuple((p.parent.name, p.name, st.st_size, st.st_mtime_ns, st.st_ino)
                       for p in files for st in [p.stat()])
-        cached = getattr(self, "_outputs_digest", None)
-        if cached is not None and cached[0] == state:
-            return cached[1]
+        if self._outputs_digest is not None and self._outputs_digest[0] == state:
+            return self._outputs_digest[1]
         h = hashlib.sha256()
         for p in files:
             h.update(f"{p.parent.name}/{p.name}".encode())

@@ -245,13 +245,25 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
         if disagree <= 0 or worst is None or median[worst] <= disagree:
             # a failed fit's median too, over all its pairs (every path but avoid's)
             failed = {n: m for n, m in disagreeing(fixed, 0.0)[0].items() if n in avoid}
-            for _ in range(int(rounds) - 1):
-                again = synchronize({p: r["T"] for p, r in fixed.items()}, V, cost,
-                                    avoid=avoid | set(named))
-                for p, r in again.items():
-                    fixed[p] = {**fixed[p], "T": r["T"],
-                                "consistency_after": r["consistency_after"],
-                                "changed": float((r["T"] != maps[p]).mean())}
+            fixed = more_rounds(fixed, maps, {p: r["T"] for p, r in fixed.items()}, V, cost,
+                                avoid | set(named), int(rounds) - 1)
             return fixed, {**median, **failed, **named}, named
         named[worst] = median[worst]
         fixed = synchronize(maps, V, cost, avoid=avoid | set(named))
+
+
+def more_rounds(fixed: dict, maps: dict, start: dict, V: dict, cost: dict | None, avoid,
+                rounds: int) -> dict:
+    """``fixed`` (``synchronize``'s results for the maps as given, ``maps``) with the maps
+    of ``rounds`` rounds of ``synchronize`` from ``start`` (each round's maps the direct
+    maps and the legs of the next; none of ``avoid`` a path): "T", "consistency_after" and
+    "changed" (against ``maps``) replaced, "consistency_before" and the rest kept. Used by
+    ``consensus``'s rounds and by the pipeline's vote on maps refined again. ``rounds`` 0:
+    ``fixed`` as it is."""
+    if rounds <= 0:
+        return fixed
+    for _ in range(rounds):
+        res = synchronize(start, V, cost, avoid=avoid)
+        start = {p: r["T"] for p, r in res.items()}
+    return {p: {**fixed[p], "T": r["T"], "consistency_after": r["consistency_after"],
+                "changed": float((r["T"] != maps[p]).mean())} for p, r in res.items()}
