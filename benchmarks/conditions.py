@@ -31,6 +31,12 @@ Conditions (every one keeps the ground truth exact or to within a vertex spacing
     points_50k  subdivided and decimated to 50k vertices, those as a point cloud
     rotated     each mesh turned by a random rotation (uniform over SO(3)) and scaled by
                 a random factor in [0.5, 2] about its centre (no units left)
+    scan        all of a raw scan at once: screened Poisson (depth 8) of 200k surface
+                samples with 0.1 % noise (touching limbs merge, small handles where the
+                noise bridges folds: genus about 5-20), decimated to 25k vertices (above
+                [maps] max_vertices, so refined on a subsample), six holes (balls of 3 %
+                of the height, no extremity removed; vertices kept, unconnected), then
+                turned and scaled as `rotated`; truth: the nearest vertex
 
 With ``--fit`` every condition is then fitted (``gencorres fit``, OUT/runs/NAME) and
 scored (``gencorres eval``); ``--zoomout`` adds ZoomOut from WKS on the mesh conditions
@@ -62,7 +68,7 @@ from gencorres.geometry.nearest import Nearest  # noqa: E402
 from gencorres.io import write_off, write_ply, write_vts  # noqa: E402
 
 CONDITIONS = ("clean", "merged", "holes", "noisy", "points", "normals", "outliers",
-              "points_2k", "points_50k", "rotated")
+              "points_2k", "points_50k", "rotated", "scan")
 POINT_CONDITIONS = {"points", "normals", "outliers", "points_2k", "points_50k"}
 
 
@@ -95,14 +101,27 @@ def merged(V, F, rng):
     return _decimate(Vm, Fm, len(V))
 
 
-def holes(V, F, rng, n_holes: int = 6):
-    """Faces removed in six small balls and around one extremity; vertices kept."""
+def scan_surface(V, F, rng, n_samples: int = 200000, n_vertices: int = 25000):
+    """A raw scan's surface: screened Poisson at depth 8 of noisy surface samples (the noise
+    0.1 % of the height, as a scanner's), decimated to about ``n_vertices`` vertices."""
+    from gencorres.models.meshing import poisson
+    from gencorres.models.sampling import sample_mesh_surface
+
+    P, N = sample_mesh_surface(V, F, n_samples, rng)
+    P = P + rng.normal(0.0, 0.001 * _height(V), P.shape)
+    Vm, Fm = poisson(P, N, depth=8)
+    return _decimate(Vm, Fm, n_vertices)
+
+
+def holes(V, F, rng, n_holes: int = 6, radius: float = 0.04, extremity: bool = True):
+    """Faces removed in ``n_holes`` small balls (``radius`` x the height) and around one
+    extremity (a ball of 10 % around the vertex farthest from the centre); vertices kept."""
     h = _height(V)
     centres = [V[rng.integers(len(V))] for _ in range(n_holes)]
-    radii = [0.04 * h] * n_holes
-    far = V[np.argmax(np.linalg.norm(V - V.mean(0), axis=1))]
-    centres.append(far)
-    radii.append(0.10 * h)
+    radii = [radius * h] * n_holes
+    if extremity:
+        centres.append(V[np.argmax(np.linalg.norm(V - V.mean(0), axis=1))])
+        radii.append(0.10 * h)
     gone = np.zeros(len(V), dtype=bool)
     for c, r in zip(centres, radii, strict=True):
         gone |= np.linalg.norm(V - c, axis=1) < r
@@ -130,8 +149,8 @@ def make_condition(name: str, data: Path, out: Path, seed: int = 0) -> dict:
         h = _height(V)
         g = gt[n]
         points = normals = None
-        if name == "merged":
-            V2, F2 = merged(V, F, rng)
+        if name in ("merged", "scan"):
+            V2, F2 = merged(V, F, rng) if name == "merged" else scan_surface(V, F, rng)
             g = _remesh_truth(V, g, V2)
             V, F = V2, F2
         elif name == "noisy":
@@ -157,13 +176,17 @@ def make_condition(name: str, data: Path, out: Path, seed: int = 0) -> dict:
             g = _remesh_truth(V, g, V2)
             V, F = V2, F2
             points = V + rng.normal(0.0, 0.002 * h, V.shape)
-        elif name == "rotated":
+        if name in ("rotated", "scan"):
             R, s = random_rotation(rng), float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
             c = V.mean(0)
             V = (V - c) @ R.T * s + c
             units = None
             made[n] = {"scale": round(s, 4)}
-        F_in = holes(V, F, rng) if name == "holes" else F
+        F_in = F
+        if name == "holes":
+            F_in = holes(V, F, rng)
+        elif name == "scan":
+            F_in = holes(V, F, rng, radius=0.03, extremity=False)
         # the truth's mesh (geodesics); outliers are in it as loose vertices, so that the
         # map files keep one line per input point and a point mapped onto an outlier
         # counts as far off
@@ -176,7 +199,7 @@ def make_condition(name: str, data: Path, out: Path, seed: int = 0) -> dict:
                 np.savetxt(out / "points" / f"{n}.xyz", points, fmt="%.6f")
             else:
                 write_ply(out / "points" / f"{n}.ply", points, None, N=normals)
-        elif name == "holes":
+        elif name in ("holes", "scan"):
             write_off(out / "scans" / f"{n}.off", V, F_in)
     meta = {"condition": name, "source": str(data), "seed": seed, "shapes": len(names),
             "units": units, "per_shape": made}
@@ -222,7 +245,7 @@ def fit_and_score(name: str, cond: Path, runs: Path, args) -> dict:
     row.update(final=round(rep["mean_x100"], 2), final_median=round(rep["median_x100"], 2),
                generator=round(rep["generator"]["mean_x100"], 2),
                failed=len(json.loads((run / "report.json").read_text()).get("failed", {})))
-    if args.zoomout and name not in POINT_CONDITIONS | {"holes"}:  # holes: off/ is whole
+    if args.zoomout and name not in POINT_CONDITIONS | {"holes", "scan"}:  # off/ is whole
         zo = runs / f"{name}.zoomout"
         rc, last = _run([sys.executable, str(ROOT / "benchmarks" / "run_baselines.py"),
                          str(cond), "--out", str(zo), "--methods", "zoomout", "--shapes",

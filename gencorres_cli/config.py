@@ -279,8 +279,12 @@ _MAPS = {
     # 5k vertex clouds 4.36 -> 4.34 and 4.63 -> 4.23 all pairs (right shapes 3.34 -> 3.07,
     # 3.56 -> 3.03); meshes nothing (clean 1.95 -> 1.96, merged 2.57 -> 2.58), so "points"
     # (docs/benchmarks.md, "The consensus: equal votes, two rounds"). About 3 s a pair
+    # and pass; `again_passes` times, each from the last pass's consensus: a second pass
+    # 4.34 -> 4.31 and 4.23 -> 4.12 (right shapes 3.07 -> 2.99, 3.03 -> 3.01), a third
+    # nothing (docs/benchmarks.md, "Cloud pairs refined again twice")
     "sync_again": "points",
     "again_from": 30,
+    "again_passes": 2,
     # a shape whose maps disagree with the paths through the other shapes (the median over
     # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
     # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.

@@ -172,9 +172,13 @@ class Refiner:
         self.sync_again = choice("maps", "sync_again", cfg_maps.get("sync_again", "points"))
         k1 = min(int(cfg_maps.get("again_from", 30)), self.k_max)
         self.again_ks = spectral.schedule(k1, k1, self.k_max, cfg_maps["step"])
+        self.again_passes = int(cfg_maps.get("again_passes", 2))
         if self.sync_rounds < 1:
             raise GencorresError(f"[maps] sync_rounds = {self.sync_rounds}: give 1 or more "
                                  "(sync = false turns the consensus off)")
+        if self.again_passes < 1:
+            raise GencorresError(f"[maps] again_passes = {self.again_passes}: give 1 or more "
+                                 "(sync_again = \"off\" refines no pair again)")
         self.partial = cfg_maps.get("partial", "auto")
         if self.partial not in (True, False, "auto"):
             raise GencorresError(f"[maps] partial = {self.partial!r}: choose true, false or "
@@ -546,7 +550,8 @@ class PairMaps:
         ``[maps] sync_again`` say (the pairs with a point cloud, by default), those pairs
         refined once more from their consensus maps (``Refiner``'s ``again``) and the
         consensus made again over them and the others' refined maps, the same shapes
-        avoided (the naming and the disagreements stay the first vote's). The refined maps
+        avoided (the naming and the disagreements stay the first vote's); that ``[maps]
+        again_passes`` times, each pass from the last one's consensus. The refined maps
         are kept as they were (a later ``refine`` and ``vote`` votes again over all of
         them). Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
         from gencorres.registration.synchronize import consensus, more_rounds
@@ -572,19 +577,21 @@ class PairMaps:
         if redo:
             from gencorres.training import Interrupted, stop_requested
 
-            Z = dict(self.maps)
-            with progress.bar(len(redo), "maps again", unit="pair") as bar:
-                for k, (Y, X) in enumerate(redo):
-                    T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X],
-                                        fixed[(Y, X)]["T"], again=True)
-                    Z[(Y, X)] = self.snap[X][T]
-                    bar.update(1)
-                    if self.stoppable and stop_requested():
-                        raise Interrupted(f"stopped after {k + 1} of {len(redo)} maps made "
-                                          "again (none kept); the same command makes them "
-                                          "again")
-            fixed = more_rounds(fixed, self.maps, Z, V, cost, self.failed | set(doubted),
-                                self.refiner.sync_rounds)
+            Z = dict(self.maps)  # the next vote's direct maps: the others' as refined
+            passes, todo = self.refiner.again_passes, self.refiner.again_passes * len(redo)
+            with progress.bar(todo, "maps again", unit="pair") as bar:
+                for n_pass in range(passes):
+                    for k, (Y, X) in enumerate(redo):
+                        T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X],
+                                            fixed[(Y, X)]["T"], again=True)
+                        Z[(Y, X)] = self.snap[X][T]
+                        bar.update(1)
+                        if self.stoppable and stop_requested():
+                            raise Interrupted(
+                                f"stopped after {n_pass * len(redo) + k + 1} of {todo} maps "
+                                "made again (none kept); the same command makes them again")
+                    fixed = more_rounds(fixed, self.maps, Z, V, cost,
+                                        self.failed | set(doubted), self.refiner.sync_rounds)
             for p in redo:
                 fixed[p]["again"] = True
         maps, infos = {}, {}

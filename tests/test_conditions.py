@@ -23,7 +23,7 @@ def two_bodies(synth_set, tmp_path_factory):
 
 
 @pytest.mark.parametrize("name", ["clean", "merged", "holes", "noisy", "points", "normals",
-                                  "outliers", "points_2k", "rotated"])
+                                  "outliers", "points_2k", "rotated", "scan"])
 def test_every_condition_is_an_evaluable_collection(two_bodies, tmp_path, name):
     from benchmarks.conditions import inputs_of, make_condition
 
@@ -46,9 +46,11 @@ def test_every_condition_is_an_evaluable_collection(two_bodies, tmp_path, name):
         db = np.linalg.norm(b[pick, None] - b[None, pick], axis=2)
         scale = np.median(da[db > 0] / db[db > 0])
         assert np.abs(da - scale * db).mean() < 0.02 * db.max()
-    if name == "holes":
+    if name in ("holes", "scan"):  # the input has holes; the truth's mesh is whole
         scan = read_shape(inputs_of(out) / "anny_000.off")
-        assert len(scan.F) < 0.97 * len(meshes["anny_000"][1])
+        assert len(scan.F) < 0.99 * len(meshes["anny_000"][1])
+    if name == "scan":  # dense, and merged where the Poisson surface bridges
+        assert len(meshes["anny_000"][0]) > 20000
     if name == "outliers":
         V = meshes["anny_000"][0]
         assert len(V) > len(ref_meshes["anny_000"][0])  # outliers kept as loose vertices

@@ -582,13 +582,14 @@ def test_stage3_pulls_a_cloud_onto_its_own_points_not_its_stage1_surface(fitted,
         assert np.array_equal(P[names.index("anny_001")][0], z["surface"].astype(np.float64))
 
 
-def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted):
+def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, monkeypatch):
     """[maps] sync_again: after the consensus, the pairs it names ("points": those with a
     point cloud; "all") are refined once more from their consensus maps and voted on
     again. A collection of meshes under "points" gets exactly the maps of "off"; under
     "all" every pair is made again and some map moves; the naming and the disagreements
-    are the first vote's whatever the setting. (And [maps] sync_votes = "auto" weighs a
-    mesh run's votes by distortion.)"""
+    are the first vote's whatever the setting; [maps] again_passes = 2 refines each such
+    pair twice, the second time from the first pass's consensus. (And [maps] sync_votes =
+    "auto" weighs a mesh run's votes by distortion.)"""
     import itertools
 
     from gencorres import config, pipeline
@@ -613,6 +614,27 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted):
                            equal_nan=True)
         assert i_all[p]["disagree"] == i_off[p]["disagree"]
     assert made.vote(again=False)[1][pairs[0]]["again"] is False
+    # passes: the refinement called once per pair and pass, each from the last consensus
+    starts, call = [], pipeline.Refiner.__call__
+
+    def counted(self, key_A, src, key_B, dst, T0, doubt=False, again=False):
+        starts.append(((key_A, key_B), T0.copy()))
+        return call(self, key_A, src, key_B, dst, T0, doubt, again)
+
+    monkeypatch.setattr(pipeline.Refiner, "__call__", counted)
+    made.refiner.sync_again, made.refiner.again_passes = "all", 1
+    once = made.vote()[0]
+    assert len(starts) == len(pairs)
+    starts.clear()
+    made.refiner.again_passes = 2
+    twice = made.vote()[0]
+    assert len(starts) == 2 * len(pairs)
+    first, second = dict(starts[:len(pairs)]), dict(starts[len(pairs):])
+    assert set(first) == set(second) == set(pairs)
+    assert all(np.array_equal(first[p], off[p]) for p in pairs)  # from the first consensus
+    assert all(np.array_equal(second[p], once[p]) for p in pairs)  # from the first pass's
+    assert all(np.array_equal(twice[p], every[p]) for p in pairs)  # the default: 2
+    monkeypatch.undo()
     # "auto" weighs the votes of meshes by their distortion, as "distortion" does
     made.refiner.sync_again = "off"
     made.refiner.sync_votes = "distortion"
