@@ -220,6 +220,13 @@ _ALIGN = {
     # reference fitted by ARAP onto each candidate placement, the best fit's placement
     # kept (within 45 degrees on hard12: clouds 8 -> 11 of 12, scans with holes 8 -> 12)
     "deformed": True,
+    # a scan with holes seen through the watertight surface through it (as stage I and
+    # stage II's template see it), still placed by the deformed test: on raw scans
+    # (conditions.py `scan`: noise handles, six holes, turned) the scan as it is placed 5
+    # of 12 43-177 degrees off, closed 1 (173); hard12's scans with holes and a missing
+    # hand or foot: all 12 within 35 degrees (docs/benchmarks.md, "Raw scans: the
+    # alignment through the closed surface"). "keep": the scan as it is
+    "holes": "close",
     # the placements the deformed test is least sure of (best score above the median)
     # tested again with the best-placed shapes as the source (registration/align.py,
     # second_opinions): a pose far from the reference's fits badly from every start
@@ -353,6 +360,7 @@ CHOICES = {
     ("stage1", "holes"): ("close", "keep"),
     ("stage2", "template_from_points"): ("poisson", "generator"),
     ("stage2", "template_holes"): ("close", "keep"),
+    ("align", "holes"): ("close", "keep"),
     ("stage2", "hypotheses"): ("doubt", "always", "off"),
     ("stage2", "spectral_points"): ("poisson", "least_distorted"),
     ("stage3", "codes"): ("free", "encoder"),

@@ -9,6 +9,8 @@ shapes as an aligned one, without the user aligning anything.
                               points (off: they keep their input orientation)
             deformed = true   place point clouds and scans with holes by the deformed
                               test (the reference fitted onto each candidate placement)
+            holes = "close"   a scan with holes seen through the watertight surface
+                              through it ("keep": as it is)
             second_opinions = true
                               the placements it is least sure of tested again from the
                               best-placed shapes instead of the reference
@@ -32,15 +34,27 @@ from gencorres.training import Interrupted, stop_requested
 log = logging.getLogger("gencorres")
 
 
-def shape_tuple(s, rotate_points: bool, as_points: bool = False) -> tuple:
+def shape_tuple(s, rotate_points: bool, as_points: bool = False,
+                close_holes: bool = False) -> tuple:
     """(V, F, N) for registration/align.frames. A point cloud that may turn is seen through
     a Poisson mesh of its points (models/meshing.cloud_mesh: normals given, or estimated
     and signed from outside by geometry/points.py; outliers left out): the mesh's
     intrinsic map and orientation test place it as a mesh is placed, where the point
     cloud's own Laplacian is too rough to (measured in docs/benchmarks.md, "Point clouds:
     normals oriented from the outside"). ``as_points``: a mesh seen as the point cloud of
-    its vertices (no normals), so that it is placed as the clouds it is aligned with are."""
+    its vertices (no normals), so that it is placed as the clouds it is aligned with are.
+    ``close_holes``: a mesh with a rim (holes, a missing hand) seen through the watertight
+    surface through it (models/meshing.closed_surface, as stage I and stage II's template
+    see it; ``[align] holes = "close"``): on raw scans its holes bent the intrinsic map
+    and the deformed test's geodesics (docs/benchmarks.md, "Raw scans: the alignment
+    through the closed surface")."""
     if not through_poisson(s, rotate_points, as_points):
+        if close_holes and s.F is not None and len(s.F):
+            from gencorres.models.meshing import closed_surface
+
+            closed = closed_surface(s.V, s.F)
+            if closed is not None:
+                return closed[0], closed[1], None
         return s.V, s.F, None
     from gencorres.models.meshing import cloud_mesh
 
@@ -117,7 +131,7 @@ def ensure(run, cfg: dict) -> dict | None:
 
         seen = []
         for s, m, p in zip(shapes, meshed, as_points, strict=True):
-            seen.append(shape_tuple(s, a["points"], p))
+            seen.append(shape_tuple(s, a["points"], p, close_holes=a.get("holes") == "close"))
             step(int(m))
         # the inputs only: an augmentation shape is a stepping stone, and the deformed
         # test costs a few seconds a shape
@@ -132,7 +146,7 @@ def ensure(run, cfg: dict) -> dict | None:
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),
-              "seconds": round(time.perf_counter() - t0, 1)}
+              "holes": a.get("holes", "keep"), "seconds": round(time.perf_counter() - t0, 1)}
     if "reference" in how:
         record["reference"] = names[how["reference"]]
         record["placed"] = {names[i]: p for i, p in how["placed"].items()}
@@ -165,10 +179,11 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
     ref_name = how.get("reference", info["shapes"][0]["name"])
     ref = run.load_shapes(augment=True, only={ref_name})[0]
     ref_frame = run.normalization(ref_name)
-    V, F, N = shape_tuple(ref, a["points"])
+    close = a.get("holes", "keep") == "close" and how.get("holes", "keep") == "close"
+    V, F, N = shape_tuple(ref, a["points"], close_holes=close)
     A = align.lighten(V, F, N, a["max_vertices"])
     g = ref_frame.scale / A.s  # the collection's scale, in the reference's sizes
-    V, F, N = shape_tuple(shape, a["points"], of_clouds(info, a))
+    V, F, N = shape_tuple(shape, a["points"], of_clouds(info, a), close_holes=close)
     B = align.lighten(V, F, N, a["max_vertices"])
     if not how.get("rescale", True):  # every frame has the reference's scale
         B = align.Light(B.V * B.s / A.s, B.F, B.c, A.s, B.N)

@@ -294,3 +294,27 @@ def test_clouds_and_scans_with_holes_are_doubtful_whole_meshes_are_not(sphere_me
     # clouds that keep their orientation ([align] points = false) are not placed at all
     assert not doubtful(Shape("cloud", "cloud.xyz", V, None), False)
     assert doubtful(Shape("holed", "holed.off", V, F[F.min(1) > 5]), True)  # a cap cut away
+
+
+def test_a_scan_with_holes_is_aligned_through_its_closed_surface_where_asked(sphere_mesh):
+    """[align] holes = "close": the alignment sees a mesh with a rim through the watertight
+    surface through it (on the sphere with a cap cut away: no rim left, and it lies on the
+    sphere), still as a shape in doubt; a whole mesh, or "keep", is seen as it is."""
+    from gencorres.config import resolve
+    from gencorres.errors import GencorresError
+    from gencorres.geometry.mesh import rim
+    from gencorres.io import Shape
+    from gencorres.prealign import doubtful, shape_tuple
+
+    V, F = sphere_mesh
+    holed = Shape("holed", "holed.off", V, F[F.min(1) > 5])
+    Vc, Fc, N = shape_tuple(holed, True, close_holes=True)
+    assert N is None and not rim(len(Vc), Fc).any()
+    assert np.abs(np.linalg.norm(Vc, axis=1) - 1.0).max() < 0.05
+    assert doubtful(holed, True)  # still placed by the deformed test
+    kept = shape_tuple(holed, True, close_holes=False)
+    assert kept[0] is holed.V and kept[1] is holed.F
+    whole = shape_tuple(Shape("whole", "whole.off", V, F), True, close_holes=True)
+    assert whole[0] is V and whole[1] is F
+    with pytest.raises(GencorresError, match=r"\[align\] holes = 'open'"):
+        resolve(overrides={"align": {"holes": "open"}})
