@@ -225,7 +225,8 @@ def test_clouds_with_augmentation_meshes_are_placed_on_an_input_as_clouds(synth_
     seen = []
     real = prealign.shape_tuple
     monkeypatch.setattr(prealign, "shape_tuple",
-                        lambda s, r, p=False: seen.append((s.name, p)) or real(s, r, p))
+                        lambda s, r, p=False, **kw: seen.append((s.name, p))
+                        or real(s, r, p, **kw))
     record = prealign.ensure(run, cfg)
     monkeypatch.undo()
     assert record["reference"] in {s.name for s in clouds}
