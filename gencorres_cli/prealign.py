@@ -107,6 +107,7 @@ def ensure(run, cfg: dict) -> dict | None:
     t0 = time.perf_counter()
     shapes = run.load_shapes(augment=True)
     rotate = bool(a["rotate"])
+    holes = a.get("holes", "keep")  # how a scan with holes is seen; recorded for frame_for
     progress.message(f"alignment: {len(shapes)} shapes"
                      + (", turned onto one reference" if rotate else "")
                      + (", each scaled to the same area" if a["rescale"] else ""))
@@ -131,7 +132,7 @@ def ensure(run, cfg: dict) -> dict | None:
 
         seen = []
         for s, m, p in zip(shapes, meshed, as_points, strict=True):
-            seen.append(shape_tuple(s, a["points"], p, close_holes=a.get("holes") == "close"))
+            seen.append(shape_tuple(s, a["points"], p, close_holes=holes == "close"))
             step(int(m))
         # the inputs only: an augmentation shape is a stepping stone, and the deformed
         # test costs a few seconds a shape
@@ -146,7 +147,7 @@ def ensure(run, cfg: dict) -> dict | None:
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
     record = {"rotate": rotate, "rescale": bool(a["rescale"]), "points": bool(a["points"]),
-              "holes": a.get("holes", "keep"), "seconds": round(time.perf_counter() - t0, 1)}
+              "holes": holes, "seconds": round(time.perf_counter() - t0, 1)}
     if "reference" in how:
         record["reference"] = names[how["reference"]]
         record["placed"] = {names[i]: p for i, p in how["placed"].items()}
