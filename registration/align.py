@@ -376,7 +376,8 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
         # the truth): placed by its fit's pairs instead (a spectral one keeps its own:
         # refitted, it moved 27 -> 63 degrees from the truth on one cloud)
         R, t = robust_kabsch(landed[best], A_coarse[0])
-    info.update({"chosen": name, "deformed": {m[0]: round(float(v), 4)
+    info.update({"chosen": name, "vouched": bool(moves[best][3]),
+                 "deformed": {m[0]: round(float(v), 4)
                  for m, v in zip(moves, scores, strict=True)},
                  "rescored": [moves[i][0] for i in close],
                  "refit_degrees": round(rotation_angle(R, moves[best][1]), 1)})
@@ -385,7 +386,8 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
 
 def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
                     A_coarse: tuple, sources: int = 4, margin: float = 0.9,
-                    agree: float = 1.2, screened: int = 5, distinct: float = 40.0,
+                    agree: float = 1.2, vote: float = 0.5, screened: int = 5,
+                    distinct: float = 40.0,
                     screen_points: int = 1500, progress=None, more=None) -> None:
     """The deformed test again, for the placements in doubt, with other shapes than the
     reference as the source: a body in a pose far from the reference's fits badly from
@@ -407,8 +409,17 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     another shape; the reference's own 1.42 for a placement turned 169 degrees, 1.57 for
     the right one that another shape found at 0.76), the shape is placed so, unless that
     placement lies within ``distinct`` degrees of its first (the same placement: the first
-    is kept). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
-    source and the scores). ``more(n)``: n steps of work are added (one per doubtful shape
+    is kept). A first placement that the orientation test vouched for (``placed[i]``
+    "vouched", from ``place_deformed``) is overturned only where more than ``vote`` of the
+    judges, each source and the reference fitted onto both placements, score the new one
+    lower: it has the intrinsic map's word besides its score, and a pose far from every
+    other can fit one or two sources well upside down (on raw scans a body placed right by
+    a map vouched for at 0.64 was turned 141 degrees by one source: 2 of the 5 judges
+    preferred that; the right placements taken on other shapes were preferred by 3-5, or
+    their first placement was not vouched for: docs/benchmarks.md, "The second opinions'
+    vote"). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
+    source, the scores, each source's [first, new] and how many judges preferred the
+    new). ``more(n)``: n steps of work are added (one per doubtful shape
     and source), ``progress(1)`` called as each is done."""
     from gencorres.registration.guided import rotation_angle
 
@@ -426,11 +437,13 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
         more(len(doubt) * len(trusted))
     for i in doubt:
         B, found = light[i], None
+        first = {}  # source -> its score of the first placement
         for j in trusted:  # (never empty: the lowest score is at most the median)
             moves = [(R[i], t[i]), *moves_of[i]]
             moves += distinct_screens(B.V, on_ref[j][0], [m[0] for m in moves], screened,
                                       distinct, screen_points, identity=False)
             scores, landed = deformed(on_ref[j], B, moves)
+            first[j] = float(scores[0])
             m = int(np.argmin(scores))
             if found is None or scores[m] < found[0]:
                 found = (float(scores[m]), j, landed[m])
@@ -442,7 +455,18 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
         opinion["degrees"] = round(rotation_angle(Rn, R[i]), 1)
         if found[0] < margin * best[i] and opinion["degrees"] > distinct:
             (ref,), _ = deformed(A_coarse, B, [(Rn, tn)], jitter=DEFORMED_JITTER)
-            opinion.update(reference=round(float(ref), 4), taken=bool(ref <= agree * best[i]))
+            # every source scores both placements (the same fit, from each of them)
+            new = {j: float(deformed(on_ref[j], B, [(Rn, tn)])[0][0]) for j in trusted}
+            prefer = [j for j in trusted if new[j] < first[j]]
+            opinion.update(reference=round(float(ref), 4),
+                           sources={int(j): [round(first[j], 4), round(new[j], 4)]
+                                    for j in trusted},
+                           prefer=len(prefer) + int(ref < best[i]))
+            # a placement the orientation test vouched for is overturned only where most
+            # of the judges (the sources and the reference) prefer the new one
+            most = opinion["prefer"] > vote * (len(trusted) + 1)
+            opinion["taken"] = bool(ref <= agree * best[i]
+                                    and (most or not placed[i].get("vouched")))
             if opinion["taken"]:
                 R[i], t[i] = Rn, tn
         placed[i]["second_opinion"] = opinion
