@@ -152,8 +152,11 @@ def ensure(run, cfg: dict) -> dict | None:
         record["reference"] = names[how["reference"]]
         record["placed"] = {names[i]: p for i, p in how["placed"].items()}
         for p in record["placed"].values():
-            if "second_opinion" in p:  # the source by name
-                p["second_opinion"]["source"] = names[p["second_opinion"]["source"]]
+            if "second_opinion" in p:  # the sources by name
+                o = p["second_opinion"]
+                o["source"] = names[o["source"]]
+                if "sources" in o:
+                    o["sources"] = {names[j]: v for j, v in o["sources"].items()}
         chosen = [p.get("chosen", "kept") for p in how["placed"].values()]
         record["chosen"] = {c: chosen.count(c) for c in sorted(set(chosen))}
         log.info("alignment: reference %s; %s", record["reference"], record["chosen"])
