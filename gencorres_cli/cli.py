@@ -603,6 +603,9 @@ def _fit_summary(out: Path, report: dict):
              + ", ".join(f"{k} {v}" for k, v in al.get("chosen", {}).items())
              + (f"; placed again from another shape: {', '.join(al['second_opinions'])}"
                 if al.get("second_opinions") else "")
+             + (f"; turned upright: {', '.join(al['upright'])}" if al.get("upright") else "")
+             + (f"; tipped against the others' up axis: {', '.join(al['tipped'])}"
+                if al.get("tipped") else "")
              + f"; {out}/inputs.json)")
     hyp = report.get("stage2_hypotheses")
     if hyp:

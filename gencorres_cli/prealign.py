@@ -14,6 +14,10 @@ shapes as an aligned one, without the user aligning anything.
             second_opinions = true
                               the placements it is least sure of tested again from the
                               best-placed shapes instead of the reference
+            vote = 0.5        the share of a second opinion's judges that must prefer
+                              its placement to overturn one the intrinsic map vouched for
+            upright = true    where the inputs share an up axis (scanned standing, any
+                              heading), a placement that tips it over is tried upright
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -143,6 +147,9 @@ def ensure(run, cfg: dict) -> dict | None:
                                   progress=step, may_lead=[not p for p in as_points],
                                   doubtful=doubt,
                                   second=bool(a.get("second_opinions", True)),
+                                  vote=float(a.get("vote", 0.5)),
+                                  shared_up=[i < n_in and t for i, t in enumerate(turnable)]
+                                  if a.get("upright", True) else None,
                                   more=lambda n: progress.grow(bar, n))
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
@@ -166,6 +173,21 @@ def ensure(run, cfg: dict) -> dict | None:
         if moved:
             log.info("alignment: placed again from another shape (second opinion): %s",
                      ", ".join(moved))
+        if "up_axis" in how:  # the inputs' shared up axis (reference's input frame) or None
+            record["up_axis"] = how["up_axis"]
+            ups = {n: p["upright"] for n, p in record["placed"].items() if "upright" in p}
+            record["upright"] = sorted(n for n, u in ups.items() if u["taken"])
+            record["tipped"] = sorted(n for n, u in ups.items() if not u["taken"])
+            if record["upright"]:
+                log.info("alignment: placed upright (their placements tipped the inputs' "
+                         "shared up axis over): %s", ", ".join(record["upright"]))
+            for n in record["tipped"]:
+                u = ups[n]
+                log.warning("alignment: %s stays tipped %.0f degrees against the up axis "
+                            "that the other inputs share (upright it fitted the reference "
+                            "worse: %.3f against %.3f); if it was scanned standing, its "
+                            "maps are suspect: look at it with `gencorres show`", n,
+                            u["tilt"], u["score"], u["first"])
     run.set_frames(frames, record)
     return record
 

@@ -472,6 +472,97 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
         placed[i]["second_opinion"] = opinion
 
 
+def tilt(R: np.ndarray, u: np.ndarray) -> float:
+    """Degrees between the direction u (3,) and R u: how far the rotation R (3, 3) tips u."""
+    return float(np.degrees(np.arccos(np.clip(float(u @ (R @ u)), -1.0, 1.0))))
+
+
+def shared_axis(R: list, within: float = 45.0, share: float = 0.75, least: int = 10,
+                directions: int = 4000) -> np.ndarray | None:
+    """The direction u (3,) of the reference's input frame that the placements R [(3, 3)]
+    (each shape's input frame onto the reference's) tip by at most ``within`` degrees for
+    at least ``share`` of the shapes (and ``least`` at the fewest): the inputs' common up,
+    where the collection was scanned upright in any heading. None where no direction is so
+    shared. Of 1000 collections in random orientations (the reference's identity and
+    random rotations), 2 of 12 shapes and 4 of 10 share a direction so, 87 of 8 (hence
+    ``least``). The right placements of hard12's bodies (any heading, hard poses) tip its
+    up axis by 0-53 degrees (the Kabsch rotation between two poses leans), so a few right
+    ones fall outside ``within``, which the share allows for."""
+    if len(R) < least:
+        return None
+    k = np.arange(directions) + 0.5  # a Fibonacci half sphere: u and -u are the same axis
+    z = 1.0 - k / directions
+    phi = np.pi * (1.0 + np.sqrt(5.0)) * k
+    r = np.sqrt(1.0 - z ** 2)
+    U = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)  # (K, 3)
+    Rs = np.stack(R)  # (S, 3, 3)
+    cos = np.einsum("sij,kj,ki->sk", Rs, U, U)  # (S, K) cos of each tip
+    kept = (cos >= np.cos(np.radians(within))).sum(axis=0)  # (K,)
+    best = int(np.argmax(kept))
+    if kept[best] < max(least, int(np.ceil(share * len(R)))):
+        return None
+    u = U[best]
+    for _ in range(3):  # settled on the shapes that keep it: the mean of R u and R^T u
+        on = cos[:, best] >= np.cos(np.radians(within))
+        m = np.einsum("sij,j->si", Rs[on], u).sum(0) + np.einsum("sji,j->si", Rs[on], u).sum(0)
+        u = m / max(np.linalg.norm(m), 1e-12)
+        cos[:, best] = np.einsum("sij,j,i->s", Rs, u, u)
+    return u
+
+
+def upright(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.ndarray,
+            judged: list, limit: float = 90.0, margin: float = 1.25, yaws: int = 12,
+            progress=None, more=None) -> None:
+    """The placements that tip the collection's shared up axis u (``shared_axis``) by more
+    than ``limit`` degrees, tried again upright: a collection scanned standing keeps its
+    up in every scan, and a placement upside down or toppled among standing ones is wrong
+    unless that body lies down. (A guard: no placement of hard12's conditions tipped it;
+    every one more than 45 degrees off was a turn about it, a body facing backwards, which
+    this does not mend: docs/benchmarks.md, "Every alignment error is a body facing
+    backwards".) Each such
+    shape i (``judged[i]``, a mesh) is placed by ``yaws`` turns about u, each fitted and
+    scored by the deformed test (``deformed``, the reference's ``A_coarse`` onto it), with
+    the best of them and the placement as it is scored again from jittered starts; the
+    upright one is taken where it scores at most ``margin`` x the placement's own score
+    (a body lying down scores far worse upright). Placed by its fit's pairs where those
+    keep it within limit / 2 of upright, else by the turn itself. ``R``, ``t`` and
+    ``placed`` are updated in place (``placed[i]["upright"]``: the tip, both scores, the
+    degrees turned, whether it was taken)."""
+    from scipy.spatial.transform import Rotation
+
+    from gencorres.registration.guided import rotation_angle
+
+    tipped = [i for i in range(len(R)) if judged[i] and light[i].F is not None
+              and tilt(R[i], u) > limit]
+    if not tipped:
+        return
+    log.info("alignment: %d placements tip the inputs' shared up axis; tried upright",
+             len(tipped))
+    if more is not None:
+        more(len(tipped))
+    turns = [Rotation.from_rotvec(a * u).as_matrix()
+             for a in 2.0 * np.pi * np.arange(yaws) / yaws]  # (3, 3) each, about u
+    for i in tipped:
+        B = light[i]
+        moves = [(R[i], t[i]), *((Q, np.zeros(3)) for Q in turns)]
+        scores, landed = deformed(A_coarse, B, moves)
+        up = 1 + int(np.argmin(scores[1:]))
+        again, fits = deformed(A_coarse, B, [moves[0], moves[up]], jitter=DEFORMED_JITTER)
+        first, best = float(min(scores[0], again[0])), float(min(scores[up], again[1]))
+        X = fits[1] if again[1] <= scores[up] else landed[up]
+        record = {"tilt": round(tilt(R[i], u), 1), "first": round(first, 4),
+                  "score": round(best, 4), "taken": bool(best <= margin * first)}
+        if record["taken"]:
+            Rn, tn = robust_kabsch(X, A_coarse[0])
+            if tilt(Rn, u) > limit / 2:  # its fit's pairs lean it over: the turn itself
+                Rn, tn = moves[up]
+            record["degrees"] = round(rotation_angle(Rn, R[i]), 1)
+            R[i], t[i] = Rn, tn
+        placed.setdefault(i, {})["upright"] = record
+        if progress is not None:
+            progress(1)
+
+
 def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
           margin: float = 1.1, screen_points: int = 1500, A_coarse: tuple | None = None,
           moves_out: list | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -528,8 +619,8 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
            progress=None, may_lead: list | None = None,
-           doubtful: list | None = None, second: bool = True,
-           more=None) -> tuple[list, dict]:
+           doubtful: list | None = None, second: bool = True, vote: float = 0.5,
+           shared_up: list | None = None, more=None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -540,8 +631,12 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
     reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
     deformed test (``place_deformed``; default: none), and ``second`` True gives those in
-    doubt ``second_opinions``. ``progress(n)`` is called as work is done, ``more(n)``
-    where n steps are added to it (the second opinions, known after the first pass)."""
+    doubt ``second_opinions`` (``vote``: the share of its judges that must prefer a new
+    placement over a vouched one). ``shared_up[i]`` True: shape i votes on the inputs' shared
+    up axis (``shared_axis``) and, where they have one, is tried again upright if its
+    placement tips it over (``upright``); None: no such test. ``progress(n)`` is called as
+    work is done, ``more(n)`` where n steps are added to it (the second opinions and the
+    upright tries, known after the first pass)."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -585,8 +680,15 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
             if progress is not None:
                 progress(1)
         if second and A_coarse is not None:
-            second_opinions(light, R, t, info["placed"], moves_of, A_coarse,
+            second_opinions(light, R, t, info["placed"], moves_of, A_coarse, vote=vote,
                             progress=progress, more=more)
+        if shared_up is not None and A.F is not None:
+            u = shared_axis([R[i] for i in ok if shared_up[i]])
+            info["up_axis"] = None if u is None else [round(float(x), 4) for x in u]
+            if u is not None:
+                judged = [bool(shared_up[i]) and i in ok and i != r for i in range(len(R))]
+                upright(light, R, t, info["placed"], A_coarse if A_coarse is not None
+                        else coarse(A), u, judged, progress=progress, more=more)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
         t = [C @ ti for ti in t]

@@ -330,6 +330,56 @@ def test_a_vouched_placement_is_overturned_only_where_most_judges_prefer_the_new
     assert _angle(R[1] @ (new if taken else first).T) < 1e-6
 
 
+def _standing(rng, n: int, up: np.ndarray, lean: float = 0.12) -> list:
+    """n rotations about ``up`` by any angle, each leaning a little (a pose): (3, 3) each."""
+    return [Rotation.from_rotvec(rng.uniform(0, 2 * np.pi) * up).as_matrix()
+            @ Rotation.from_rotvec(rng.normal(size=3) * lean).as_matrix() for _ in range(n)]
+
+
+def test_the_shared_up_axis_of_standing_shapes_is_found_and_random_ones_share_none():
+    rng = np.random.default_rng(3)
+    up = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+    upside_down = Rotation.from_rotvec(np.pi * np.array([1.0, 0, 0])).as_matrix()
+    R = [np.eye(3), *_standing(rng, 9, up), upside_down, upside_down]  # 10 of 12 standing
+    u = align.shared_axis(R)
+    assert u is not None and abs(u @ up) > np.cos(np.radians(8)), u
+    assert align.tilt(upside_down, u) > 150 and max(align.tilt(Q, u) for Q in R[:10]) < 45
+    # in random orientations no direction is kept by three quarters of the placements
+    for seed in range(20):
+        rand = [np.eye(3), *Rotation.random(11, random_state=seed).as_matrix()]
+        assert align.shared_axis(rand) is None, seed
+    assert align.shared_axis(R[:8]) is None  # too few shapes to say
+
+
+@pytest.mark.parametrize("upright_score, taken", [(1.9, True), (3.0, False)])
+def test_a_placement_that_tips_the_shared_up_axis_is_tried_upright(monkeypatch,
+                                                                   upright_score, taken):
+    """Scripted deformed test: shape 1 is placed upside down (score 1.8); among the turns
+    about the up axis, the one at 90 degrees scores ``upright_score`` (the others 3.5).
+    Within 1.25x of the placement's own score it is taken; a body that fits far worse
+    upright (one lying down among standing ones) stays as placed, named as tipped."""
+    rng = np.random.default_rng(0)
+    up = np.array([0.0, 0.0, 1.0])
+    flipped = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    right = Rotation.from_rotvec([0, 0, np.pi / 2]).as_matrix()
+    light = [align.Light(rng.normal(size=(50, 3)), np.zeros((1, 3), int), np.zeros(3), 1.0)
+             for _ in range(3)]
+
+    def scripted(A_coarse, B, moves, geodesic_weight=5.0, jitter=0.0, from_move=True):
+        scores = [1.8 if _angle(R @ flipped.T) < 1 else
+                  upright_score if _angle(R @ right.T) < 1 else 3.5 for R, _ in moves]
+        return np.array(scores), [(A_coarse[0] - t) @ R for R, t in moves]
+
+    monkeypatch.setattr(align, "deformed", scripted)
+    R, t = [np.eye(3), flipped, np.eye(3)], [np.zeros(3)] * 3
+    placed = {1: {}, 2: {}}
+    align.upright(light, R, t, placed, (light[0].V, None), up, [False, True, True])
+    record = placed[1]["upright"]
+    assert record["tilt"] == 180.0 and record["first"] == 1.8 and record["taken"] == taken
+    assert _angle(R[1] @ (right if taken else flipped).T) < 1e-6
+    assert "upright" not in placed[2]  # standing already: not tried
+
+
 def test_clouds_and_scans_with_holes_are_doubtful_whole_meshes_are_not(sphere_mesh):
     from gencorres.io import Shape
     from gencorres.prealign import doubtful
