@@ -231,10 +231,10 @@ _ALIGN = {
     # tested again with the best-placed shapes as the source (registration/align.py,
     # second_opinions): a pose far from the reference's fits badly from every start
     "second_opinions": True,
-    # a first placement that the orientation test vouched for is overturned by a second
-    # opinion only where more than this share of the judges (each source and the
-    # reference, fitted onto both placements) prefer the new one
-    "vote": 0.5,
+    # a second opinion's placement is taken only where its judges (each source and the
+    # reference, fitted onto both placements) score it lower than the first: the
+    # geometric mean of their ratios new / first below this
+    "vote": 1.0,
     # where the inputs share an up axis (at least 10 of them, three quarters placed within
     # 45 degrees of keeping it: scanned standing, in any heading), a placement that tips it
     # over by more than 90 degrees is tried again upright (turns about that axis through

@@ -14,8 +14,9 @@ shapes as an aligned one, without the user aligning anything.
             second_opinions = true
                               the placements it is least sure of tested again from the
                               best-placed shapes instead of the reference
-            vote = 0.5        the share of a second opinion's judges that must prefer
-                              its placement to overturn one the intrinsic map vouched for
+            vote = 1.0        a second opinion's placement is taken where its judges
+                              (the sources and the reference, fitted onto both) score it
+                              lower than the first by a geometric mean ratio below this
             upright = true    where the inputs share an up axis (scanned standing, any
                               heading), a placement that tips it over is tried upright
 
@@ -147,7 +148,7 @@ def ensure(run, cfg: dict) -> dict | None:
                                   progress=step, may_lead=[not p for p in as_points],
                                   doubtful=doubt,
                                   second=bool(a.get("second_opinions", True)),
-                                  vote=float(a.get("vote", 0.5)),
+                                  vote=float(a.get("vote", 1.0)),
                                   shared_up=[i < n_in and t for i, t in enumerate(turnable)]
                                   if a.get("upright", True) else None,
                                   more=lambda n: progress.grow(bar, n))

@@ -386,7 +386,7 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
 
 def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
                     A_coarse: tuple, sources: int = 4, margin: float = 0.9,
-                    agree: float = 1.2, vote: float = 0.5, screened: int = 5,
+                    agree: float = 1.2, vote: float = 1.0, screened: int = 5,
                     distinct: float = 40.0,
                     screen_points: int = 1500, progress=None, more=None) -> None:
     """The deformed test again, for the placements in doubt, with other shapes than the
@@ -409,17 +409,17 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     another shape; the reference's own 1.42 for a placement turned 169 degrees, 1.57 for
     the right one that another shape found at 0.76), the shape is placed so, unless that
     placement lies within ``distinct`` degrees of its first (the same placement: the first
-    is kept). A first placement that the orientation test vouched for (``placed[i]``
-    "vouched", from ``place_deformed``) is overturned only where more than ``vote`` of the
-    judges, each source and the reference fitted onto both placements, score the new one
-    lower: it has the intrinsic map's word besides its score, and a pose far from every
-    other can fit one or two sources well upside down (on raw scans a body placed right by
-    a map vouched for at 0.64 was turned 141 degrees by one source: 2 of the 5 judges
-    preferred that; the right placements taken on other shapes were preferred by 3-5, or
-    their first placement was not vouched for: docs/benchmarks.md, "The second opinions'
-    vote"). ``R``, ``t`` and ``placed`` are updated in place ("second_opinion" says which
-    source, the scores, each source's [first, new] and how many judges preferred the
-    new). ``more(n)``: n steps of work are added (one per doubtful shape
+    is kept), and then only where the judges, each source and the reference fitted onto
+    both placements, score the new one lower on the whole: the geometric mean of their
+    ratios new / first below ``vote``. One source can fit a body turned round better than
+    its right placement (on raw scans a body placed right was turned 141 degrees by one
+    source's 1.24 against the reference's 1.80, two judges of five preferring it, the
+    other three more strongly against), and a judge that is itself placed facing
+    backwards prefers the others turned too; of the seven second opinions measured on
+    hard12 (docs/benchmarks.md, "The second opinions weighed"), the mean ratio decides
+    all seven right, the count of judges six. ``R``, ``t`` and ``placed`` are updated in
+    place ("second_opinion" says which source, the scores, each source's [first, new], how
+    many judges preferred the new and their mean ratio). ``more(n)``: n steps of work are added (one per doubtful shape
     and source), ``progress(1)`` called as each is done."""
     from gencorres.registration.guided import rotation_angle
 
@@ -457,16 +457,15 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
             (ref,), _ = deformed(A_coarse, B, [(Rn, tn)], jitter=DEFORMED_JITTER)
             # every source scores both placements (the same fit, from each of them)
             new = {j: float(deformed(on_ref[j], B, [(Rn, tn)])[0][0]) for j in trusted}
-            prefer = [j for j in trusted if new[j] < first[j]]
+            ratios = [new[j] / first[j] for j in trusted] + [float(ref) / best[i]]
             opinion.update(reference=round(float(ref), 4),
                            sources={int(j): [round(first[j], 4), round(new[j], 4)]
                                     for j in trusted},
-                           prefer=len(prefer) + int(ref < best[i]))
-            # a placement the orientation test vouched for is overturned only where most
-            # of the judges (the sources and the reference) prefer the new one
-            most = opinion["prefer"] > vote * (len(trusted) + 1)
-            opinion["taken"] = bool(ref <= agree * best[i]
-                                    and (most or not placed[i].get("vouched")))
+                           prefer=int(sum(q < 1.0 for q in ratios)),
+                           ratio=round(float(np.exp(np.mean(np.log(ratios)))), 4))
+            # the judges (the sources and the reference) weigh in by how much better or
+            # worse each fits the new placement than the first: their geometric mean
+            opinion["taken"] = bool(ref <= agree * best[i] and opinion["ratio"] < vote)
             if opinion["taken"]:
                 R[i], t[i] = Rn, tn
         placed[i]["second_opinion"] = opinion
@@ -619,7 +618,7 @@ def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
 def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = True,
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
            progress=None, may_lead: list | None = None,
-           doubtful: list | None = None, second: bool = True, vote: float = 0.5,
+           doubtful: list | None = None, second: bool = True, vote: float = 1.0,
            shared_up: list | None = None, more=None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
@@ -631,8 +630,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     the same scale (their median size); ``may_lead[i]`` False: shape i is not chosen as the
     reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
     deformed test (``place_deformed``; default: none), and ``second`` True gives those in
-    doubt ``second_opinions`` (``vote``: the share of its judges that must prefer a new
-    placement over a vouched one). ``shared_up[i]`` True: shape i votes on the inputs' shared
+    doubt ``second_opinions`` (``vote``: the geometric mean of its judges' score ratios,
+    new / first, below which a new placement is taken). ``shared_up[i]`` True: shape i votes on the inputs' shared
     up axis (``shared_axis``) and, where they have one, is tried again upright if its
     placement tips it over (``upright``); None: no such test. ``progress(n)`` is called as
     work is done, ``more(n)`` where n steps are added to it (the second opinions and the

@@ -285,32 +285,38 @@ def test_a_placement_in_doubt_is_taken_from_a_shape_that_fits_it_better(synth_se
     assert "second_opinion" not in placed[2] and np.allclose(R[2], R_true)
 
 
-@pytest.mark.parametrize("vouched, on_the_new_side, taken", [
-    (False, 1, True),   # one source's better fit overturns a placement by scores alone
-    (True, 1, False),   # not one the intrinsic map vouched for: 1 of 5 judges prefer it
-    (True, 3, True),    # unless most of them (3 of 5) do
+# (first, new) scores of each judge: the reference, then sources 2-5; the first pass
+# scored the placement 1.8 (the reference's first)
+_ONE_FAR_BETTER = [(1.8, 2.0), (1.5, 0.5), (1.8, 2.0), (1.8, 2.0), (1.8, 2.0)]
+_RAW_SCAN = [(1.8, 2.0), (1.36, 1.24), (1.64, 1.40), (1.95, 2.20), (1.44, 1.78)]
+_MOST_BETTER = [(1.8, 1.95), (1.6, 1.0), (1.5, 1.2), (1.45, 1.1), (1.6, 2.05)]
+
+
+@pytest.mark.parametrize("judges, taken", [
+    (_ONE_FAR_BETTER, True),   # one source fits it at a third of its first score
+    (_RAW_SCAN, False),        # raw scans' anny_004: two prefer it a little, three
+                               # (the reference among them) prefer the first more
+    (_MOST_BETTER, True),      # holes' anny_010: three sources prefer it clearly
 ])
-def test_a_vouched_placement_is_overturned_only_where_most_judges_prefer_the_new_one(
-        monkeypatch, vouched, on_the_new_side, taken):
-    """The second opinions' vote, on scripted scores (the deformed test stands in: each
-    judge scores a move by whether it is near the first placement or near the new one).
-    Shape 1 is in doubt (first score 1.8, placed by ``first``); shapes 2-5 are the
-    sources. Source 2 fits the placement ``new`` (150 degrees away) at 0.5, the best of all;
-    the first ``on_the_new_side`` sources score it below the first placement, the rest
-    and the reference (2.0 against 1.8, within ``agree``) above."""
+def test_a_second_opinion_is_taken_where_its_judges_score_it_lower_on_the_whole(
+        monkeypatch, judges, taken):
+    """The second opinions' judges weighed, on scripted scores (the deformed test stands
+    in: each judge scores a move by whether it is near the first placement or near the
+    new one). Shape 1 is in doubt (first score 1.8, placed by ``first``, vouched for by
+    the orientation test); shapes 2-5 are the sources, source 2 fits the new placement
+    (150 degrees away) best of all. It is taken where the geometric mean of the judges'
+    ratios new / first is below 1, whatever the count of judges on each side."""
     rng = np.random.default_rng(0)
     first = Rotation.from_euler("xyz", [20, 40, 10], degrees=True).as_matrix()
     new = Rotation.from_euler("z", 150, degrees=True).as_matrix() @ first
     # each shape its own point count, by which the stand-ins tell the judges apart
     light = [align.Light(rng.normal(size=(60 + 5 * i, 3)), None, np.zeros(3), 1.0)
              for i in range(6)]
-    prefers_new = {len(light[j].V) for j in range(2, 2 + on_the_new_side)}
+    of = {len(light[j].V): judges[0 if j == 0 else j - 1] for j in (0, 2, 3, 4, 5)}
 
     def scripted(A_coarse, B, moves, geodesic_weight=5.0, jitter=0.0, from_move=True):
         VA = A_coarse[0]
-        near_new, near_first = (1.2, 1.5) if len(VA) in prefers_new else (2.0, 1.8)
-        if len(VA) == len(light[2].V):
-            near_new = 0.5
+        near_first, near_new = of[len(VA)]
         scores = [near_new if _angle(R @ new.T) < 30 else
                   near_first if _angle(R @ first.T) < 30 else 3.0 for R, _ in moves]
         # where A's vertices landed, in B's frame: Kabsch gives the move back
@@ -320,13 +326,15 @@ def test_a_vouched_placement_is_overturned_only_where_most_judges_prefer_the_new
     monkeypatch.setattr(align, "coarse", lambda L: (L.V, L.F))
     R = [np.eye(3), first] + [np.eye(3)] * 4
     t = [np.zeros(3)] * 6
-    placed = {1: {"deformed": {"spectral": 1.8}, "vouched": vouched},
+    placed = {1: {"deformed": {"spectral": 1.8}, "vouched": True},
               **{j: {"deformed": {"spectral": 0.5}} for j in range(2, 6)}}
     moves_of = {1: [(first, np.zeros(3)), (new, np.zeros(3))]}
     align.second_opinions(light, R, t, placed, moves_of, (light[0].V, None), screened=0)
     opinion = placed[1]["second_opinion"]
+    ratio = np.exp(np.mean([np.log(n / f) for f, n in judges]))
     assert opinion["source"] == 2 and opinion["degrees"] > 140, opinion
-    assert opinion["prefer"] == on_the_new_side and opinion["taken"] == taken, opinion
+    assert opinion["ratio"] == pytest.approx(ratio, abs=1e-3) and opinion["taken"] == taken
+    assert opinion["prefer"] == sum(n < f for f, n in judges), opinion
     assert _angle(R[1] @ (new if taken else first).T) < 1e-6
 
 
