@@ -419,8 +419,8 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     hard12 (docs/benchmarks.md, "The second opinions weighed"), the mean ratio decides
     all seven right, the count of judges six. ``R``, ``t`` and ``placed`` are updated in
     place ("second_opinion" says which source, the scores, each source's [first, new], how
-    many judges preferred the new and their mean ratio). ``more(n)``: n steps of work are added (one per doubtful shape
-    and source), ``progress(1)`` called as each is done."""
+    many judges preferred the new and their mean ratio). ``more(n)``: n steps of work are
+    added (one per doubtful shape and source), ``progress(1)`` called as each is done."""
     from gencorres.registration.guided import rotation_angle
 
     best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
@@ -631,11 +631,11 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     reference (default: any may); ``doubtful[i]`` True: shape i is placed through the
     deformed test (``place_deformed``; default: none), and ``second`` True gives those in
     doubt ``second_opinions`` (``vote``: the geometric mean of its judges' score ratios,
-    new / first, below which a new placement is taken). ``shared_up[i]`` True: shape i votes on the inputs' shared
-    up axis (``shared_axis``) and, where they have one, is tried again upright if its
-    placement tips it over (``upright``); None: no such test. ``progress(n)`` is called as
-    work is done, ``more(n)`` where n steps are added to it (the second opinions and the
-    upright tries, known after the first pass)."""
+    new / first, below which a new placement is taken). ``shared_up[i]`` True: shape i
+    votes on the inputs' shared up axis (``shared_axis``) and, where they have one, is
+    tried again upright if its placement tips it over (``upright``); None: no such test.
+    ``progress(n)`` is called as work is done, ``more(n)`` where n steps are added to it
+    (the second opinions and the upright tries, known after the first pass)."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
