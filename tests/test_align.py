@@ -388,6 +388,48 @@ def test_a_placement_that_tips_the_shared_up_axis_is_tried_upright(monkeypatch,
     assert "upright" not in placed[2]  # standing already: not tried
 
 
+def test_a_shape_left_tipped_against_the_shared_up_axis_is_named(synth_set, tmp_path,
+                                                                  monkeypatch, caplog):
+    """What the alignment says of the upright tries reaches inputs.json and the log by
+    name: the inputs' up axis, the shapes turned upright, and a shape that stays tipped
+    (a warning telling the user to look at it). The alignment itself is scripted."""
+    import logging
+
+    from gencorres import config, prealign
+    from gencorres.run import Run
+
+    shapes, _ = _bodies(synth_set, 3)
+    run = Run(tmp_path / "run")
+    run.initialize(shapes)
+    cfg = config.resolve("tiny")
+    asked = {}
+
+    def scripted(seen, **kw):
+        asked.update(kw)
+        how = {"reference": 0, "up_axis": [0.0, 0.0, 1.0], "placed": {
+            1: {"chosen": "spectral", "upright": {"tilt": 150.0, "first": 1.1, "score": 1.2,
+                                                  "taken": True, "degrees": 170.0}},
+            2: {"chosen": "spectral", "upright": {"tilt": 120.0, "first": 0.9, "score": 2.4,
+                                                  "taken": False}}}}
+        return [(np.zeros(3), 1.0, np.eye(3))] * len(seen), how
+
+    monkeypatch.setattr(align, "frames", scripted)
+    with caplog.at_level(logging.INFO, logger="gencorres"):
+        record = prealign.ensure(run, cfg)
+    assert asked["shared_up"] == [True, True, True] and asked["vote"] == 1.0
+    names = [s.name for s in shapes]
+    assert record["up_axis"] == [0.0, 0.0, 1.0]
+    assert record["upright"] == [names[1]] and record["tipped"] == [names[2]]
+    assert run.inputs()["align"]["tipped"] == [names[2]]
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any(names[2] in m and "tipped 120 degrees" in m for m in warned), warned
+    cfg["align"]["upright"] = False  # the test off: no shape votes
+    run2 = Run(tmp_path / "run2")
+    run2.initialize(shapes)
+    prealign.ensure(run2, cfg)
+    assert asked["shared_up"] is None
+
+
 def test_clouds_and_scans_with_holes_are_doubtful_whole_meshes_are_not(sphere_mesh):
     from gencorres.io import Shape
     from gencorres.prealign import doubtful
