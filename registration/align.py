@@ -495,17 +495,18 @@ def shared_axis(R: list, within: float = 45.0, share: float = 0.75, least: int =
     r = np.sqrt(1.0 - z ** 2)
     U = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)  # (K, 3)
     Rs = np.stack(R)  # (S, 3, 3)
+    c_min = np.cos(np.radians(within))
     cos = np.einsum("sij,kj,ki->sk", Rs, U, U)  # (S, K) cos of each tip
-    kept = (cos >= np.cos(np.radians(within))).sum(axis=0)  # (K,)
+    kept = (cos >= c_min).sum(axis=0)  # (K,)
     best = int(np.argmax(kept))
     if kept[best] < max(least, int(np.ceil(share * len(R)))):
         return None
-    u = U[best]
+    u, c = U[best], cos[:, best]  # (3,), (S,)
     for _ in range(3):  # settled on the shapes that keep it: the mean of R u and R^T u
-        on = cos[:, best] >= np.cos(np.radians(within))
-        m = np.einsum("sij,j->si", Rs[on], u).sum(0) + np.einsum("sji,j->si", Rs[on], u).sum(0)
+        on = Rs[c >= c_min]  # (s, 3, 3)
+        m = (on @ u).sum(0) + (on.transpose(0, 2, 1) @ u).sum(0)
         u = m / max(np.linalg.norm(m), 1e-12)
-        cos[:, best] = np.einsum("sij,j,i->s", Rs, u, u)
+        c = np.einsum("sij,j,i->s", Rs, u, u)
     return u
 
 
@@ -546,7 +547,8 @@ def upright(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.
         moves = [(R[i], t[i]), *((Q, np.zeros(3)) for Q in turns)]
         scores, landed = deformed(A_coarse, B, moves)
         up = 1 + int(np.argmin(scores[1:]))
-        again, fits = deformed(A_coarse, B, [moves[0], moves[up]], jitter=DEFORMED_JITTER)
+        again, fits = deformed(A_coarse, B, [moves[0], moves[up]], jitter=DEFORMED_JITTER,
+                               from_move=False)  # their own starts are scored above
         first, best = float(min(scores[0], again[0])), float(min(scores[up], again[1]))
         X = fits[1] if again[1] <= scores[up] else landed[up]
         record = {"tilt": round(tilt(R[i], u), 1), "first": round(first, 4),
