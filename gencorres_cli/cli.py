@@ -606,6 +606,10 @@ def _fit_summary(out: Path, report: dict):
              + (f"; turned upright: {', '.join(al['upright'])}" if al.get("upright") else "")
              + (f"; tipped against the others' up axis: {', '.join(al['tipped'])}"
                 if al.get("tipped") else "")
+             + (f"; turned round: {', '.join(al['turned_round'])}"
+                if al.get("turned_round") else "")
+             + (f"; facing either way: {', '.join(al['facing_unsure'])}"
+                if al.get("facing_unsure") else "")
              + f"; {out}/inputs.json)")
     hyp = report.get("stage2_hypotheses")
     if hyp:

@@ -241,6 +241,13 @@ _ALIGN = {
     # the deformed test) and turned so where that scores within 1.25x; one that stays
     # tipped is named (registration/align.py, upright)
     "upright": True,
+    # every placement by the deformed test weighed against itself turned 180 degrees
+    # about the up axis (the shared one, else the reference's longest axis): a body facing
+    # backwards was every alignment error measured, and it passes stage II in silence. The
+    # reference and the 4 best-placed shapes judge (cleared first, best first); the turn is
+    # taken where the geometric mean of their ratios turned / placed is below 1, and a
+    # ratio within 3 % of 1 is named (registration/align.py, facing)
+    "facing": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }
 

@@ -68,7 +68,8 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
     how = run.inputs().get("align")
     if how:  # the rigid pre-alignment: the reference, and which candidate placed each shape
         report["alignment"] = {k: how[k] for k in ("reference", "chosen", "second_opinions",
-                                                   "upright", "tipped", "seconds")
+                                                   "upright", "tipped", "turned_round",
+                                                   "facing_unsure", "seconds")
                                if k in how}
     r2 = run.stage_report(2) or {}
     if r2.get("hypotheses_kept"):  # which stage II hypothesis won, how often

@@ -19,6 +19,9 @@ shapes as an aligned one, without the user aligning anything.
                               lower than the first by a geometric mean ratio below this
             upright = true    where the inputs share an up axis (scanned standing, any
                               heading), a placement that tips it over is tried upright
+            facing = true     every placement by the deformed test weighed against itself
+                              turned about the up axis (facing the other way) by the
+                              reference and the best-placed shapes
 
 Written to RUN/inputs.json: "frames" (each shape's centre, scale and rotation) and "align"
 (the reference, and which candidate placed each shape). A run whose stage I started
@@ -151,6 +154,7 @@ def ensure(run, cfg: dict) -> dict | None:
                                   vote=float(a.get("vote", 1.0)),
                                   shared_up=[i < n_in and t for i, t in enumerate(turnable)]
                                   if a.get("upright", True) else None,
+                                  face=bool(a.get("facing", True)),
                                   more=lambda n: progress.grow(bar, n))
     names = [s.name for s in shapes]
     frames = {n: Normalization(c, s, R) for n, (c, s, R) in zip(names, found, strict=True)}
@@ -189,6 +193,19 @@ def ensure(run, cfg: dict) -> dict | None:
                             "worse: %.3f against %.3f); if it was scanned standing, its "
                             "maps are suspect: look at it with `gencorres show`", n,
                             u["tilt"], u["score"], u["first"])
+        faced = {n: p["facing"] for n, p in record["placed"].items() if "facing" in p}
+        if faced:  # each placement weighed against itself turned about the up axis
+            record["facing_axis"] = how.get("facing_axis")
+            record["turned_round"] = sorted(n for n, f in faced.items() if f["taken"])
+            record["facing_unsure"] = sorted(n for n, f in faced.items() if f["near"])
+            if record["turned_round"]:
+                log.info("alignment: turned round (their judges fitted them better facing "
+                         "the other way): %s", ", ".join(record["turned_round"]))
+            for n in record["facing_unsure"]:
+                log.warning("alignment: %s fits its judges almost as well facing the other "
+                            "way (ratio %.3f); if its maps look turned round (left and right "
+                            "swapped), look at it with `gencorres show`", n,
+                            faced[n]["ratio"])
     run.set_frames(frames, record)
     return record
 

@@ -564,6 +564,66 @@ def upright(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.
             progress(1)
 
 
+def half_turn(u: np.ndarray) -> np.ndarray:
+    """The rotation H (3, 3) by 180 degrees about the unit direction u (3,): 2 u u^T - I."""
+    return 2.0 * np.outer(u, u) - np.eye(3)
+
+
+def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.ndarray,
+           judges: int = 4, tie: float = 0.03, progress=None, more=None) -> None:
+    """Each placement that the deformed test made, against the same placement turned by
+    180 degrees about the up axis u (3,) (``half_turn``: facing the other way). Every
+    placement more than 45 degrees off measured on hard12's conditions was such a turn (a
+    body facing backwards is nearly an isometry of itself facing forwards, the left-right
+    and front-back swaps together), and a body so placed passed stage II and the check in
+    silence. Neither the first pass nor the second opinions look at that turn as such: a
+    wrong placement can rank among the best-scored (``points_2k``'s anny_007 and anny_011,
+    third and fourth of eleven), and its turn need not be among the candidates.
+
+    The judges: the reference (``A_coarse``) and the ``judges`` best-scored shapes (lowest
+    deformed score), each fitted onto both placements by the deformed test; the turn is
+    taken where the geometric mean of their ratios turned / placed is below 1 (as
+    ``second_opinions`` weighs). The judges are cleared first, best-scored first, each by
+    the reference and the judges cleared before it (a judge facing backwards prefers the
+    others turned too); then every other placement by all of them. Measured on hard12's
+    conditions (docs/benchmarks.md, "Facing the other way"): the turns wrong placements
+    needed and no right one turned. ``placed[i]["facing"]`` records the ratio, the judges
+    and whether the turn was taken, "near" where the ratio lies within ``tie`` of 1 (too
+    close to tell: named by prealign). ``R``, ``t`` updated in place."""
+    best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
+    if len(best) < 3:
+        return
+    H = half_turn(u)
+    order = sorted(best, key=best.get)
+    trusted = order[:judges]
+    tested = trusted + [i for i in order if i not in trusted]
+    log.info("alignment: %d placements tested against their turn about the up axis",
+             len(tested))
+    if more is not None:
+        more(len(tested))
+    cleared: list = []
+    on_ref: dict = {}
+    for i in tested:
+        B = light[i]
+        moves = [(R[i], t[i]), (H @ R[i], H @ t[i])]
+        (first, turned), _ = deformed(A_coarse, B, moves)
+        ratios = [turned / first]
+        for j in (c for c in cleared if c != i):
+            sc, _ = deformed(on_ref[j], B, moves)
+            ratios.append(float(sc[1] / sc[0]))
+        ratio = float(np.exp(np.mean(np.log(ratios))))
+        taken = ratio < 1.0
+        if taken:
+            R[i], t[i] = H @ R[i], H @ t[i]
+        placed[i]["facing"] = {"ratio": round(ratio, 4), "judges": len(ratios),
+                               "taken": bool(taken), "near": bool(abs(ratio - 1.0) < tie)}
+        if i in trusted:  # cleared: a judge of the ones after it, as it now stands
+            cleared.append(i)
+            on_ref[i] = coarse(Light(B.V @ R[i].T + t[i], B.F, B.c, B.s))
+        if progress is not None:
+            progress(1)
+
+
 def place(A: Light, B: Light, basis_A, basis_B, sym_A: np.ndarray | None,
           margin: float = 1.1, screen_points: int = 1500, A_coarse: tuple | None = None,
           moves_out: list | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -621,7 +681,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
            rescale: bool = True, turnable: list | None = None, radius: float = 0.9,
            progress=None, may_lead: list | None = None,
            doubtful: list | None = None, second: bool = True, vote: float = 1.0,
-           shared_up: list | None = None, more=None) -> tuple[list, dict]:
+           shared_up: list | None = None, face: bool = True,
+           more=None) -> tuple[list, dict]:
     """Per-shape similarities that put a collection in one frame. ``shapes``: [(V (n, 3),
     F (m, 3) or None, N (n, 3) or None)] in input units (N: a point cloud's consistently
     oriented normals, e.g. io.estimate_normals). -> ([(center (3,), scale, R (3, 3))] with
@@ -636,8 +697,11 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
     new / first, below which a new placement is taken). ``shared_up[i]`` True: shape i
     votes on the inputs' shared up axis (``shared_axis``) and, where they have one, is
     tried again upright if its placement tips it over (``upright``); None: no such test.
+    ``face`` True: every placement by the deformed test is weighed against itself turned
+    about the up axis (``facing``; the shared one, else the reference's longest axis).
     ``progress(n)`` is called as work is done, ``more(n)`` where n steps are added to it
-    (the second opinions and the upright tries, known after the first pass)."""
+    (the second opinions, the upright tries and the facing test, known after the first
+    pass)."""
     from gencorres.registration import spectral
 
     light = [lighten(V, F, N, max_vertices, seed=i) for i, (V, F, N) in enumerate(shapes)]
@@ -683,6 +747,7 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
         if second and A_coarse is not None:
             second_opinions(light, R, t, info["placed"], moves_of, A_coarse, vote=vote,
                             progress=progress, more=more)
+        u = None
         if shared_up is not None and A.F is not None:
             u = shared_axis([R[i] for i in ok if shared_up[i]])
             info["up_axis"] = None if u is None else [round(float(x), 4) for x in u]
@@ -690,6 +755,14 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
                 judged = [bool(shared_up[i]) and i in ok and i != r for i in range(len(R))]
                 upright(light, R, t, info["placed"], A_coarse if A_coarse is not None
                         else coarse(A), u, judged, progress=progress, more=more)
+        if face and A_coarse is not None:
+            # the up axis: the inputs' shared one, else the reference's longest principal
+            # axis (a standing body's height, a lying one's length: a turn about either
+            # swaps front and back)
+            info["facing_axis"] = "shared up" if u is not None else "reference's longest"
+            facing(light, R, t, info["placed"], A_coarse,
+                   u if u is not None else principal_axes(A)[0][0],
+                   progress=progress, more=more)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
         t = [C @ ti for ti in t]

@@ -388,6 +388,96 @@ def test_a_placement_that_tips_the_shared_up_axis_is_tried_upright(monkeypatch,
     assert "upright" not in placed[2]  # standing already: not tried
 
 
+def test_a_body_facing_backwards_is_turned_round_by_judges_cleared_first(monkeypatch):
+    """Scripted deformed test: every shape's truth is the identity; shapes 3 and 5 are
+    placed turned 180 degrees about the up axis, and 3 is the second best-scored, so a
+    judge. A judge fits a shape better (1.0 against 1.3) where the two face the same way
+    (a judge placed facing backwards prefers the others turned too); the reference barely
+    tells (1.0 against 1.02). Judges are cleared best first: 2 by the reference alone
+    (kept, the ratio within 3 % of 1: near), 3 by the reference and 2 (turned round), 4
+    by all of them (kept); then 5, the one not a judge (turned round)."""
+    rng = np.random.default_rng(1)
+    up = np.array([0.0, 0.0, 1.0])
+    H = align.half_turn(up)
+    assert np.allclose(H @ up, up) and np.allclose(H @ [1, 0, 0], [-1, 0, 0])
+    light = [align.Light(rng.normal(size=(40 + 5 * i, 3)), np.zeros((1, 3), int),
+                         np.zeros(3), 1.0) for i in range(6)]
+    by_size = {len(L.V): k for k, L in enumerate(light)}
+
+    def scripted(A_coarse, B, moves, geodesic_weight=5.0, jitter=0.0, from_move=True):
+        j = by_size[len(A_coarse[0])]  # the judge, and whether it is placed turned
+        judge_turned = not np.allclose(A_coarse[0], light[j].V)
+        agree, differ = (1.0, 1.02) if j == 0 else (1.0, 1.3)
+        scores = [agree if (_angle(Rm) > 90) == judge_turned else differ for Rm, _ in moves]
+        return np.array(scores), [A_coarse[0] for _ in moves]
+
+    monkeypatch.setattr(align, "deformed", scripted)
+    monkeypatch.setattr(align, "coarse", lambda L: (L.V, L.F))
+    R = [np.eye(3), np.eye(3), np.eye(3), H, np.eye(3), H]
+    t = [np.zeros(3)] * 6
+    placed = {i: {"deformed": {"spectral": s}} for i, s in
+              zip(range(1, 6), (2.0, 0.5, 0.6, 0.7, 1.5), strict=True)}
+    work = {"added": 0, "done": 0}
+    align.facing(light, R, t, placed, (light[0].V, None), up, judges=3,
+                 progress=lambda n: work.update(done=work["done"] + n),
+                 more=lambda n: work.update(added=work["added"] + n))
+    assert work == {"added": 5, "done": 5}
+    assert all(_angle(Ri) < 1e-6 for Ri in R), [_angle(Ri) for Ri in R]
+    f = {i: placed[i]["facing"] for i in placed}
+    assert [f[i]["taken"] for i in (1, 2, 3, 4, 5)] == [False, False, True, False, True]
+    assert f[2]["judges"] == 1 and f[2]["near"] and f[2]["ratio"] == pytest.approx(1.02)
+    assert f[3]["judges"] == 2 and f[4]["judges"] == 3 and f[5]["judges"] == 4
+    assert f[5]["ratio"] == pytest.approx(np.exp(np.mean(np.log([1 / 1.02] + [1 / 1.3] * 3))),
+                                          abs=1e-4)
+
+
+def _scripted_ensure(synth_set, run_dir, monkeypatch, how: dict, cfg=None):
+    """prealign.ensure on three bodies with ``align.frames`` scripted to say ``how``:
+    -> (the record, the shapes' names, the keywords frames was asked with, the config)."""
+    from gencorres import config, prealign
+    from gencorres.run import Run
+
+    shapes, _ = _bodies(synth_set, 3)
+    run = Run(run_dir)
+    run.initialize(shapes)
+    cfg = config.resolve("tiny") if cfg is None else cfg
+    asked = {}
+
+    def scripted(seen, **kw):
+        asked.update(kw)
+        return [(np.zeros(3), 1.0, np.eye(3))] * len(seen), how
+
+    monkeypatch.setattr(align, "frames", scripted)
+    record = prealign.ensure(run, cfg)
+    return record, [s.name for s in shapes], asked, cfg, run
+
+
+def test_turned_round_and_unsure_placements_are_named(synth_set, tmp_path, monkeypatch,
+                                                     caplog):
+    """What the facing test says reaches inputs.json and the log by name: the shapes
+    turned round, and a shape whose judges could barely tell which way it faces (a
+    warning telling the user to look at it); ``[align] facing = false`` asks for none."""
+    import logging
+
+    how = {"reference": 0, "facing_axis": "shared up", "placed": {
+        1: {"chosen": "screened0", "facing": {"ratio": 0.88, "judges": 5, "taken": True,
+                                              "near": False}},
+        2: {"chosen": "spectral", "facing": {"ratio": 1.012, "judges": 5, "taken": False,
+                                             "near": True}}}}
+    with caplog.at_level(logging.INFO, logger="gencorres"):
+        record, names, asked, cfg, run = _scripted_ensure(synth_set, tmp_path / "run",
+                                                          monkeypatch, how)
+    assert asked["face"] is True
+    assert record["turned_round"] == [names[1]] and record["facing_unsure"] == [names[2]]
+    assert run.inputs()["align"]["turned_round"] == [names[1]]
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any(names[2] in m and "facing the other way (ratio 1.012)" in m
+               for m in warned), warned
+    cfg["align"]["facing"] = False
+    _, _, asked, _, _ = _scripted_ensure(synth_set, tmp_path / "run2", monkeypatch, how, cfg)
+    assert asked["face"] is False
+
+
 def test_a_shape_left_tipped_against_the_shared_up_axis_is_named(synth_set, tmp_path,
                                                                   monkeypatch, caplog):
     """What the alignment says of the upright tries reaches inputs.json and the log by
@@ -395,38 +485,22 @@ def test_a_shape_left_tipped_against_the_shared_up_axis_is_named(synth_set, tmp_
     (a warning telling the user to look at it). The alignment itself is scripted."""
     import logging
 
-    from gencorres import config, prealign
-    from gencorres.run import Run
-
-    shapes, _ = _bodies(synth_set, 3)
-    run = Run(tmp_path / "run")
-    run.initialize(shapes)
-    cfg = config.resolve("tiny")
-    asked = {}
-
-    def scripted(seen, **kw):
-        asked.update(kw)
-        how = {"reference": 0, "up_axis": [0.0, 0.0, 1.0], "placed": {
-            1: {"chosen": "spectral", "upright": {"tilt": 150.0, "first": 1.1, "score": 1.2,
-                                                  "taken": True, "degrees": 170.0}},
-            2: {"chosen": "spectral", "upright": {"tilt": 120.0, "first": 0.9, "score": 2.4,
-                                                  "taken": False}}}}
-        return [(np.zeros(3), 1.0, np.eye(3))] * len(seen), how
-
-    monkeypatch.setattr(align, "frames", scripted)
+    how = {"reference": 0, "up_axis": [0.0, 0.0, 1.0], "placed": {
+        1: {"chosen": "spectral", "upright": {"tilt": 150.0, "first": 1.1, "score": 1.2,
+                                              "taken": True, "degrees": 170.0}},
+        2: {"chosen": "spectral", "upright": {"tilt": 120.0, "first": 0.9, "score": 2.4,
+                                              "taken": False}}}}
     with caplog.at_level(logging.INFO, logger="gencorres"):
-        record = prealign.ensure(run, cfg)
+        record, names, asked, cfg, run = _scripted_ensure(synth_set, tmp_path / "run",
+                                                          monkeypatch, how)
     assert asked["shared_up"] == [True, True, True] and asked["vote"] == 1.0
-    names = [s.name for s in shapes]
     assert record["up_axis"] == [0.0, 0.0, 1.0]
     assert record["upright"] == [names[1]] and record["tipped"] == [names[2]]
     assert run.inputs()["align"]["tipped"] == [names[2]]
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any(names[2] in m and "tipped 120 degrees" in m for m in warned), warned
     cfg["align"]["upright"] = False  # the test off: no shape votes
-    run2 = Run(tmp_path / "run2")
-    run2.initialize(shapes)
-    prealign.ensure(run2, cfg)
+    _, _, asked, _, _ = _scripted_ensure(synth_set, tmp_path / "run2", monkeypatch, how, cfg)
     assert asked["shared_up"] is None
 
 
