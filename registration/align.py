@@ -569,6 +569,19 @@ def half_turn(u: np.ndarray) -> np.ndarray:
     return 2.0 * np.outer(u, u) - np.eye(3)
 
 
+def turn_ratio(judges: list, B: Light, R: np.ndarray, t: np.ndarray, H: np.ndarray) -> float:
+    """How much better the judges fit B turned by H than as placed: the geometric mean,
+    over the judges (coarse meshes (V, F) in the reference's frame, e.g. ``coarse`` of a
+    placed shape), of the deformed score of B placed by (H R, H t) over its score placed
+    by (R, t) (B.V @ R.T + t on the reference). Below 1: turned fits better."""
+    moves = [(R, t), (H @ R, H @ t)]
+    ratios = []
+    for J in judges:
+        scores, _ = deformed(J, B, moves)
+        ratios.append(float(scores[1] / scores[0]))
+    return float(np.exp(np.mean(np.log(ratios))))
+
+
 def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.ndarray,
            judges: int = 4, tie: float = 0.03, progress=None, more=None) -> None:
     """Each placement that the deformed test made, against the same placement turned by
@@ -605,17 +618,12 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
     on_ref: dict = {}
     for i in tested:
         B = light[i]
-        moves = [(R[i], t[i]), (H @ R[i], H @ t[i])]
-        (first, turned), _ = deformed(A_coarse, B, moves)
-        ratios = [turned / first]
-        for j in (c for c in cleared if c != i):
-            sc, _ = deformed(on_ref[j], B, moves)
-            ratios.append(float(sc[1] / sc[0]))
-        ratio = float(np.exp(np.mean(np.log(ratios))))
+        judged_by = [A_coarse, *(on_ref[j] for j in cleared if j != i)]
+        ratio = turn_ratio(judged_by, B, R[i], t[i], H)
         taken = ratio < 1.0
         if taken:
             R[i], t[i] = H @ R[i], H @ t[i]
-        placed[i]["facing"] = {"ratio": round(ratio, 4), "judges": len(ratios),
+        placed[i]["facing"] = {"ratio": round(ratio, 4), "judges": len(judged_by),
                                "taken": bool(taken), "near": bool(abs(ratio - 1.0) < tie)}
         if i in trusted:  # cleared: a judge of the ones after it, as it now stands
             cleared.append(i)

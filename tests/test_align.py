@@ -538,3 +538,48 @@ def test_a_scan_with_holes_is_aligned_through_its_closed_surface_where_asked(sph
     assert whole[0] is V and whole[1] is F
     with pytest.raises(GencorresError, match=r"\[align\] holes = 'open'"):
         resolve(overrides={"align": {"holes": "open"}})
+
+
+def test_a_new_file_placed_facing_backwards_is_turned_round_by_the_runs_inputs(
+        synth_set, tmp_path, monkeypatch):
+    """``match`` of a new file weighs its placement against its turn as the fit weighed
+    the inputs' (prealign.facing_for): a turned copy of an input, placed through the
+    deformed test and then turned round on purpose (the placement wrapped to face
+    backwards), is turned back by the reference and the inputs the deformed test placed
+    (one of them the body it copies), and lands where that input does; with ``[align]
+    facing = false`` it stays turned."""
+    from gencorres import config, prealign
+    from gencorres.io import Shape
+    from gencorres.run import Run
+
+    shapes, _ = _bodies(synth_set, 3)
+    run = Run(tmp_path / "run")
+    run.initialize(shapes)
+    cfg = config.resolve("tiny")
+    cfg["align"]["max_vertices"] = 1500  # the deformed tests on small meshes: quicker
+    record = prealign.ensure(run, cfg)
+    for name in record["placed"]:  # as if the deformed test had placed the other inputs
+        record["placed"][name]["deformed"] = {"spectral": 1.0}
+    run.set_frames(run.normalizations(), record)
+    place = align.place
+
+    def backwards(A, B, *args, **kw):  # the real placement, then turned round
+        R, t, info = place(A, B, *args, **kw)
+        H = align.half_turn(align.principal_axes(A)[0][0])
+        return H @ R, H @ t, info
+
+    monkeypatch.setattr(align, "place", backwards)
+    monkeypatch.setattr(prealign, "doubtful", lambda s, points: True)
+    s = shapes[1]
+    Q = Rotation.from_euler("xz", [40, 110], degrees=True).as_matrix()
+    copy = Shape("copy", s.path, 1.3 * s.V @ Q.T - 2.0, s.F)
+    U = run.normalization(s.name).to_unit(s.V)
+
+    def landed(c):
+        return float(np.sqrt(((U - prealign.frame_for(run, copy, c).to_unit(copy.V)) ** 2)
+                             .sum(1).mean()))
+
+    on = landed(cfg)
+    cfg["align"]["facing"] = False
+    off = landed(cfg)
+    assert on < 0.02 and off > 0.1, (on, off)
