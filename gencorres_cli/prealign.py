@@ -273,8 +273,8 @@ def facing_for(run, shape, B, R: np.ndarray, t: np.ndarray, A, A_coarse: tuple, 
     chosen = sorted(best, key=best.get)[:judges]
     if not chosen:
         return R, t
-    C = np.eye(3) if run.normalization(how["reference"]).R is None else \
-        run.normalization(how["reference"]).R
+    C = run.normalization(how["reference"]).R  # the reference's principal frame
+    C = np.eye(3) if C is None else C
     close = a.get("holes", "keep") == "close" and how.get("holes", "keep") == "close"
     on_ref = [A_coarse]
     for s in run.load_shapes(augment=False, only=set(chosen)):
