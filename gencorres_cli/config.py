@@ -245,8 +245,8 @@ _ALIGN = {
     # about the up axis (the shared one, else the reference's longest axis): a body facing
     # backwards was every alignment error measured, and it passes stage II in silence. The
     # reference and the 4 best-placed shapes judge (cleared first, best first); the turn is
-    # taken where the geometric mean of their ratios turned / placed is below 1, and a
-    # ratio within 3 % of 1 is named (registration/align.py, facing)
+    # taken where the geometric mean of their ratios turned / placed is below 1 / 1.05, and
+    # a ratio within 5 % of 1 either way is kept and named (registration/align.py, facing)
     "facing": True,
     "max_vertices": 4000,  # shapes are decimated / subsampled to this for the alignment
 }

@@ -203,9 +203,9 @@ def ensure(run, cfg: dict) -> dict | None:
                          "the other way): %s", ", ".join(record["turned_round"]))
             for n in record["facing_unsure"]:
                 log.warning("alignment: %s fits its judges almost as well facing the other "
-                            "way (ratio %.3f); if its maps look turned round (left and right "
-                            "swapped), look at it with `gencorres show`", n,
-                            faced[n]["ratio"])
+                            "way (ratio turned / placed %.3f, kept as placed); if its maps "
+                            "look turned round (left and right swapped), look at it with "
+                            "`gencorres show`", n, faced[n]["ratio"])
     run.set_frames(frames, record)
     return record
 
@@ -255,13 +255,15 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
 
 
 def facing_for(run, shape, B, R: np.ndarray, t: np.ndarray, A, A_coarse: tuple, g: float,
-               cfg: dict, judges: int = 4) -> tuple[np.ndarray, np.ndarray]:
+               cfg: dict, judges: int = 4,
+               margin: float = 1.05) -> tuple[np.ndarray, np.ndarray]:
     """A new shape's placement (R, t: B.V @ R.T + t on the reference A, both lightened)
     weighed against itself turned about the run's up axis, as the fit weighed its inputs'
     (registration/align.facing): judged by the reference (``A_coarse``) and the ``judges``
     inputs the deformed test placed best, each where the run placed it (its frame,
     brought back into the reference's: unit frame @ C, times ``g``), and turned where
-    their geometric mean ratio turned / placed is below 1. Without such inputs (a run of
+    their geometric mean ratio turned / placed is below 1 / ``margin``, named where it
+    lies within ``margin`` of 1 either way. Without such inputs (a run of
     whole meshes) the placement is kept: the reference alone decides 1-2 of 11 wrong.
     -> (R, t)."""
     from gencorres.registration import align
@@ -287,11 +289,11 @@ def facing_for(run, shape, B, R: np.ndarray, t: np.ndarray, A, A_coarse: tuple, 
     u = np.asarray(u, float) if u is not None else align.principal_axes(A)[0][0]
     H = align.half_turn(u)
     ratio = align.turn_ratio(on_ref, B, R, t, H)
-    if ratio < 1.0:
+    if ratio < 1.0 / margin:
         log.info("%s turned round: its judges fitted it better facing the other way "
                  "(ratio %.3f, %d judges)", shape.path, ratio, len(on_ref))
         R, t = H @ R, H @ t
-    if abs(ratio - 1.0) < 0.03:
+    elif ratio < margin:  # too close to tell (align.facing's margin)
         log.warning("%s fits its judges almost as well facing the other way (ratio %.3f); "
                     "if its maps look turned round, look at it with `gencorres show`",
                     shape.path, ratio)

@@ -583,7 +583,7 @@ def turn_ratio(judges: list, B: Light, R: np.ndarray, t: np.ndarray, H: np.ndarr
 
 
 def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.ndarray,
-           judges: int = 4, tie: float = 0.03, progress=None, more=None) -> None:
+           judges: int = 4, margin: float = 1.05, progress=None, more=None) -> None:
     """Each placement that the deformed test made, against the same placement turned by
     180 degrees about the up axis u (3,) (``half_turn``: facing the other way). Every
     placement more than 45 degrees off measured on hard12's conditions was such a turn (a
@@ -595,14 +595,17 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
 
     The judges: the reference (``A_coarse``) and the ``judges`` best-scored shapes (lowest
     deformed score), each fitted onto both placements by the deformed test; the turn is
-    taken where the geometric mean of their ratios turned / placed is below 1 (as
-    ``second_opinions`` weighs). The judges are cleared first, best-scored first, each by
-    the reference and the judges cleared before it (a judge facing backwards prefers the
-    others turned too); then every other placement by all of them. Measured on hard12's
-    conditions (docs/benchmarks.md, "Facing the other way"): the turns wrong placements
-    needed and no right one turned. ``placed[i]["facing"]`` records the ratio, the judges
-    and whether the turn was taken, "near" where the ratio lies within ``tie`` of 1 (too
-    close to tell: named by prealign). ``R``, ``t`` updated in place."""
+    taken where the geometric mean of their ratios turned / placed is below 1 / ``margin``
+    (as ``second_opinions`` weighs). The judges are cleared first, best-scored first, each
+    by the reference and the judges cleared before it (a judge facing backwards prefers
+    the others turned too); then every other placement by all of them. A wrong turn of a
+    judge spreads to the shapes after it: on hard12's clouds with outliers, turning at any
+    ratio below 1, one judge placed right was turned at 0.959 and two more right ones
+    after it at 0.979 and 0.9997, hence the margin; a ratio within ``margin`` of 1 either
+    way is too close to tell, kept as placed and marked "near" (named by prealign).
+    Measured on five of hard12's conditions: docs/benchmarks.md, "Facing the other way".
+    ``placed[i]["facing"]`` records the ratio, the judges, whether the turn was taken and
+    "near". ``R``, ``t`` updated in place."""
     best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
     if len(best) < 3:
         return
@@ -620,11 +623,12 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
         B = light[i]
         judged_by = [A_coarse, *(on_ref[j] for j in cleared if j != i)]
         ratio = turn_ratio(judged_by, B, R[i], t[i], H)
-        taken = ratio < 1.0
+        taken = ratio < 1.0 / margin
         if taken:
             R[i], t[i] = H @ R[i], H @ t[i]
+        near = 1.0 / margin <= ratio < margin  # too close to tell: kept, and named
         placed[i]["facing"] = {"ratio": round(ratio, 4), "judges": len(judged_by),
-                               "taken": bool(taken), "near": bool(abs(ratio - 1.0) < tie)}
+                               "taken": bool(taken), "near": bool(near)}
         if i in trusted:  # cleared: a judge of the ones after it, as it now stands
             cleared.append(i)
             on_ref[i] = coarse(Light(B.V @ R[i].T + t[i], B.F, B.c, B.s))

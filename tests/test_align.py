@@ -394,7 +394,7 @@ def test_a_body_facing_backwards_is_turned_round_by_judges_cleared_first(monkeyp
     judge. A judge fits a shape better (1.0 against 1.3) where the two face the same way
     (a judge placed facing backwards prefers the others turned too); the reference barely
     tells (1.0 against 1.02). Judges are cleared best first: 2 by the reference alone
-    (kept, the ratio within 3 % of 1: near), 3 by the reference and 2 (turned round), 4
+    (kept, the ratio within 5 % of 1: near), 3 by the reference and 2 (turned round), 4
     by all of them (kept); then 5, the one not a judge (turned round)."""
     rng = np.random.default_rng(1)
     up = np.array([0.0, 0.0, 1.0])
@@ -471,7 +471,7 @@ def test_turned_round_and_unsure_placements_are_named(synth_set, tmp_path, monke
     assert record["turned_round"] == [names[1]] and record["facing_unsure"] == [names[2]]
     assert run.inputs()["align"]["turned_round"] == [names[1]]
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert any(names[2] in m and "facing the other way (ratio 1.012)" in m
+    assert any(names[2] in m and "(ratio turned / placed 1.012, kept as placed)" in m
                for m in warned), warned
     cfg["align"]["facing"] = False
     _, _, asked, _, _ = _scripted_ensure(synth_set, tmp_path / "run2", monkeypatch, how, cfg)
