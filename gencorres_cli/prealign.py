@@ -248,52 +248,49 @@ def frame_for(run, shape, cfg: dict) -> Normalization:
             log.info("%s placed on the reference %s: %s", shape.path, ref_name,
                      placed.get("chosen"))
             if deform and a.get("facing", True):
-                R, t = facing_for(run, shape, B, R, t, A, A_coarse, g, cfg)
+                R, t = facing_for(run, info, shape, B, R, t, A, A_coarse, g, close, a)
     C = np.eye(3) if ref_frame.R is None else ref_frame.R  # the reference's principal frame
     R, t = C @ R, C @ t
     return Normalization(B.c - B.s * (R.T @ t), B.s * g, R)
 
 
-def facing_for(run, shape, B, R: np.ndarray, t: np.ndarray, A, A_coarse: tuple, g: float,
-               cfg: dict, judges: int = 4,
-               margin: float = 1.05) -> tuple[np.ndarray, np.ndarray]:
+def facing_for(run, info: dict, shape, B, R: np.ndarray, t: np.ndarray, A, A_coarse: tuple,
+               g: float, close: bool, a: dict,
+               judges: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """A new shape's placement (R, t: B.V @ R.T + t on the reference A, both lightened)
     weighed against itself turned about the run's up axis, as the fit weighed its inputs'
     (registration/align.facing): judged by the reference (``A_coarse``) and the ``judges``
     inputs the deformed test placed best, each where the run placed it (its frame,
     brought back into the reference's: unit frame @ C, times ``g``), and turned where
-    their geometric mean ratio turned / placed is below 1 / ``margin``, named where it
-    lies within ``margin`` of 1 either way. Without such inputs (a run of
-    whole meshes) the placement is kept: the reference alone decides 1-2 of 11 wrong.
-    -> (R, t)."""
+    their geometric mean ratio turned / placed is below 1 / ``align.FACING_MARGIN``, named
+    where it lies within that margin of 1 either way. Without such inputs (a run of whole
+    meshes) the placement is kept: the reference alone decides 1-2 of 11 wrong. ``info``:
+    the run's inputs.json, ``close``: scans seen through their closed surfaces, ``a``: the
+    [align] section. -> (R, t)."""
     from gencorres.registration import align
 
-    info = run.inputs()
-    a, how = cfg["align"], info["align"]
-    best = {n: min(p["deformed"].values()) for n, p in how.get("placed", {}).items()
-            if p.get("deformed")}
+    how = info["align"]
+    best = align.best_scores(how.get("placed", {}))
     chosen = sorted(best, key=best.get)[:judges]
     if not chosen:
         return R, t
-    C = run.normalization(how["reference"]).R  # the reference's principal frame
+    frames = run.normalizations()
+    C = frames[how["reference"]].R  # the reference's principal frame
     C = np.eye(3) if C is None else C
-    close = a.get("holes", "keep") == "close" and how.get("holes", "keep") == "close"
     on_ref = [A_coarse]
     for s in run.load_shapes(augment=False, only=set(chosen)):
         V, F, _ = shape_tuple(s, a["points"], close_holes=close)
         if F is None:
             continue
-        Y = run.normalization(s.name).to_unit(V) @ C * g  # (n, 3) the reference's frame
+        Y = frames[s.name].to_unit(V) @ C * g  # (n, 3) the reference's frame
         on_ref.append(align.coarse(align.Light(Y, F, np.zeros(3), 1.0)))
-    u = how.get("up_axis")
-    u = np.asarray(u, float) if u is not None else align.principal_axes(A)[0][0]
-    H = align.half_turn(u)
-    ratio = align.turn_ratio(on_ref, B, R, t, H)
+    H = align.half_turn(align.facing_axis(how.get("up_axis"), A))
+    ratio, margin = align.turn_ratio(on_ref, B, R, t, H), align.FACING_MARGIN
     if ratio < 1.0 / margin:
         log.info("%s turned round: its judges fitted it better facing the other way "
                  "(ratio %.3f, %d judges)", shape.path, ratio, len(on_ref))
         R, t = H @ R, H @ t
-    elif ratio < margin:  # too close to tell (align.facing's margin)
+    elif ratio < margin:  # too close to tell
         log.warning("%s fits its judges almost as well facing the other way (ratio %.3f); "
                     "if its maps look turned round, look at it with `gencorres show`",
                     shape.path, ratio)

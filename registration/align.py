@@ -384,6 +384,18 @@ def place_deformed(A: Light, B: Light, spec: list, A_coarse: tuple, info: dict,
     return R, t, info
 
 
+def best_scores(placed: dict) -> dict:
+    """{key: the lowest deformed score} of each placement in ``placed`` ({key: info}, as
+    ``frames`` and inputs.json record them) that the deformed test made."""
+    return {k: min(p["deformed"].values()) for k, p in placed.items() if p.get("deformed")}
+
+
+def coarse_placed(L: Light, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``coarse`` of the lightened shape L placed on the reference (L.V @ R.T + t): a
+    judge's mesh for the deformed test. -> (V (n, 3), F (m, 3))."""
+    return coarse(Light(L.V @ R.T + t, L.F, L.c, L.s))
+
+
 def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
                     A_coarse: tuple, sources: int = 4, margin: float = 0.9,
                     agree: float = 1.2, vote: float = 1.0, screened: int = 5,
@@ -423,13 +435,12 @@ def second_opinions(light: list, R: list, t: list, placed: dict, moves_of: dict,
     added (one per doubtful shape and source), ``progress(1)`` called as each is done."""
     from gencorres.registration.guided import rotation_angle
 
-    best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
+    best = best_scores(placed)
     if len(best) < 3:
         return
     med = float(np.median(list(best.values())))
     trusted = [j for j in sorted(best, key=best.get) if best[j] <= med][:sources]
-    on_ref = {j: coarse(Light(light[j].V @ R[j].T + t[j], light[j].F, light[j].c, light[j].s))
-              for j in trusted}
+    on_ref = {j: coarse_placed(light[j], R[j], t[j]) for j in trusted}
     doubt = [i for i in sorted(best) if best[i] > med]
     log.info("alignment: %d placements in doubt tested again from %d other shapes",
              len(doubt), len(trusted))
@@ -564,6 +575,18 @@ def upright(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.
             progress(1)
 
 
+# the facing test turns a placement where its judges' mean ratio turned / placed is below
+# 1 / FACING_MARGIN, and names it within FACING_MARGIN of 1 either way (``facing``)
+FACING_MARGIN = 1.05
+
+
+def facing_axis(u: np.ndarray | None, A: Light) -> np.ndarray:
+    """The axis (3,) the facing test turns about: the inputs' shared up axis u where there
+    is one, else the reference A's longest principal axis (a standing body's height, a
+    lying one's length: a turn about either swaps front and back)."""
+    return np.asarray(u, float) if u is not None else principal_axes(A)[0][0]
+
+
 def half_turn(u: np.ndarray) -> np.ndarray:
     """The rotation H (3, 3) by 180 degrees about the unit direction u (3,): 2 u u^T - I."""
     return 2.0 * np.outer(u, u) - np.eye(3)
@@ -583,7 +606,8 @@ def turn_ratio(judges: list, B: Light, R: np.ndarray, t: np.ndarray, H: np.ndarr
 
 
 def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.ndarray,
-           judges: int = 4, margin: float = 1.05, progress=None, more=None) -> None:
+           judges: int = 4, margin: float = FACING_MARGIN, progress=None,
+           more=None) -> None:
     """Each placement that the deformed test made, against the same placement turned by
     180 degrees about the up axis u (3,) (``half_turn``: facing the other way). Every
     placement more than 45 degrees off measured on hard12's conditions was such a turn (a
@@ -606,7 +630,7 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
     Measured on five of hard12's conditions: docs/benchmarks.md, "Facing the other way".
     ``placed[i]["facing"]`` records the ratio, the judges, whether the turn was taken and
     "near". ``R``, ``t`` updated in place."""
-    best = {i: min(p["deformed"].values()) for i, p in placed.items() if p.get("deformed")}
+    best = best_scores(placed)
     if len(best) < 3:
         return
     H = half_turn(u)
@@ -631,7 +655,7 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
                                "taken": bool(taken), "near": bool(near)}
         if i in trusted:  # cleared: a judge of the ones after it, as it now stands
             cleared.append(i)
-            on_ref[i] = coarse(Light(B.V @ R[i].T + t[i], B.F, B.c, B.s))
+            on_ref[i] = coarse_placed(B, R[i], t[i])
         if progress is not None:
             progress(1)
 
@@ -768,12 +792,8 @@ def frames(shapes: list, max_vertices: int = 4000, k: int = 50, rotate: bool = T
                 upright(light, R, t, info["placed"], A_coarse if A_coarse is not None
                         else coarse(A), u, judged, progress=progress, more=more)
         if face and A_coarse is not None:
-            # the up axis: the inputs' shared one, else the reference's longest principal
-            # axis (a standing body's height, a lying one's length: a turn about either
-            # swaps front and back)
             info["facing_axis"] = "shared up" if u is not None else "reference's longest"
-            facing(light, R, t, info["placed"], A_coarse,
-                   u if u is not None else principal_axes(A)[0][0],
+            facing(light, R, t, info["placed"], A_coarse, facing_axis(u, A),
                    progress=progress, more=more)
         C = canonical(A)  # the reference's own principal frame, for every shape
         R = [C @ Ri for Ri in R]
