@@ -19,6 +19,7 @@ per-shape stage II fits are written by the rank that fits them).
 
 from __future__ import annotations
 
+import atexit
 import datetime
 import os
 
@@ -65,11 +66,22 @@ def setup(device: str = "auto") -> int:
         dist.init_process_group("nccl" if use_cuda else "gloo", timeout=TIMEOUT)
     except Exception as exc:  # noqa: BLE001 - a rendezvous that fails, in one line
         raise GencorresError(f"cannot join the torchrun process group: {exc}")
+    # leave the group while the interpreter is whole: gloo's worker threads, left to the
+    # interpreter's teardown, abort the process now and then ("terminate called without an
+    # active exception", SIGABRT), and torchrun then fails a run that had finished
+    atexit.register(teardown)
     if not is_main():
         from gencorres import progress
 
         progress.QUIET = True  # one set of progress bars: rank 0's
     return world_size()
+
+
+def teardown():
+    """Leave the process group (a no-op without one); registered at exit by ``setup``."""
+    dist = _dist()
+    if dist:
+        dist.destroy_process_group()
 
 
 def barrier():
