@@ -65,9 +65,6 @@ def sald_target(V: np.ndarray, F: np.ndarray | None, N: np.ndarray | None,
     return V, F, N
 
 
-LEFT_OFF_WARN = 0.02  # the share of a cloud's points its Poisson mesh may leave off unsaid
-
-
 def left_off(name: str, P: np.ndarray, mesh: tuple) -> float:
     """The share of a cloud's points P (p, 3) (normalized frame) that its Poisson mesh
     (stage I's target) leaves off (models/meshing.points_left_off, stray points not
@@ -75,7 +72,7 @@ def left_off(name: str, P: np.ndarray, mesh: tuple) -> float:
     stage I then learns the shape without that part (a hand cut off at the wrist by
     normals signed the wrong way there). -> float."""
     from gencorres.geometry.points import inliers
-    from gencorres.models.meshing import points_left_off
+    from gencorres.models.meshing import LEFT_OFF_WARN, points_left_off
 
     share = points_left_off(mesh, P[inliers(P)])
     if share > LEFT_OFF_WARN:

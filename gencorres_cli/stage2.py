@@ -24,7 +24,9 @@ from gencorres.config import choice
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
+from gencorres.geometry.points import inliers
 from gencorres.io import estimate_normals, read_shape, write_map, write_ply
+from gencorres.models.meshing import LEFT_OFF_WARN, points_left_off
 from gencorres.registration.guided import TURN, is_turn
 from gencorres.run import Run
 from gencorres.training import Interrupted, stop_requested
@@ -437,11 +439,18 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     ``template_candidates`` inputs nearest the medoid (their meshes; a point cloud's is a
     Poisson mesh of its points, see :func:`points_template`); the one with the fewest
     handles and holes wins (:func:`handles_and_holes`), the nearest on a tie. A scan whose
-    arm merged with its torso would carry that merge into every fit. Where no candidate
-    is a clean closed surface (or the medoid is a point cloud) and the run has
+    arm merged with its torso would carry that merge into every fit. A cloud's Poisson
+    mesh that leaves more than meshing.LEFT_OFF_WARN of its points off (a hand or a limb
+    cut off where normals were signed the wrong way: 10 of hard12's 12 vertex clouds, all
+    of their 2k-point subsamples) ranks after every one that does not, whatever its
+    handles: a template without a hand gives every map a stump there. Where all of the
+    first candidates are such clouds, the search goes on through the next nearest inputs
+    (up to ``CLOUD_SEARCH`` x ``template_candidates`` in all) for one that is whole, and
+    else keeps the one that leaves the fewest points off, with a warning. Where no
+    candidate is a clean closed surface (or the medoid is a point cloud) and the run has
     augmentation meshes, the clean one nearest the medoid is the template instead.
     Written to stage2/template.npz, template.ply and template.json (its source, and
-    the candidates' handles and holes)."""
+    the candidates' handles and holes and, for clouds, the share left off)."""
     from gencorres.geometry.mesh import largest_component
     from gencorres.models.meshing import simplify
     from gencorres.stage1 import encode_points, load_model
@@ -460,33 +469,40 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         n_in = len(info["shapes"])
         k = medoid(mu[:n_in])  # among the inputs (augmentation shapes follow)
         dist = np.linalg.norm(mu - mu[k], axis=1)  # (S,)
-        order = np.argsort(dist[:n_in], kind="stable")[:max(1, cfg["template_candidates"])]
-        best = None
-        for i in order:
-            mesh, defects = _candidate(info["shapes"][i], model, mu[i], c, cfg,
-                                       norms[names[i]], dev)
-            tried.append({"name": info["shapes"][i]["name"], "handles_and_holes": defects,
-                          "latent_distance": float(dist[i])})
-            if mesh is not None and (best is None or sum(defects) < sum(best[2])):
-                best = (i, mesh, defects)
-            if mesh is not None and sum(defects) == 0:
-                break  # clean and closed: no farther candidate can beat it
+        first = max(1, cfg["template_candidates"])
+        order = np.argsort(dist[:n_in], kind="stable")
+        best, best_rank = None, None
+        for rank_i, i in enumerate(order[:CLOUD_SEARCH * first]):
+            entry = info["shapes"][i]
+            if rank_i >= first and not (best is not None and best[3] > LEFT_OFF_WARN):
+                break  # past the first candidates only while the best is a cut cloud
+            mesh, defects, left = _candidate(entry, model, mu[i], c, cfg, norms[names[i]],
+                                             dev)
+            tried.append({"name": entry["name"], "handles_and_holes": defects,
+                          "latent_distance": float(dist[i])}
+                         | ({} if entry.get("faces") else {"left_off": round(left, 4)}))
+            rank = template_rank(defects, left)
+            if mesh is not None and (best is None or rank < best_rank):
+                best, best_rank = (i, mesh, defects, left), rank
+            if mesh is not None and sum(defects) == 0 and left <= LEFT_OFF_WARN:
+                break  # clean, closed and whole: no farther candidate can beat it
         if best is None:
             raise GencorresError("no template: none of the inputs nearest the medoid has a "
                                  "surface (see stage1/report.json)")
         extra = info.get("augment", [])
         if extra and (sum(best[2]) > 0 or not info["shapes"][best[0]].get("faces")):
-            for j in n_in + np.argsort(dist[n_in:], kind="stable")[:len(order)]:
+            for j in n_in + np.argsort(dist[n_in:], kind="stable")[:first]:
                 entry = extra[j - n_in]
                 if not entry.get("faces"):
                     continue
-                mesh, defects = _candidate(entry, model, mu[j], c, cfg, norms[names[j]], dev)
+                mesh, defects, left = _candidate(entry, model, mu[j], c, cfg,
+                                                 norms[names[j]], dev)
                 tried.append({"name": entry["name"], "handles_and_holes": defects,
                               "latent_distance": float(dist[j]), "augment": True})
                 if mesh is not None and sum(defects) == 0:
-                    best = (j, mesh, defects)
+                    best = (j, mesh, defects, left)
                     break
-        i, (V, F), defects = best
+        i, (V, F), defects, left = best
         if i < n_in and not info["shapes"][i].get("faces") and \
                 len(F) < cfg["template_faces"] // 2:
             # a Poisson mesh at the depth sparse points support is coarser than the points
@@ -508,6 +524,12 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
             log.warning("template %s has %d handle(s) and %d hole(s): the nearest inputs "
                         "to the medoid are no clean closed surface (merged limbs?); fits "
                         "inherit them", source, *defects)
+        if left > LEFT_OFF_WARN:
+            log.warning("template %s: the Poisson surface of its points leaves %.0f %% of "
+                        "them off (a hand or a limb cut off), and so did every cloud tried "
+                        "(stage2/template.json); every map lacks that part. A template "
+                        "mesh (--template) or outward normals in the files (PLY nx ny nz) "
+                        "avoid this", source, 100 * left)
     # a scan's loose vertices (holes, debris) and small pieces have no place in a template:
     # an unconnected vertex makes the ARAP system singular
     n_v = len(V)
@@ -540,12 +562,23 @@ def template_from_file(run: Run, path):
     return norm.to_unit(shape.V), shape.F, norm
 
 
+CLOUD_SEARCH = 3  # see choose_template: how far past the first candidates a cut cloud sends it
+
+
+def template_rank(defects: tuple, left_off: float) -> tuple:
+    """The order of template candidates, lowest first: whole before cut (a cloud's Poisson
+    mesh leaving more than meshing.LEFT_OFF_WARN of its points off), then the fewest
+    handles and holes, then the smallest share left off."""
+    return (left_off > LEFT_OFF_WARN, sum(defects), round(float(left_off), 3))
+
+
 def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev):
-    """A template candidate's mesh (normalized frame) and its (handles, holes): a mesh's
+    """A template candidate's mesh (normalized frame), its (handles, holes) and the share
+    of its points it leaves off (models/meshing.points_left_off; 0 for a mesh): a mesh's
     own (a scan with holes: the watertight surface through it, meshing.closed_surface,
     unless ``template_holes = "keep"``), a point cloud's Poisson mesh
     (``template_from_points = "poisson"``) or the generator's surface at z on a fine grid.
-    -> ((V, F) or None, (g, b))."""
+    -> ((V, F) or None, (g, b), left_off)."""
     import torch
 
     from gencorres.geometry.mesh import handles_and_holes
@@ -559,16 +592,17 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
             closed = closed_surface(V, F)  # a template with holes gives every fit its holes
             if closed is not None:
                 V, F = closed
-        return (V, F), handles_and_holes(V, F)
+        return (V, F), handles_and_holes(V, F), 0.0
     how = choice("stage2", "template_from_points", cfg.get("template_from_points", "poisson"))
     mesh = extract_surface(decoder_as_numpy(model.decoder, torch.as_tensor(
         z, dtype=torch.float32, device=dev)), resolution=2 * c["grid"])
     if mesh is None:
-        return None, (0, 0)
+        return None, (0, 0), 1.0
+    P = norm.to_unit(shape.V)
     if how == "poisson":
         N = None if shape.N is None else norm.normals_to_unit(shape.N)
-        mesh = points_template(norm.to_unit(shape.V), N, *mesh)
-    return mesh, handles_and_holes(*mesh)
+        mesh = points_template(P, N, *mesh)
+    return mesh, handles_and_holes(*mesh), points_left_off(mesh, P[inliers(P)])
 
 
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):

@@ -299,6 +299,9 @@ def cloud_mesh(P: np.ndarray, N: np.ndarray | None = None, toward=None):
     return mesh
 
 
+LEFT_OFF_WARN = 0.02  # the share of a cloud's points its Poisson mesh may leave off unsaid
+
+
 def points_left_off(mesh: tuple, P: np.ndarray, spacings: float = 10.0) -> float:
     """The share of the points P (p, 3) that a mesh (V (v, 3), F) made from them leaves
     off: farther than ``spacings`` x their median spacing (distance to the nearest other

@@ -459,6 +459,61 @@ def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path)
     assert json.loads((run / "stage2" / "template.json").read_text())["source"] == medoid
 
 
+def test_a_cloud_whose_poisson_mesh_cuts_a_limb_off_is_no_template(trained, tmp_path,
+                                                                   monkeypatch, caplog):
+    """Point-cloud candidates (scripted ``_candidate``: the inputs' own meshes with the
+    share of points each leaves off and its handles): a cut one loses to a whole one with a
+    handle, even past the first candidates (the search goes on while the best is cut, up
+    to CLOUD_SEARCH x template_candidates, and stops at a whole clean one); where every one
+    is cut, the least cut is the template and a warning names it."""
+    import logging
+
+    from gencorres import stage2
+    from gencorres.run import Run
+
+    run = _copy_run(trained, tmp_path)
+    cfg = dict(config.resolve("quick")["stage2"], template_candidates=1)
+    info = json.loads((run / "inputs.json").read_text())
+    for e in info["shapes"]:
+        e.pop("faces", None)  # clouds, as far as the choice goes
+    (run / "inputs.json").write_text(json.dumps(info))
+    real = stage2._candidate
+
+    def scripted(left_of, handles_of):
+        def candidate(entry, *args):
+            mesh, _, _ = real(entry, *args)
+            return mesh, (handles_of.get(entry["name"], 0), 0), left_of[entry["name"]]
+        return candidate
+
+    def choose(left_of, handles_of, n):
+        monkeypatch.setattr(stage2, "_candidate", scripted(left_of, handles_of))
+        stage2.choose_template(Run(run), dict(cfg, template_candidates=n))
+        return json.loads((run / "stage2" / "template.json").read_text())
+
+    caplog.set_level(logging.WARNING, logger="gencorres")
+    names = [e["name"] for e in info["shapes"]]
+    # every candidate cut, the third nearest least: it is the template, and it is named
+    chosen = choose(dict.fromkeys(names, 0.25), {}, 4)
+    order = [c["name"] for c in chosen["candidates"]]  # nearest the medoid first
+    assert sorted(order) == sorted(names) and all("left_off" in c for c in chosen["candidates"])
+    caplog.clear()
+    chosen = choose(dict.fromkeys(names, 0.25) | {order[2]: 0.12}, {}, 4)
+    assert chosen["source"] == order[2] and len(chosen["candidates"]) == 4
+    assert any(order[2] in r.getMessage() and "12 %" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    # the nearest cut, the next less so, the third whole with a handle, the fourth whole
+    # and clean but past the search (3 x 1 candidates): the third
+    caplog.clear()
+    chosen = choose({order[0]: 0.30, order[1]: 0.10, order[2]: 0.0, order[3]: 0.0},
+                    {order[2]: 1}, 1)
+    assert chosen["source"] == order[2]
+    assert [c["name"] for c in chosen["candidates"]] == order[:3]
+    assert not any("leaves" in r.getMessage() for r in caplog.records)
+    # the nearest whole: the only candidate looked at
+    chosen = choose({order[0]: 0.0, order[1]: 0.30, order[2]: 0.0, order[3]: 0.0}, {}, 1)
+    assert chosen["source"] == order[0] and len(chosen["candidates"]) == 1
+
+
 def test_a_rigid_restart_must_win_by_the_margin():
     from gencorres.stage2 import pick
 
@@ -652,10 +707,10 @@ def test_a_scan_with_holes_as_template_candidate_is_closed(tmp_path):
     entry = {"source": str(path), "name": "holed"}
     norm = Normalization(np.zeros(3), 1.0)
     cfg = config.resolve("tiny")["stage2"]
-    mesh, defects = _candidate(entry, None, np.zeros(4), {}, cfg, norm, "cpu")
-    assert defects == (0, 0) and len(mesh[0]) != len(V)
-    _, defects = _candidate(entry, None, np.zeros(4), {}, {**cfg, "template_holes": "keep"},
-                            norm, "cpu")
+    mesh, defects, left = _candidate(entry, None, np.zeros(4), {}, cfg, norm, "cpu")
+    assert defects == (0, 0) and len(mesh[0]) != len(V) and left == 0.0
+    _, defects, _ = _candidate(entry, None, np.zeros(4), {},
+                               {**cfg, "template_holes": "keep"}, norm, "cpu")
     assert defects == (0, 2)
     with pytest.raises(Exception, match="template_holes = 'fill'"):
         _candidate(entry, None, np.zeros(4), {}, {**cfg, "template_holes": "fill"}, norm,
