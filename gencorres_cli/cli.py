@@ -157,7 +157,11 @@ def inspect(scans):
 
     SCANS are folders or files (.ply .obj .off .stl meshes; .ply .pcd .xyz .pts .npy point
     clouds). Exits with 1 if any file is unusable, naming each and the reason (with -q, only
-    those lines are printed)."""
+    those lines are printed). A usable file may carry a note of what the fit will make of
+    it: a mesh's handles and holes (merged limbs, scan holes: the fit copes, a template with
+    them would carry them into every fit), a point cloud's share of points that the surface
+    through them (screened Poisson, the normals estimated where the file has none) leaves
+    off (a hand or a limb cut off: stage I learns the body without it)."""
     from gencorres.io import file_size_str, scan_folder
 
     bad = 0
@@ -172,8 +176,9 @@ def inspect(scans):
                 bad += 1
             else:
                 faces = f"{len(shape.F)} f" if shape.F is not None else "-"
+                note = _inspect_note(shape) if not progress.QUIET else ""
                 echo(f"{path.name:<{width}}  {shape.kind:<6}  {len(shape.V):>6} v  "
-                     f"{faces:>8}  {file_size_str(path):>9}  ok")
+                     f"{faces:>8}  {file_size_str(path):>9}  ok{note}")
         for path in report.ignored:
             echo(f"{path.name:<{width}}  ignored: not a shape format")
         for where, reasons in report.problems.items():
@@ -182,6 +187,29 @@ def inspect(scans):
                 bad += 1
     if bad:
         raise GencorresError(f"{plural(bad, 'unusable file')}")
+
+
+def _inspect_note(shape) -> str:
+    """What `inspect` adds to a usable file's line: a mesh's handles and holes, a cloud's
+    share of points its Poisson surface leaves off (above models/meshing.LEFT_OFF_WARN);
+    "" where there is nothing to say."""
+    from gencorres.geometry.mesh import handles_and_holes
+    from gencorres.geometry.points import inliers
+    from gencorres.models.meshing import LEFT_OFF_WARN, cloud_mesh, points_left_off
+
+    if shape.F is not None:
+        g, b = handles_and_holes(shape.V, shape.F)
+        return f" ({plural(g, 'handle')}, {plural(b, 'hole')})" if g or b else ""
+    if len(shape.V) < 100:
+        return ""
+    mesh = cloud_mesh(shape.V, shape.N)
+    left = 1.0 if mesh is None else points_left_off(mesh, shape.V[inliers(shape.V)])
+    if left <= LEFT_OFF_WARN:
+        return ""
+    how = "its normals" if shape.N is not None else "normals estimated"
+    return (f" (its Poisson surface, {how}, leaves {100 * left:.0f} % of the points off: a "
+            "hand or a limb cut off, which stage I then learns the body without; outward "
+            "normals in the file, PLY nx ny nz, or denser points avoid this)")
 
 
 # ----------------------------------------------------------------------------- synth

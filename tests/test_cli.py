@@ -52,6 +52,30 @@ def test_inspect_good_folder_exits_0(tmp_path):
     assert "points" in r.stdout and "mesh" in r.stdout
 
 
+def test_inspect_notes_what_the_fit_will_make_of_a_usable_file(tmp_path):
+    """A mesh with a hole says so; a cloud of two bodies apart (its Poisson surface keeps
+    the larger: the other's points are left off, as a cut-off limb's are) gets the share
+    left off; a clean mesh and a whole cloud are plain "ok"."""
+    V, F = sphere(1.0, 30)
+    write_off(tmp_path / "whole.off", V, F)
+    c = V[F].mean(1)
+    write_off(tmp_path / "holed.off", V, F[c[:, 2] < 0.9])
+    np.save(tmp_path / "cloud.npy", V)
+    small = sphere(0.5, 15)[0] + np.array([4.0, 0.0, 0.0])
+    np.save(tmp_path / "apart.npy", np.vstack([V, small]))
+    r = run("inspect", str(tmp_path))
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = {ln.split()[0]: ln for ln in r.stdout.splitlines()}
+    assert lines["whole.off"].endswith("ok") and lines["cloud.npy"].endswith("ok")
+    assert lines["holed.off"].endswith("ok (0 handles, 1 hole)")
+    import re
+
+    share = 100 * len(small) / (len(V) + len(small))  # 19.5 %
+    found = re.search(r"leaves (\d+) % of the points off", lines["apart.npy"])
+    assert found and abs(int(found.group(1)) - share) <= 2, lines["apart.npy"]
+    assert run("-q", "inspect", str(tmp_path)).stdout == ""
+
+
 def test_failures_are_one_line_unless_debug(tmp_path):
     (tmp_path / "notarun").mkdir()
     r = run("eval", str(tmp_path / "notarun"), "--gt", str(tmp_path))
