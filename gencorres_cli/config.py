@@ -93,6 +93,14 @@ _STAGE2 = {
     # inputs nearest the medoid of the codes that may be the template: the one with the
     # fewest handles and holes wins (merged limbs carry into every fit), the nearest on a tie
     "template_candidates": 4,
+    # true: a point cloud whose Poisson mesh leaves more than 2 % of its points off (a hand
+    # or a limb cut off) ranks after every whole candidate, and where the first candidates
+    # are all cut the search goes on through up to 3x as many (stage2.template_rank). Off:
+    # on hard12's 2k-point clouds (every candidate cut) it took a template far from the
+    # medoid, 19 % cut instead of 41 %, and all pairs went from 5.77 to 12.47 x100; on their
+    # 5k clouds it would take a whole one (anny_009) for the medoid's (9.5 % cut), not
+    # measured (docs/benchmarks.md, "Cloud templates cut at a wrist")
+    "template_whole": False,
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     # a failed fit is refitted from this many passed shapes (the last hop of its shortest
     # path in that graph, then its nearest passed codes; a shape that its neighbour refit

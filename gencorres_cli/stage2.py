@@ -440,13 +440,15 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     Poisson mesh of its points, see :func:`points_template`); the one with the fewest
     handles and holes wins (:func:`handles_and_holes`), the nearest on a tie. A scan whose
     arm merged with its torso would carry that merge into every fit. A cloud's Poisson
-    mesh that leaves more than meshing.LEFT_OFF_WARN of its points off (a hand or a limb
-    cut off where normals were signed the wrong way: 10 of hard12's 12 vertex clouds, all
-    of their 2k-point subsamples) ranks after every one that does not, whatever its
-    handles: a template without a hand gives every map a stump there. Where all of the
-    first candidates are such clouds, the search goes on through the next nearest inputs
-    (up to ``CLOUD_SEARCH`` x ``template_candidates`` in all) for one that is whole, and
-    else keeps the one that leaves the fewest points off, with a warning. Where no
+    mesh may leave part of its points off (a hand or a limb cut off where normals were
+    signed the wrong way: 10 of hard12's 12 vertex clouds, all of their 2k-point
+    subsamples), and a template without a hand gives every map a stump there: each cloud
+    candidate's share is recorded, and a warning names a template that leaves more than
+    meshing.LEFT_OFF_WARN off. With ``template_whole`` (off by default: measured worse on
+    2k clouds, see config.py) such a cloud ranks after every whole candidate
+    (:func:`template_rank`), and where all of the first candidates are cut the search goes
+    on through the next nearest inputs (up to ``CLOUD_SEARCH`` x ``template_candidates``
+    in all) for a whole one, else keeps the least cut. Where no
     candidate is a clean closed surface (or the medoid is a point cloud) and the run has
     augmentation meshes, the clean one nearest the medoid is the template instead.
     Written to stage2/template.npz, template.ply and template.json (its source, and
@@ -470,9 +472,10 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         k = medoid(mu[:n_in])  # among the inputs (augmentation shapes follow)
         dist = np.linalg.norm(mu - mu[k], axis=1)  # (S,)
         first = max(1, cfg["template_candidates"])
+        whole = bool(cfg.get("template_whole", False))
         order = np.argsort(dist[:n_in], kind="stable")
         best, best_rank = None, None
-        for rank_i, i in enumerate(order[:CLOUD_SEARCH * first]):
+        for rank_i, i in enumerate(order[:CLOUD_SEARCH * first if whole else first]):
             entry = info["shapes"][i]
             if rank_i >= first and not (best is not None and best[3] > LEFT_OFF_WARN):
                 break  # past the first candidates only while the best is a cut cloud
@@ -481,11 +484,12 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
             tried.append({"name": entry["name"], "handles_and_holes": defects,
                           "latent_distance": float(dist[i])}
                          | ({} if entry.get("faces") else {"left_off": round(left, 4)}))
-            rank = template_rank(defects, left)
+            rank = template_rank(defects, left) if whole else (sum(defects),)
             if mesh is not None and (best is None or rank < best_rank):
                 best, best_rank = (i, mesh, defects, left), rank
-            if mesh is not None and sum(defects) == 0 and left <= LEFT_OFF_WARN:
-                break  # clean, closed and whole: no farther candidate can beat it
+            if mesh is not None and sum(defects) == 0 and (left <= LEFT_OFF_WARN
+                                                           or not whole):
+                break  # clean and closed (and whole): no farther candidate can beat it
         if best is None:
             raise GencorresError("no template: none of the inputs nearest the medoid has a "
                                  "surface (see stage1/report.json)")
@@ -526,9 +530,9 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
                         "inherit them", source, *defects)
         if left > LEFT_OFF_WARN:
             log.warning("template %s: the Poisson surface of its points leaves %.0f %% of "
-                        "them off (a hand or a limb cut off), and so did every cloud tried "
-                        "(stage2/template.json); every map lacks that part. A template "
-                        "mesh (--template) or outward normals in the files (PLY nx ny nz) "
+                        "them off (a hand or a limb cut off); every map lacks that part "
+                        "(stage2/template.json: each candidate's share). A template mesh "
+                        "(--template) or outward normals in the files (PLY nx ny nz) "
                         "avoid this", source, 100 * left)
     # a scan's loose vertices (holes, debris) and small pieces have no place in a template:
     # an unconnected vertex makes the ARAP system singular

@@ -462,17 +462,19 @@ def test_the_template_is_the_cleanest_surface_near_the_medoid(trained, tmp_path)
 def test_a_cloud_whose_poisson_mesh_cuts_a_limb_off_is_no_template(trained, tmp_path,
                                                                    monkeypatch, caplog):
     """Point-cloud candidates (scripted ``_candidate``: the inputs' own meshes with the
-    share of points each leaves off and its handles): a cut one loses to a whole one with a
-    handle, even past the first candidates (the search goes on while the best is cut, up
-    to CLOUD_SEARCH x template_candidates, and stops at a whole clean one); where every one
-    is cut, the least cut is the template and a warning names it."""
+    share of points each leaves off and its handles). By default the nearest without
+    handles is the template, cut or not, and a warning names a cut one. With
+    ``template_whole``, a cut one loses to a whole one with a handle, even past the first
+    candidates (the search goes on while the best is cut, up to CLOUD_SEARCH x
+    template_candidates, and stops at a whole clean one); where every one is cut, the
+    least cut is the template, named."""
     import logging
 
     from gencorres import stage2
     from gencorres.run import Run
 
     run = _copy_run(trained, tmp_path)
-    cfg = dict(config.resolve("quick")["stage2"], template_candidates=1)
+    cfg = dict(config.resolve("quick")["stage2"], template_candidates=1, template_whole=True)
     info = json.loads((run / "inputs.json").read_text())
     for e in info["shapes"]:
         e.pop("faces", None)  # clouds, as far as the choice goes
@@ -512,6 +514,14 @@ def test_a_cloud_whose_poisson_mesh_cuts_a_limb_off_is_no_template(trained, tmp_
     # the nearest whole: the only candidate looked at
     chosen = choose({order[0]: 0.0, order[1]: 0.30, order[2]: 0.0, order[3]: 0.0}, {}, 1)
     assert chosen["source"] == order[0] and len(chosen["candidates"]) == 1
+    # the default: handles and holes alone decide, the nearest clean one is kept though cut
+    cfg["template_whole"] = False
+    caplog.clear()
+    chosen = choose({order[0]: 0.30, order[1]: 0.0, order[2]: 0.0, order[3]: 0.0}, {}, 4)
+    assert chosen["source"] == order[0] and len(chosen["candidates"]) == 1
+    assert chosen["candidates"][0]["left_off"] == 0.3
+    assert any(order[0] in r.getMessage() and "30 %" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
 
 
 def test_a_rigid_restart_must_win_by_the_margin():
