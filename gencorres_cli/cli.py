@@ -194,7 +194,6 @@ def _inspect_note(shape) -> str:
     share of points its Poisson surface leaves off (above models/meshing.LEFT_OFF_WARN);
     "" where there is nothing to say."""
     from gencorres.geometry.mesh import handles_and_holes
-    from gencorres.geometry.points import inliers
     from gencorres.models.meshing import LEFT_OFF_WARN, cloud_mesh, points_left_off
 
     if shape.F is not None:
@@ -203,7 +202,7 @@ def _inspect_note(shape) -> str:
     if len(shape.V) < 100:
         return ""
     mesh = cloud_mesh(shape.V, shape.N)
-    left = 1.0 if mesh is None else points_left_off(mesh, shape.V[inliers(shape.V)])
+    left = 1.0 if mesh is None else points_left_off(mesh, shape.V)
     if left <= LEFT_OFF_WARN:
         return ""
     how = "its normals" if shape.N is not None else "normals estimated"

@@ -71,10 +71,9 @@ def left_off(name: str, P: np.ndarray, mesh: tuple) -> float:
     counted), with a warning naming the shape where that is more than ``LEFT_OFF_WARN``:
     stage I then learns the shape without that part (a hand cut off at the wrist by
     normals signed the wrong way there). -> float."""
-    from gencorres.geometry.points import inliers
     from gencorres.models.meshing import LEFT_OFF_WARN, points_left_off
 
-    share = points_left_off(mesh, P[inliers(P)])
+    share = points_left_off(mesh, P)
     if share > LEFT_OFF_WARN:
         log.warning("%s: the Poisson surface of its points leaves %.0f %% of them off (a "
                     "part cut off where it joins the body, such as a hand at the wrist, by "

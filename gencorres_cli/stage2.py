@@ -24,7 +24,6 @@ from gencorres.config import choice
 from gencorres.errors import GencorresError
 from gencorres.fsutil import write_json, write_npz
 from gencorres.geometry.mesh import mean_edge_length, surface_area, vertex_normals
-from gencorres.geometry.points import inliers
 from gencorres.io import estimate_normals, read_shape, write_map, write_ply
 from gencorres.models.meshing import LEFT_OFF_WARN, points_left_off
 from gencorres.registration.guided import TURN, is_turn
@@ -606,7 +605,7 @@ def _candidate(entry: dict, model, z: np.ndarray, c: dict, cfg: dict, norm, dev)
     if how == "poisson":
         N = None if shape.N is None else norm.normals_to_unit(shape.N)
         mesh = points_template(P, N, *mesh)
-    return mesh, handles_and_holes(*mesh), points_left_off(mesh, P[inliers(P)])
+    return mesh, handles_and_holes(*mesh), points_left_off(mesh, P)
 
 
 def points_template(P: np.ndarray, N: np.ndarray | None, VD: np.ndarray, FD: np.ndarray):

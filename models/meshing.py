@@ -305,13 +305,15 @@ LEFT_OFF_WARN = 0.02  # the share of a cloud's points its Poisson mesh may leave
 def points_left_off(mesh: tuple, P: np.ndarray, spacings: float = 10.0) -> float:
     """The share of the points P (p, 3) that a mesh (V (v, 3), F) made from them leaves
     off: farther than ``spacings`` x their median spacing (distance to the nearest other
-    point) from its every vertex. Poisson keeps its largest piece, and a few normals
+    point) from its every vertex, stray points (:func:`inliers`: no surface should reach
+    them) not counted. Poisson keeps its largest piece, and a few normals
     signed the wrong way where a part joins the body cut that part off as a piece of its
     own (on 10 of hard12's 12 vertex clouds a hand at the wrist, 9-12 % of the points, or
     both arms, 28 %; docs/benchmarks.md, "Point clouds: a Poisson mesh that keeps the
     hand"). -> float in [0, 1]."""
     from gencorres.geometry.nearest import Nearest
 
+    P = P[inliers(P)]
     return float((Nearest(mesh[0])(P)[1] > spacings * median_spacing(P)).mean())
 
 
