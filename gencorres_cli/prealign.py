@@ -285,12 +285,13 @@ def facing_for(run, info: dict, shape, B, R: np.ndarray, t: np.ndarray, A, A_coa
         Y = frames[s.name].to_unit(V) @ C * g  # (n, 3) the reference's frame
         on_ref.append(align.coarse(align.Light(Y, F, np.zeros(3), 1.0)))
     H = align.half_turn(align.facing_axis(how.get("up_axis"), A))
-    ratio, margin = align.turn_ratio(on_ref, B, R, t, H), align.FACING_MARGIN
-    if ratio < 1.0 / margin:
+    ratio = align.turn_ratio(on_ref, B, R, t, H)
+    taken, near = align.facing_verdict(ratio)
+    if taken:
         log.info("%s turned round: its judges fitted it better facing the other way "
                  "(ratio %.3f, %d judges)", shape.path, ratio, len(on_ref))
         R, t = H @ R, H @ t
-    elif ratio < margin:  # too close to tell
+    if near:
         log.warning("%s fits its judges almost as well facing the other way (ratio %.3f); "
                     "if its maps look turned round, look at it with `gencorres show`",
                     shape.path, ratio)

@@ -575,9 +575,14 @@ def upright(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.
             progress(1)
 
 
-# the facing test turns a placement where its judges' mean ratio turned / placed is below
-# 1 / FACING_MARGIN, and names it within FACING_MARGIN of 1 either way (``facing``)
-FACING_MARGIN = 1.05
+FACING_MARGIN = 1.05  # the facing test's margin (``facing_verdict``)
+
+
+def facing_verdict(ratio: float, margin: float = FACING_MARGIN) -> tuple[bool, bool]:
+    """The facing test's rule on a judges' mean ratio turned / placed: (turn it: below
+    1 / ``margin``; too close to tell, kept and named: within ``margin`` of 1 either way).
+    The same for the fit's inputs (``facing``) and for a new file (prealign.facing_for)."""
+    return ratio < 1.0 / margin, 1.0 / margin <= ratio < margin
 
 
 def facing_axis(u: np.ndarray | None, A: Light) -> np.ndarray:
@@ -647,10 +652,9 @@ def facing(light: list, R: list, t: list, placed: dict, A_coarse: tuple, u: np.n
         B = light[i]
         judged_by = [A_coarse, *(on_ref[j] for j in cleared if j != i)]
         ratio = turn_ratio(judged_by, B, R[i], t[i], H)
-        taken = ratio < 1.0 / margin
+        taken, near = facing_verdict(ratio, margin)
         if taken:
             R[i], t[i] = H @ R[i], H @ t[i]
-        near = 1.0 / margin <= ratio < margin  # too close to tell: kept, and named
         placed[i]["facing"] = {"ratio": round(ratio, 4), "judges": len(judged_by),
                                "taken": bool(taken), "near": bool(near)}
         if i in trusted:  # cleared: a judge of the ones after it, as it now stands
