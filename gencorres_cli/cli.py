@@ -808,6 +808,22 @@ def _continue_hint(args: list[str]) -> str:
     return "gencorres " + shlex.join(again)
 
 
+def _exit(code: int):
+    """End the process with ``code``. A rank of a torchrun group leaves the group and ends
+    at once (``os._exit``, output flushed first): left to the interpreter's teardown, a
+    rank's C++ threads (gloo's) were destroyed still running now and then, the rank aborted
+    after its work was done ("terminate called without an active exception", SIGABRT) and
+    torchrun failed a finished run."""
+    from gencorres import distributed
+
+    if distributed.world_size() > 1:
+        distributed.teardown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv=None):
     from gencorres.training import Interrupted
 
@@ -816,26 +832,26 @@ def main(argv=None):
     try:
         rc = cli.main(args=args, prog_name="gencorres", standalone_mode=False)
     except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
+        _exit(exc.exit_code)
     except click.ClickException as exc:  # usage errors: exit 2
         exc.show()
-        sys.exit(exc.exit_code)
+        _exit(exc.exit_code)
     except (Interrupted, click.Abort, KeyboardInterrupt) as exc:
         what = str(exc) if isinstance(exc, Interrupted) else "interrupted"
         click.echo(f"gencorres: {what}", err=True)
         hint = _continue_hint(args)
         if hint:
             click.echo(f"gencorres: to continue: {hint}", err=True)
-        sys.exit(130)
+        _exit(130)
     except GencorresError as exc:
         if debug:
             traceback.print_exc()
         click.echo(f"gencorres: error: {exc}", err=True)
-        sys.exit(1)
+        _exit(1)
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into a message
         if debug:
             traceback.print_exc()
         click.echo(f"gencorres: error: {type(exc).__name__}: {exc} "
                    "(run with --debug for the traceback)", err=True)
-        sys.exit(1)
-    sys.exit(rc if isinstance(rc, int) else 0)
+        _exit(1)
+    _exit(rc if isinstance(rc, int) else 0)

@@ -68,7 +68,9 @@ def setup(device: str = "auto") -> int:
         raise GencorresError(f"cannot join the torchrun process group: {exc}")
     # leave the group while the interpreter is whole: gloo's worker threads, left to the
     # interpreter's teardown, abort the process now and then ("terminate called without an
-    # active exception", SIGABRT), and torchrun then fails a run that had finished
+    # active exception", SIGABRT), and torchrun then fails a run that had finished. That
+    # alone did not stop it (CI, twice in 268 tests): the command line also ends each rank
+    # at once after leaving the group (cli._exit); this is for callers of the Python API
     atexit.register(teardown)
     if not is_main():
         from gencorres import progress

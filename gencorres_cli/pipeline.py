@@ -22,6 +22,7 @@ import json
 import logging
 import shutil
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,6 +147,7 @@ class Refiner:
     def __init__(self, cfg_maps: dict):
         from gencorres.registration import spectral
 
+        self.cfg = dict(cfg_maps)  # what a saved refinement is matched against (REFINED)
         mode = choice("maps", "refine", cfg_maps.get("refine", "zoomout"))
         try:
             starts = [int(k) for k in str(cfg_maps["k_init"]).split(",")]
@@ -503,6 +505,30 @@ def refine_csv(done: list[dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def _plain(o):
+    """A numpy scalar as the Python value it holds (JSON)."""
+    return o.item() if hasattr(o, "item") else str(o)
+
+
+REFINED = "refined.npz"  # RUN/check/REFINED: the check's refined maps (``PairMaps.save``)
+
+
+def refined_key(run: Run, cfg_maps: dict) -> str:
+    """What a pair's refined map depends on, hashed: the published outputs
+    (``Run.outputs_digest``), the inputs' record (files and frames), the [maps] section
+    and the failed fits (a map from scratch is tried for their pairs)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    inputs = run.path / "inputs.json"
+    for part in (run.outputs_digest() or "", inputs.read_text() if inputs.is_file() else "",
+                 json.dumps(cfg_maps, sort_keys=True, default=str),
+                 ",".join(sorted(run.failed()))):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
 class PairMaps:
     """Maps between run shapes, refined pair by pair and voted on (``pair_maps``), with what
     they share made once: each shape's generated mesh, each source located once, each
@@ -515,6 +541,43 @@ class PairMaps:
         self.failed = set(run.failed())
         self.cache, self.where, self.near, self.snap = {}, {}, {}, {}
         self.maps, self.infos, self.raw = {}, {}, {}  # refined (no vote), per (Y, X)
+        self.known: dict = {}  # (Y, X) -> (refined map, info) read by ``reuse``
+        self.reused = 0  # pairs taken from ``known`` instead of refined
+
+    def reuse(self, path: Path) -> int:
+        """Take the refined maps that ``save`` wrote to ``path`` for the same outputs and
+        [maps] section (``refined_key``) instead of refining those pairs again: the check
+        after a fit refines a few maps per shape, and `eval` asks for the same ones first
+        (each pair's refinement is deterministic: the bases start from a seeded vector).
+        A file made for other outputs or settings, or unreadable, is left alone.
+        -> how many pairs it holds for this run."""
+        if not self.refiner.on or not path.is_file():
+            return 0
+        try:
+            with np.load(path) as z:
+                if str(z["key"]) != refined_key(self.run, self.refiner.cfg):
+                    return 0
+                pairs, infos = json.loads(str(z["pairs"])), json.loads(str(z["infos"]))
+                self.known = {(Y, X): (z[f"m{i}"].astype(np.int64), info)
+                              for i, ((Y, X), info) in enumerate(zip(pairs, infos, strict=True))}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            log.warning("%s: not read (%s); the maps are refined again", path, exc)
+            self.known = {}
+        return len(self.known)
+
+    def save(self, path: Path):
+        """The refined maps made so far (before any vote) to ``path`` (npz, replaced at
+        once), for ``reuse``."""
+        pairs = list(self.maps)
+        arrays = {f"m{i}": self.maps[p].astype(np.int32) for i, p in enumerate(pairs)}
+        infos = [{k: v for k, v in self.infos[p].items() if k not in ("source", "target")}
+                 for p in pairs]
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, key=np.array(refined_key(self.run, self.refiner.cfg)),
+                                    pairs=np.array(json.dumps(pairs)),
+                                    infos=np.array(json.dumps(infos, default=_plain)),
+                                    **arrays)
 
     def refine(self, pairs: list):
         """The generator's map of each (Y, X) of ``pairs`` not made yet, and its refinement."""
@@ -535,9 +598,13 @@ class PairMaps:
                     # a map never points at a loose vertex of X (no surface there)
                     snap[X] = surface_vertex(cache[X][0], cache[X][3])
                 self.raw[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
-                T, info = self.refiner(Y, cache[Y], X, cache[X], self.raw[(Y, X)],
-                                       doubt=Y in self.failed or X in self.failed)
-                self.maps[(Y, X)] = snap[X][T]
+                if (Y, X) in self.known:  # refined before, for the same outputs (``reuse``)
+                    self.maps[(Y, X)], info = self.known.pop((Y, X))
+                    self.reused += 1
+                else:
+                    T, info = self.refiner(Y, cache[Y], X, cache[X], self.raw[(Y, X)],
+                                           doubt=Y in self.failed or X in self.failed)
+                    self.maps[(Y, X)] = snap[X][T]
                 self.infos[(Y, X)] = {"source": Y, "target": X, **info}
                 bar.update(1)
                 if self.stoppable and stop_requested():
@@ -618,6 +685,8 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     generator's own map (n_Y,), before any refinement})."""
     pairs = list(dict.fromkeys(pairs))
     made = PairMaps(run, refiner)
+    if made.reuse(run.path / "check" / REFINED):
+        log.info("%s: the check's refined maps reused where it made them", run.path)
     made.refine(pairs)
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
     raw, cache = dict(made.raw), made.cache
@@ -686,6 +755,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
         made.refine(pairs)
         _, infos = made.vote(again=False)
         median, named = verdicts(infos.values())
+    made.save(run.path / "check" / REFINED)  # `eval` takes these (``reuse``)
     return {**base, "pairs": len(pairs), "disagreement": median,
             "disagreeing": {n: median[n] for n in named}, "failed": sorted(failed),
             "unchecked": sorted(set(names) - set(median) - set(failed)),

@@ -95,8 +95,9 @@ def test_fit_with_augmentation(synth_set, tmp_path):
         shutil.copy(p, extra / p.name)
     write_off(extra / "anny_000.off", *(lambda s: (s.V, s.F))(read_shape(offs[5])))
     out = tmp_path / "run"
-    cfg = tmp_path / "fast.toml"  # stage II's extra hypotheses are tested elsewhere
-    cfg.write_text('[stage2]\nhypotheses = "off"\n')
+    # stage II's extra hypotheses and the check of the maps are tested elsewhere
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text('[stage2]\nhypotheses = "off"\n\n[maps]\ncheck_hubs = 0\n')
     args = ["fit", str(scans), "--out", str(out), "--profile", "tiny", "--workers", "1",
             "--config", str(cfg), "--augment", "1", "--augment-from", str(extra)]
     res = CliRunner().invoke(cli, args + ["--implicit-only"])  # stage III has its own tests

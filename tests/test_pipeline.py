@@ -3,6 +3,7 @@ match between run shapes and between new files, eval against the ground truth, a
 maps beating the rigid baseline on the same pairs."""
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -11,6 +12,10 @@ from click.testing import CliRunner
 
 from gencorres.cli import cli
 from gencorres.io import read_map, read_shape, write_off
+
+# one process builds the fitted run (`-n 2 --dist loadgroup`, setup.cfg): the module's
+# tests share it, and a second process would fit it again (3 minutes)
+pytestmark = pytest.mark.xdist_group("fitted")
 
 
 def invoke(*args):
@@ -45,8 +50,11 @@ def test_fit_writes_the_outputs_and_skips_what_is_done(fitted, synth_set):
     if "seconds" in align:  # the summary's time line and total count the alignment too
         assert report["alignment"]["seconds"] == align["seconds"]
         total = (align["seconds"] + sum(report["seconds"].values())) / 60
-        assert (f"time: alignment {align['seconds'] / 60:.1f} min" in res.output
-                and f"total {total:.1f} min" in res.output), res.output
+        assert f"time: alignment {align['seconds'] / 60:.1f} min" in res.output, res.output
+        # the total as printed (to 0.1 min; a sum of tenths of seconds can fall on a
+        # rounding boundary, 159.0 s = 2.65 min, where the order of the additions decides)
+        printed = re.search(r"; total ([0-9.]+) min", res.output)
+        assert printed and abs(float(printed[1]) - total) <= 0.05 + 1e-9, res.output
     assert res.output.count("done before, skipped") == 4  # three stages and the check
     assert (fitted / "stage3" / "generator.pt").stat().st_mtime_ns == before
 
@@ -599,6 +607,7 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     names = [n for n in run.names() if n not in run.failed()][:4]
     pairs = list(itertools.combinations(names, 2))  # 6 pairs, two paths each
     made = pipeline.PairMaps(run, pipeline.Refiner(dict(config.for_run(run)["maps"])))
+    made.reuse(run.path / "check" / pipeline.REFINED)  # the fit's check refined them
     made.refine(pairs)
     votes = {}
     for mode in ("off", "points", "all"):
@@ -640,3 +649,38 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     made.refiner.sync_votes = "distortion"
     weighted = made.vote()[0]
     assert all(np.array_equal(weighted[p], off[p]) for p in pairs)
+
+
+def test_eval_takes_the_maps_the_check_refined_and_they_are_the_ones_it_would_make(
+        fitted, synth_set, tmp_path):
+    """The check after a fit saves its refined maps (RUN/check/refined.npz) and `eval`
+    takes them instead of refining those pairs again: the same maps and the same record of
+    what was done as a refinement made afresh; for other [maps] settings, or once the
+    outputs are published again, none is taken."""
+    from gencorres import config, pipeline
+    from gencorres.run import Run
+
+    run = Run(shutil.copytree(fitted, tmp_path / "run"))
+    saved = run.path / "check" / pipeline.REFINED
+    cfg = dict(config.for_run(run)["maps"])
+    made = pipeline.PairMaps(run, pipeline.Refiner(cfg))
+    assert made.reuse(saved) == json.loads((saved.parent / "report.json").read_text())["pairs"]
+    pairs = sorted(made.known)[:2]
+    made.refine(pairs)
+    fresh = pipeline.PairMaps(run, pipeline.Refiner(cfg))
+    fresh.refine(pairs)
+    assert made.reused == 2 and fresh.reused == 0
+    for p in pairs:
+        assert np.array_equal(made.maps[p], fresh.maps[p]), p
+    assert (pipeline.refine_csv([made.infos[p] for p in pairs])
+            == pipeline.refine_csv([fresh.infos[p] for p in pairs]))
+    # another basis size, or --refine none: nothing taken
+    assert pipeline.PairMaps(run, pipeline.Refiner({**cfg, "k_final": 30})).reuse(saved) == 0
+    assert pipeline.PairMaps(run, pipeline.Refiner({**cfg, "refine": "none"})).reuse(saved) == 0
+    # a map file published again (another inode, same bytes would hash alike: new bytes)
+    m = run.path / "maps" / f"{run.names()[0]}.txt"
+    m.write_text(m.read_text() + "\n")
+    assert pipeline.PairMaps(run, pipeline.Refiner(cfg)).reuse(saved) == 0
+    # an unreadable file is refined again, with a warning, not an error
+    saved.write_bytes(b"not an npz")
+    assert pipeline.PairMaps(run, pipeline.Refiner(cfg)).reuse(saved) == 0
