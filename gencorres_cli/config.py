@@ -95,12 +95,14 @@ _STAGE2 = {
     "template_candidates": 4,
     # true: a point cloud whose Poisson mesh leaves more than 2 % of its points off (a hand
     # or a limb cut off) ranks after every whole candidate, and where the first candidates
-    # are all cut the search goes on through up to 3x as many (stage2.template_rank). Off:
-    # on hard12's 2k-point clouds (every candidate cut) it took a template far from the
-    # medoid, 19 % cut instead of 41 %, and all pairs went from 5.77 to 12.47 x100; on their
-    # 5k clouds it would take a whole one (anny_009) for the medoid's (9.5 % cut), not
-    # measured (docs/benchmarks.md, "Cloud templates cut at a wrist")
-    "template_whole": False,
+    # are all cut the search goes on through up to 3x as many for a whole one
+    # (stage2.template_rank); none whole: the choice of false. On hard12's 5k clouds (the
+    # medoid's mesh 9.5 % cut, a whole one 5th nearest) all pairs x100 4.56 -> 4.12 final,
+    # 10.72 -> 7.16 the generator's, 10 of 12 bodies better, on the same stage I; on their
+    # 2k clouds (all cut) taking the least cut one far from the medoid went 5.77 -> 12.47,
+    # hence the fallback (docs/benchmarks.md, "Cloud templates cut at a wrist", "A whole
+    # cloud as the template")
+    "template_whole": True,
     "knn": 25,  # neighbours in the fallback graph (the paper: 25 for humans)
     # a failed fit is refitted from this many passed shapes (the last hop of its shortest
     # path in that graph, then its nearest passed codes; a shape that its neighbour refit

@@ -685,9 +685,11 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     generator's own map (n_Y,), before any refinement})."""
     pairs = list(dict.fromkeys(pairs))
     made = PairMaps(run, refiner)
-    if made.reuse(run.path / "check" / REFINED):
-        log.info("%s: the check's refined maps reused where it made them", run.path)
+    made.reuse(run.path / "check" / REFINED)
     made.refine(pairs)
+    if made.reused:
+        log.info("%d of the %d pairs' refinements taken from the check (%s)", made.reused,
+                 len(pairs), run.path / "check" / REFINED)
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
     raw, cache = dict(made.raw), made.cache
     partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}

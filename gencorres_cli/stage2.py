@@ -443,11 +443,12 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
     signed the wrong way: 10 of hard12's 12 vertex clouds, all of their 2k-point
     subsamples), and a template without a hand gives every map a stump there: each cloud
     candidate's share is recorded, and a warning names a template that leaves more than
-    meshing.LEFT_OFF_WARN off. With ``template_whole`` (off by default: measured worse on
-    2k clouds, see config.py) such a cloud ranks after every whole candidate
+    meshing.LEFT_OFF_WARN off. With ``template_whole`` (the default; see config.py for
+    the measurements) such a cloud ranks after every whole candidate
     (:func:`template_rank`), and where all of the first candidates are cut the search goes
     on through the next nearest inputs (up to ``CLOUD_SEARCH`` x ``template_candidates``
-    in all) for a whole one, else keeps the least cut. Where no
+    in all) for a whole one; where none is whole, the choice is the one without
+    ``template_whole`` (a less cut cloud far from the medoid measured worse). Where no
     candidate is a clean closed surface (or the medoid is a point cloud) and the run has
     augmentation meshes, the clean one nearest the medoid is the template instead.
     Written to stage2/template.npz, template.ply and template.json (its source, and
@@ -471,9 +472,10 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
         k = medoid(mu[:n_in])  # among the inputs (augmentation shapes follow)
         dist = np.linalg.norm(mu - mu[k], axis=1)  # (S,)
         first = max(1, cfg["template_candidates"])
-        whole = bool(cfg.get("template_whole", False))
+        whole = bool(cfg.get("template_whole", True))
         order = np.argsort(dist[:n_in], kind="stable")
         best, best_rank = None, None
+        nearest_clean = None  # the choice without template_whole: fewest defects, nearest
         for rank_i, i in enumerate(order[:CLOUD_SEARCH * first if whole else first]):
             entry = info["shapes"][i]
             if rank_i >= first and not (best is not None and best[3] > LEFT_OFF_WARN):
@@ -486,12 +488,20 @@ def choose_template(run: Run, cfg: dict, template_file=None, device: str = "auto
             rank = template_rank(defects, left) if whole else (sum(defects),)
             if mesh is not None and (best is None or rank < best_rank):
                 best, best_rank = (i, mesh, defects, left), rank
+            if mesh is not None and rank_i < first and (
+                    nearest_clean is None or sum(defects) < sum(nearest_clean[2])):
+                nearest_clean = (i, mesh, defects, left)
             if mesh is not None and sum(defects) == 0 and (left <= LEFT_OFF_WARN
                                                            or not whole):
                 break  # clean and closed (and whole): no farther candidate can beat it
         if best is None:
             raise GencorresError("no template: none of the inputs nearest the medoid has a "
                                  "surface (see stage1/report.json)")
+        if whole and best[3] > LEFT_OFF_WARN and nearest_clean is not None:
+            # no whole cloud in reach: a less cut one farther from the medoid is no better
+            # (hard12's 2k clouds, all cut: 5.77 -> 12.47 all pairs x100), so the choice
+            # without template_whole stands
+            best = nearest_clean
         extra = info.get("augment", [])
         if extra and (sum(best[2]) > 0 or not info["shapes"][best[0]].get("faces")):
             for j in n_in + np.argsort(dist[n_in:], kind="stable")[:first]:

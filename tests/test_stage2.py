@@ -467,7 +467,8 @@ def test_a_cloud_whose_poisson_mesh_cuts_a_limb_off_is_no_template(trained, tmp_
     ``template_whole``, a cut one loses to a whole one with a handle, even past the first
     candidates (the search goes on while the best is cut, up to CLOUD_SEARCH x
     template_candidates, and stops at a whole clean one); where every one is cut, the
-    least cut is the template, named."""
+    choice without it stands (the nearest clean one, not the least cut farther off),
+    named."""
     import logging
 
     from gencorres import stage2
@@ -494,15 +495,19 @@ def test_a_cloud_whose_poisson_mesh_cuts_a_limb_off_is_no_template(trained, tmp_
 
     caplog.set_level(logging.WARNING, logger="gencorres")
     names = [e["name"] for e in info["shapes"]]
-    # every candidate cut, the third nearest least: it is the template, and it is named
+    # every candidate cut, the third nearest least: all are looked at, and the nearest is
+    # the template as without template_whole (a less cut one farther off measured worse),
+    # named; the nearest with a handle: the nearest clean one
     chosen = choose(dict.fromkeys(names, 0.25), {}, 4)
     order = [c["name"] for c in chosen["candidates"]]  # nearest the medoid first
     assert sorted(order) == sorted(names) and all("left_off" in c for c in chosen["candidates"])
     caplog.clear()
     chosen = choose(dict.fromkeys(names, 0.25) | {order[2]: 0.12}, {}, 4)
-    assert chosen["source"] == order[2] and len(chosen["candidates"]) == 4
-    assert any(order[2] in r.getMessage() and "12 %" in r.getMessage()
+    assert chosen["source"] == order[0] and len(chosen["candidates"]) == 4
+    assert any(order[0] in r.getMessage() and "25 %" in r.getMessage()
                for r in caplog.records), [r.getMessage() for r in caplog.records]
+    chosen = choose(dict.fromkeys(names, 0.25) | {order[2]: 0.12}, {order[0]: 1}, 4)
+    assert chosen["source"] == order[1]
     # the nearest cut, the next less so, the third whole with a handle, the fourth whole
     # and clean but past the search (3 x 1 candidates): the third
     caplog.clear()
