@@ -58,12 +58,13 @@ def write_json(path, obj) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-def write_npz(path, **arrays) -> None:
-    """np.savez to a temporary name, then renamed onto ``path``."""
+def write_npz(path, compressed: bool = False, **arrays) -> None:
+    """np.savez (``compressed``: np.savez_compressed) to a temporary name, then renamed
+    onto ``path``."""
     import numpy as np
 
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
             fh.flush()
             os.fsync(fh.fileno())

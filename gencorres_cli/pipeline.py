@@ -31,7 +31,7 @@ import numpy as np
 from gencorres import progress
 from gencorres.config import choice
 from gencorres.errors import GencorresError
-from gencorres.fsutil import atomic_path, write_json
+from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.mesh import closest_barycentric, mean_edge_length
 from gencorres.geometry.nearest import Nearest
 from gencorres.io import read_shape, write_map
@@ -572,12 +572,10 @@ class PairMaps:
         arrays = {f"m{i}": self.maps[p].astype(np.int32) for i, p in enumerate(pairs)}
         infos = [{k: v for k, v in self.infos[p].items() if k not in ("source", "target")}
                  for p in pairs]
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, key=np.array(refined_key(self.run, self.refiner.cfg)),
-                                    pairs=np.array(json.dumps(pairs)),
-                                    infos=np.array(json.dumps(infos, default=_plain)),
-                                    **arrays)
+        write_npz(path, compressed=True,
+                  key=np.array(refined_key(self.run, self.refiner.cfg)),
+                  pairs=np.array(json.dumps(pairs)),
+                  infos=np.array(json.dumps(infos, default=_plain)), **arrays)
 
     def refine(self, pairs: list):
         """The generator's map of each (Y, X) of ``pairs`` not made yet, and its refinement."""
