@@ -453,10 +453,12 @@ def _worst_pairs_png(path: Path, errors: dict, pair_list: list, meshes: dict, gt
 def run_maps(run, groups: dict, refine: str | None = None) -> dict:
     """Map files of a fitted run: for each folder OUT of ``groups`` (OUT -> [(Y, X)]),
     OUT/maps/Y__X.txt (the final maps), OUT/generator/maps/Y__X.txt (the generator's own
-    maps, before refinement; only when there is a refinement) and OUT/refine.csv (what the
-    refinement and the consensus did per pair). All groups are computed together, so that
-    each pair is computed once and the consensus sees every pair. Returns {OUT: (OUT/maps,
-    [refinement info per pair], OUT/generator/maps or None)}."""
+    maps, before refinement; only when there is a refinement), OUT/stage2/maps/Y__X.txt
+    (the maps of stage II's own fits, where stage III learnt from the fits made again
+    from the maps: ``pipeline.fit_maps``) and OUT/refine.csv (what the refinement and the
+    consensus did per pair). All groups are computed together, so that each pair is
+    computed once and the consensus sees every pair. Returns {OUT: (OUT/maps,
+    [refinement info per pair], OUT/generator/maps or None, OUT/stage2/maps or None)}."""
     run = open_run(run)
     run.require_finished()
     names = set(run.names())
@@ -467,6 +469,10 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
                              "ground truth's meshes to evaluate them")
     refiner = _refiner(run, refine)
     maps, infos, raw = pipeline.pair_maps(run, every, refiner)
+    fits = None  # stage II's own fits' maps, where stage III did not learn from them
+    if (run.stage(2) / "mapped").is_dir() and run.report().get("outputs_from") == "stage3":
+        fits = pipeline.fit_maps(run, every, run.stage(2) / "shapes")
+        fits = {p: np.where(raw[p] < 0, -1, T) for p, T in fits.items()}  # the same rows
     result = {}
     for out, pairs in groups.items():
         out = Path(out)
@@ -477,24 +483,31 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
             write_text(out / "refine.csv", pipeline.refine_csv(done))
             raw_dir = out / "generator" / "maps"
             pipeline.write_maps(raw, pairs, raw_dir)
-        result[out] = (out / "maps", done if refiner.on else [], raw_dir)
+        fit_dir = None
+        if fits is not None:
+            fit_dir = out / "stage2" / "maps"
+            pipeline.write_maps(fits, pairs, fit_dir)
+        result[out] = (out / "maps", done if refiner.on else [], raw_dir, fit_dir)
     return result
 
 
 def _score_run_maps(run: Run, gt, made: tuple, pair_list: list, geodesics: str, out: Path,
                     extra: dict) -> dict:
     """Score a group of ``run_maps``: the final maps in ``out``, the generator's own maps
-    beside them (summary["generator"], files in out/generator), each also without the
-    pairs that touch a shape whose fit failed (summary["without_failed"])."""
-    mapdir, done, raw_dir = made
+    beside them (summary["generator"], files in out/generator) and stage II's fits' where
+    they were scored (summary["stage2"], out/stage2), each also without the pairs that
+    touch a shape whose fit failed (summary["without_failed"])."""
+    mapdir, done, raw_dir, fit_dir = made
     failed = set(run.failed())
     extra = {"refinement": refinement_summary(done), **extra}
     sets = [(mapdir, out, run.path.name, extra)]
-    if raw_dir is not None:
-        sets.append((raw_dir, out / "generator", f"{run.path.name} (generator)", None))
+    side = [(k, d) for k, d in (("generator", raw_dir), ("stage2", fit_dir)) if d is not None]
+    for k, d in side:
+        sets.append((d, out / k, f"{run.path.name} ({k})", None))
     found = score_sets(gt, sets, pair_list, geodesics, failed=failed)
-    if raw_dir is not None:  # the generator's summary inside the final one's report
-        found[0]["generator"] = found[1]
+    if side:  # their summaries inside the final one's report
+        for i, (k, _) in enumerate(side):
+            found[0][k] = found[1 + i]
         write_json(out / "report.json", found[0])
     return found[0]
 

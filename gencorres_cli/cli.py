@@ -323,6 +323,9 @@ def _print_score(summary: dict, warn: bool = True):
     echo(("  final maps:       " if gen else "") + _score_line(summary))
     if gen:
         echo("  generator's maps: " + _score_line(gen) + f"  ({summary['out']}/generator)")
+    fits = summary.get("stage2")
+    if fits:  # stage III learnt from the fits made again from the maps: stage II's own
+        echo("  stage II's fits:  " + _score_line(fits) + f"  ({summary['out']}/stage2)")
     if summary.get("failed_shapes"):
         bad = summary["failed_shapes"]
         rest = summary["without_failed"]
@@ -511,11 +514,17 @@ def register(run_dir, template_file, workers, steps, knn, device):
     latent lines (after stage I), each fit that passes the quality test (residual,
     coverage, distortion, geodesic distortion, rival starts) refitted from its nearest
     passed neighbours' fits ([stage2] neighbour_refits: a refit that passes and scores
-    lower replaces it), and the kNN-graph fallback for the shapes whose fit fails.
+    lower replaces it), and the kNN-graph fallback for the shapes whose fit fails. Last
+    ([stage2] from_maps, on in the quick and paper profiles), every fit made again from
+    the collection's maps: each shape's map to the template's input refined by ZoomOut and
+    voted on through the other shapes, as `eval`'s maps are, and the template deformed as
+    rigidly as possible onto where it puts the template's vertices; stage III learns
+    from these.
 
     Each shape's fit is written as soon as it is done; a stopped run resumes where it
-    stopped. Writes RUN/stage2/: shapes/NAME.ply (template topology), maps/NAME.txt (each
-    input vertex -> template vertex), report.json."""
+    stopped. Writes RUN/stage2/: shapes/NAME.ply (template topology, stage II's own fits),
+    maps/NAME.txt (each input vertex -> template vertex), mapped/NAME.npz (the fits made
+    again from the maps), report.json."""
     from gencorres import api
 
     report = api.register(run_dir, template=template_file, workers=workers, steps=steps,
@@ -524,6 +533,10 @@ def register(run_dir, template_file, workers, steps, knn, device):
          f" shapes pass the quality test; fallback tried for {report['fallback_tried']}, "
          f"used for {report['fallback_used']}; refits from neighbours kept for "
          f"{report.get('neighbour_refits_kept', 0)}; template {report['template']}")
+    made = report.get("from_maps") or {}
+    echo(f"fits made again from the maps: {made['skipped']}" if "skipped" in made else
+         f"fits made again from {made['pairs']} maps in {made['seconds']:.0f} s"
+         if made else "fits made again from the maps: not in this report")
 
 
 @cli.command()
@@ -619,8 +632,10 @@ def _fit_summary(out: Path, report: dict):
     if secs:
         echo("  time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in secs.items())
              + f"; total {sum(secs.values()) / 60:.1f} min")
+    made = report.get("stage2_from_maps")
     for key, label in (("stage1_chamfer_pct_height", "stage I reconstruction"),
-                       ("stage2_chamfer_pct_height", "stage II fit"),
+                       ("stage2_chamfer_pct_height",
+                        "stage II fit" + (" (made again from the maps)" if made else "")),
                        ("stage3_chamfer_pct_height", "stage III fit")):
         if key in report:
             echo(f"  {label}: Chamfer {report[key]:.3f}% of height")
@@ -642,6 +657,10 @@ def _fit_summary(out: Path, report: dict):
     if hyp:
         echo("  stage II fits kept: " + ", ".join(f"{k} {v}" for k, v in sorted(
             hyp.items(), key=lambda kv: -kv[1])) + f" (per shape: {out}/stage2/report.json)")
+    if made:
+        echo(f"  stage II fits made again from {made['pairs']} maps; moved most: "
+             + ", ".join(f"{n} {d:.3f}" for n, d in made["moved_most"])
+             + f" of sqrt(area) (stage II's own: {out}/stage2/shapes)")
     echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
     _warn_failed(report.get("failed") or {}, out)
     chk = Run(out).check_report()

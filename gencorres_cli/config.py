@@ -120,6 +120,14 @@ _STAGE2 = {
     # pass the test: docs/benchmarks.md, "Stage II: passed fits refitted from their
     # neighbours"). 0: off. Each costs one fit per shape
     "neighbour_refits": 2,
+    # last, every fit made again from the collection's maps: each shape's map to the
+    # template's input refined (ZoomOut) and voted on as `eval`'s maps are ([maps]), and
+    # the template deformed as rigidly as possible onto where they put its vertices; stage
+    # III learns from these (stage2/mapped). On hard12's raw scans the fits' own
+    # template-to-all error went 5.5 -> 1.8 (x100 of the diagonal), as good as the final
+    # maps; costs the maps of the check's hub pairs once more (docs/benchmarks.md, "Stage
+    # II's fits made again from the maps")
+    "from_maps": True,
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
     "max_distortion": 0.25,  # quality test: mean |log edge-length ratio| from the template
@@ -371,7 +379,7 @@ PROFILES = {
                         "grid": 24, "checkpoint_every": 2},
              "stage2": {**_STAGE2, "steps": 2, "grid": 32, "path_faces": 3000,
                         "template_faces": 3000, "fallback_parents": 1,
-                        "neighbour_refits": 0},
+                        "neighbour_refits": 0, "from_maps": False},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},

@@ -75,6 +75,11 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
     r2 = run.stage_report(2) or {}
     if r2.get("hypotheses_kept"):  # which stage II hypothesis won, how often
         report["stage2_hypotheses"] = r2["hypotheses_kept"]
+    made = r2.get("from_maps") or {}
+    if "moved" in made:  # the fits made again from the maps ([stage2] from_maps)
+        report["stage2_from_maps"] = {"pairs": made["pairs"], "seconds": made["seconds"],
+                                      "moved_most": sorted(made["moved"].items(),
+                                                           key=lambda kv: -kv[1])[:3]}
     s1 = run.stage(1) / "report.json"
     if s1.is_file():
         report["stage1_chamfer_pct_height"] = json.loads(s1.read_text())[
@@ -132,10 +137,15 @@ class Located:
         return np.einsum("nc,ncd->nd", self.W, Y_other[self.F[self.face]])
 
 
-def generated(run: Run, name: str):
+def generated(run: Run, name: str, meshes: Path | None = None):
     """(input vertices, generated vertices, template faces, input faces or None) of a run's
-    shape, in the input frame."""
-    Y, F = run.generated(name)
+    shape, in the input frame; ``meshes``: a folder of NAME.ply in template topology to
+    take instead of the run's outputs (stage II's fits, RUN/stage2/shapes)."""
+    if meshes is None:
+        Y, F = run.generated(name)
+    else:
+        mesh = read_shape(meshes / f"{name}.ply")
+        Y, F = mesh.V, mesh.F
     source = run.input_shape(name)
     return source.V, Y, F, source.F
 
@@ -488,6 +498,28 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
     return idx
 
 
+def fit_maps(run: Run, pairs: list, meshes: Path) -> dict:
+    """The maps between run shapes that meshes in template topology give (``map_between``
+    through ``meshes``/NAME.ply, no refinement; never onto a loose vertex): `eval` scores
+    stage II's own fits (RUN/stage2/shapes) so beside the generator's maps, where the
+    mesh generator learnt from the fits made again from the maps ([stage2] from_maps).
+    -> {(Y, X): (n_Y,)}."""
+    from gencorres.geometry.mesh import surface_vertex
+
+    cache, where, near, snap, out = {}, {}, {}, {}, {}
+    for Y, X in pairs:
+        for n in (Y, X):
+            if n not in cache:
+                cache[n] = generated(run, n, meshes)
+        if Y not in where:
+            where[Y] = Located(*cache[Y][:3])
+        if X not in near:
+            near[X] = Nearest(cache[X][0])
+            snap[X] = surface_vertex(cache[X][0], cache[X][3])
+        out[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
+    return out
+
+
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
@@ -536,9 +568,11 @@ class PairMaps:
     for (Ctrl-C under ``training.StopOnSignal``) raises ``Interrupted`` after the pair at
     hand (nothing is kept: the maps are made again from the start)."""
 
-    def __init__(self, run: Run, refiner: Refiner, stoppable: bool = False):
+    def __init__(self, run: Run, refiner: Refiner, stoppable: bool = False,
+                 meshes: Path | None = None, failed=None):
         self.run, self.refiner, self.stoppable = run, refiner, stoppable
-        self.failed = set(run.failed())
+        self.meshes = meshes  # ``generated``'s: None for the run's outputs
+        self.failed = set(run.failed() if failed is None else failed)
         self.cache, self.where, self.near, self.snap = {}, {}, {}, {}
         self.maps, self.infos, self.raw = {}, {}, {}  # refined (no vote), per (Y, X)
         self.known: dict = {}  # (Y, X) -> (refined map, info) read by ``reuse``
@@ -588,7 +622,7 @@ class PairMaps:
             for k, (Y, X) in enumerate(todo):
                 for n in (Y, X):
                     if n not in cache:
-                        cache[n] = generated(self.run, n)
+                        cache[n] = generated(self.run, n, self.meshes)
                 if Y not in where:
                     where[Y] = Located(*cache[Y][:3])
                 if X not in near:

@@ -112,7 +112,8 @@ class Run:
 
     def digest(self, k: int) -> str | None:
         """Stage k's outputs in one hash, None while the stage is not finished: stage I's
-        done.json (it holds a hash of the model's weights), stage II's template and fits (their
+        done.json (it holds a hash of the model's weights), stage II's template and fits, and
+        the fits made again from the maps (their
         arrays: an .npz file also holds the time it was written, and a repeated `register`
         rewrites none of them)."""
         if self.stage_report(k) is None:
@@ -122,7 +123,8 @@ class Run:
         if k != 2:
             h.update((st / "done.json").read_bytes())
             return h.hexdigest()
-        for p in [st / "template.npz", *sorted((st / "fits").glob("*.npz"))]:
+        for p in [st / "template.npz", *sorted((st / "fits").glob("*.npz")),
+                  *sorted((st / "mapped").glob("*.npz"))]:
             h.update(p.name.encode())
             with np.load(p) as z:
                 for key in sorted(z.files):

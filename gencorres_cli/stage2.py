@@ -5,6 +5,8 @@ generator's latent lines, with the kNN-graph fallback, one result file per shape
     RUN/stage2/fits/NAME.npz     the fitted template of NAME (normalized frame) + statistics
     RUN/stage2/shapes/NAME.ply   the fitted template of NAME, template topology, input frame
     RUN/stage2/maps/NAME.txt     for each vertex of NAME, its template vertex (0-based)
+    RUN/stage2/mapped/NAME.npz   the fit made again from the collection's maps (``[stage2]
+                                 from_maps``): what stage III learns from
     RUN/stage2/report.json       per-shape quality, the paths used, timings
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
@@ -842,6 +845,7 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
             stats = {n: _stats(fits / f"{n}.npz") for n in names}
     if distributed.is_main():
         report = write_outputs(run, names, V, F, stats)
+        report["from_maps"] = fits_from_maps(run, cfg, names, V, F, report["failed"])
         report.update(seconds=round(time.perf_counter() - t0, 1), template=tmpl_name,
                       fallback_tried=len(failed), fallback_rounds=rounds_run,
                       fallback_used=sum(
@@ -851,6 +855,88 @@ def register(run: Run, cfg: dict, template_file=None, workers: int | None = None
         write_json(st / "report.json", report)
     distributed.barrier()
     return run.stage_report(2)
+
+
+def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarray,
+                   failed) -> dict:
+    """Every fit made again from the collection's maps (``[stage2] from_maps``): each
+    shape's map to the template's input, refined and voted on as `eval`'s maps are
+    (pipeline.PairMaps from stage II's fits, the run's ``[maps]`` section; the paths run
+    through the check's hub pairs, ``[maps] check_hubs``, ``check_links``), says where on
+    the shape each template vertex lies (the mean of the shape's vertices mapped to it,
+    a cloud's inliers only), and the template is deformed onto those points as rigidly as
+    possible (registration/arap.landmark_arap; a vertex nothing maps to, as on a scan
+    missing a hand, follows ARAP alone). Where the fits guided by the implicit generator
+    take a limb the wrong way and ZoomOut with the consensus puts it right, stage III then
+    learns the right one (hard12 raw scans, template-to-all error of the fits: 8.1 -> 2.2
+    on the worst body; docs/benchmarks.md, "Stage II's fits made again from the maps").
+
+    Writes RUN/stage2/mapped/NAME.npz (X (n_t, 3), normalized frame) for every input, the
+    template's own fit as it is; nothing where it is off, under torchrun (one process's
+    minutes of maps: the other ranks would wait past the barrier's timeout), where the
+    template is no input (a template file: no map reaches it) or the maps are not refined
+    ([maps] refine = "none"). Returns what it did: {"skipped": why} or {"pairs",
+    "seconds", "moved": {name: mean displacement / sqrt(template area)}, "mapped":
+    {name: share of the template's vertices that some vertex of the shape maps to}}."""
+    from gencorres import pipeline
+    from gencorres.config import for_run
+    from gencorres.geometry.nearest import Nearest
+    from gencorres.geometry.points import inliers
+    from gencorres.registration.arap import landmark_arap
+    from gencorres.registration.synchronize import hub_pairs
+    from gencorres.stage1 import latents
+
+    out = run.stage(2) / "mapped"
+    T = run.template_name()
+    cfg_maps = for_run(run)["maps"]
+    why = ("[stage2] from_maps = false" if not cfg.get("from_maps", True) else
+           "under torchrun" if distributed.world_size() > 1 else
+           f"the template ({T}) is no input" if T not in names else
+           "[maps] refine = 'none'" if cfg_maps.get("refine", "zoomout") == "none" else
+           "one shape" if len(names) < 2 else None)
+    if why:
+        shutil.rmtree(out, ignore_errors=True)  # stage III learns from the fits themselves
+        return {"skipped": why}
+    t = time.perf_counter()
+    every, mu = latents(run)
+    mu = mu[[every.index(n) for n in names]]  # (S, d)
+    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
+    hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
+    bad = [names.index(n) for n in failed]
+    pairs = [(names[i], names[j]) for i, j in hub_pairs(D, hubs, links, bad)] if hubs else []
+    pairs = list(dict.fromkeys(pairs + [(n, T) for n in names if n != T]))
+    made = pipeline.PairMaps(run, pipeline.Refiner(cfg_maps), stoppable=True,
+                             meshes=run.stage(2) / "shapes", failed=failed)
+    made.refine(pairs)
+    maps = made.vote()[0] if made.refiner.sync else made.maps
+    norms, area = run.normalizations(), surface_area(V, F)
+    with np.load(run.stage(2) / "fits" / f"{T}.npz") as f:
+        near_t = Nearest(f["X"])  # the template on its own input
+    P_T = norms[T].to_unit(run.input_shape(T).V)  # (n_T, 3)
+    moved, mapped, X_new = {}, {}, {}
+    for n in names:
+        with np.load(run.stage(2) / "fits" / f"{n}.npz") as f:
+            X = f["X"]  # (n_t, 3)
+        if n == T:
+            X_new[n] = X
+            continue
+        P = norms[n].to_unit(run.input_shape(n).V)  # (n_S, 3)
+        keep = inliers(P) if run.input_shape(n).F is None else np.arange(len(P))
+        tau = near_t(P_T[maps[(n, T)][keep]])[0]  # (k,) template vertex of each kept vertex
+        cnt = np.bincount(tau, minlength=len(V)).astype(np.float64)  # (n_t,)
+        targets = np.stack([np.bincount(tau, weights=P[keep, k], minlength=len(V))
+                            for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]  # (n_t, 3)
+        X_new[n] = landmark_arap(V, F, targets, (cnt > 0).astype(np.float64), init=X)
+        moved[n] = round(float(np.linalg.norm(X_new[n] - X, axis=1).mean() / np.sqrt(area)), 4)
+        mapped[n] = round(float((cnt > 0).mean()), 4)
+    shutil.rmtree(out, ignore_errors=True)
+    for n, X in X_new.items():
+        write_npz(out / f"{n}.npz", X=X)
+    far = sorted(moved, key=moved.get, reverse=True)[:3]
+    log.info("stage II's fits made again from %d maps; moved most: %s", len(pairs),
+             ", ".join(f"{n} {moved[n]:.3f}" for n in far))
+    return {"pairs": len(pairs), "seconds": round(time.perf_counter() - t, 1),
+            "moved": moved, "mapped": mapped}
 
 
 def replaces(r: dict, old: dict, r_failed: bool) -> bool:

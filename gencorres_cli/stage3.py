@@ -44,7 +44,8 @@ def stage_done(run: Run) -> dict | None:
 
 
 def _inputs(run: Run, seed: int = 0):
-    """Stage II results X (S, n, 3) and what the refinement's Chamfer term pulls each
+    """Stage II results X (S, n, 3) (its fits made again from the maps, RUN/stage2/mapped,
+    where it made them) and what the refinement's Chamfer term pulls each
     generated mesh onto (normalized frame): a mesh's surface samples of stage I (by area,
     on the closed surface where the scan had holes), a point cloud's own points (its
     inliers, drawn by the surface each stands for, as many as stage I's samples; ``seed``).
@@ -61,9 +62,12 @@ def _inputs(run: Run, seed: int = 0):
     names = run.names()
     st2 = run.stage(2)
     run.require_stage(2)
+    # stage II's fits as made again from the collection's maps where it made them
+    # ([stage2] from_maps), else as it fitted them
+    sub = "mapped" if all((st2 / "mapped" / f"{n}.npz").is_file() for n in names) else "fits"
     X = []
     for n in names:
-        with np.load(st2 / "fits" / f"{n}.npz") as f:
+        with np.load(st2 / sub / f"{n}.npz") as f:
             X.append(f["X"])
     P = []
     norms = run.normalizations()

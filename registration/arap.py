@@ -146,6 +146,34 @@ def factorize(A: sp.csc_matrix):
                      options={"SymmetricMode": True})
 
 
+def landmark_arap(V: np.ndarray, F: np.ndarray, targets: np.ndarray, w: np.ndarray,
+                  init: np.ndarray | None = None, iters: int = 10) -> np.ndarray:
+    """ARAP deformation of the mesh (V (n, 3), F (m, 3)) whose vertices are pulled to
+    ``targets`` (n, 3) with weights ``w`` (n,) (0: a free vertex, ``targets`` unread there):
+
+        E(x) = sum_i sum_{j in N_i} |(x_i - x_j) - R_i (p_i - p_j)|^2 + sum_i w_i |x_i - t_i|^2
+
+    (the ARAP term of ``arap_icp`` at w_arap = 1, its data term replaced by fixed
+    correspondences). Minimized by alternation from ``init`` (default: ``targets`` where
+    w > 0, else V): rotations R_i by Procrustes, then positions by one factorization of
+    (2 L + diag(w)) reused for every iteration and all three coordinates (the system does
+    not change: the correspondences are fixed). -> x (n, 3)."""
+    P = np.asarray(V, dtype=np.float64)
+    n = len(P)
+    w = np.asarray(w, dtype=np.float64)
+    t = np.where(w[:, None] > 0, np.asarray(targets, dtype=np.float64), 0.0)
+    X = (np.where(w[:, None] > 0, t, P) if init is None
+         else np.asarray(init, dtype=np.float64).copy())
+    E = directed_edges(F)
+    i, j = E[:, 0], E[:, 1]
+    lu = factorize((2.0 * graph_laplacian(n, F) + sp.diags(w + ANCHOR)).tocsc())
+    for _ in range(iters):
+        R = procrustes_rotations(P, X, E)  # (n, 3, 3)
+        b = scatter_add(i, np.einsum("nab,nb->na", R[i] + R[j], P[i] - P[j]), n)
+        X = lu.solve(b + w[:, None] * t + ANCHOR * X)  # (n, 3)
+    return X
+
+
 def arap_icp(V: np.ndarray, F: np.ndarray, target: np.ndarray,
              target_normals: np.ndarray | None = None, *, init: np.ndarray | None = None,
              schedule=DEFAULT_SCHEDULE, iters: int = 15, w_point: float = 0.1,

@@ -684,3 +684,78 @@ def test_eval_takes_the_maps_the_check_refined_and_they_are_the_ones_it_would_ma
     # an unreadable file is refined again, with a warning, not an error
     saved.write_bytes(b"not an npz")
     assert pipeline.PairMaps(run, pipeline.Refiner(cfg)).reuse(saved) == 0
+
+
+def _fit_error(run, names, fits: dict, gt_dir) -> dict:
+    """Template-to-all error of fits {name: X (n_t, 3), normalized frame} against the ground
+    truth: each ground-truth sample of the template's input sent to its nearest template
+    vertex on the template's own fit, that vertex's place on the other shape's fit, its
+    distance to the sample's true place / sqrt(area) (mean over the samples), per shape."""
+    from gencorres.dataset import load_gt
+    from gencorres.geometry.mesh import surface_area
+    from gencorres.geometry.nearest import Nearest
+
+    meshes, gt = load_gt(gt_dir, names)
+    norms, T = run.normalizations(), run.template_name()
+    t = Nearest(fits[T])(norms[T].to_unit(meshes[T][0][gt[T]]))[0]  # (k,) template vertices
+    out = {}
+    for n in names:
+        if n != T:
+            V, F = meshes[n]
+            d = np.linalg.norm(norms[n].to_input(fits[n][t]) - V[gt[n]], axis=1)
+            out[n] = float(d.mean() / np.sqrt(surface_area(V, F)))
+    return out
+
+
+def test_stage2_fits_made_again_from_the_maps_lie_nearer_the_truth(fitted, synth_set, tmp_path,
+                                                                     capsys):
+    """[stage2] from_maps (on in the quick and paper profiles): each fit made again from the
+    voted maps to the template's input (RUN/stage2/mapped, one per input, the template's
+    own fit as it is), here on a copy of the tiny run, whose stage II fits lie far from the
+    truth (few steps, a small generator) where the refined maps do not: nearer the ground
+    truth on average (measured 2.85 -> 2.59 x100 of sqrt(area)), none farther; stage III
+    then learns from them, and the digest stage III records of stage II changes with them.
+    Off: no folder, stage III learns from the fits."""
+    from gencorres import stage2, stage3
+    from gencorres.run import Run
+
+    run = Run(shutil.copytree(fitted, tmp_path / "run"))
+    names = run.names()
+    rep = json.loads((run.stage(2) / "report.json").read_text())
+    with np.load(run.stage(2) / "template.npz") as t:
+        V, F = t["V"], t["F"]
+    before = run.digest(2)
+    r = stage2.fits_from_maps(run, {"from_maps": True}, names, V, F, rep["failed"])
+    assert "skipped" not in r and r["pairs"] >= len(names) - 1
+    assert sorted(r["moved"]) == sorted(set(names) - {run.template_name()})
+    load = {sub: {n: np.load(run.stage(2) / sub / f"{n}.npz")["X"] for n in names}
+            for sub in ("fits", "mapped")}
+    T = run.template_name()
+    assert np.array_equal(load["mapped"][T], load["fits"][T])
+    e2, em = (_fit_error(run, names, load[sub], synth_set) for sub in ("fits", "mapped"))
+    print("stage II fits / made again from the maps:", {n: (round(100 * e2[n], 2),
+                                                           round(100 * em[n], 2)) for n in e2})
+    assert np.mean(list(em.values())) < np.mean(list(e2.values()))
+    assert all(em[n] < e2[n] + 0.005 for n in e2)  # none made worse (measured: +0.07 at most)
+    assert run.digest(2) != before
+    assert np.array_equal(stage3._inputs(run)[1], np.stack([load["mapped"][n] for n in names]))
+    # stage III made again from them (its stage II changed), and `eval` scores stage II's
+    # own fits beside the generator's maps: the implicit generator's guidance stays in view
+    (run.stage(2) / "report.json").write_text(json.dumps({**rep, "from_maps": r}))  # as
+    res = invoke("-q", "refine", run.path)  # register writes it
+    assert res.exit_code == 0, res.output
+    from gencorres.cli import _fit_summary
+
+    _fit_summary(run.path, run.report())
+    assert f"stage II fits made again from {r['pairs']} maps" in capsys.readouterr().out
+    res = invoke("eval", run.path, "--gt", synth_set, "--pairs", "template")
+    assert res.exit_code == 0, res.output
+    assert "stage II's fits:" in res.output and "generator's maps:" in res.output
+    t2a = json.loads((run.path / "eval" / "template_to_all" / "report.json").read_text())
+    assert t2a["stage2"]["pairs"] == t2a["generator"]["pairs"] == len(names) - 1
+    assert len(list((run.path / "eval" / "template_to_all" / "stage2" / "maps").iterdir())
+               ) == len(names) - 1
+    off = stage2.fits_from_maps(run, {"from_maps": False}, names, V, F, rep["failed"])
+    assert off == {"skipped": "[stage2] from_maps = false"}
+    assert not (run.stage(2) / "mapped").exists() and run.digest(2) == before
+    assert np.array_equal(stage3._inputs(run)[1], np.stack([load["fits"][n] for n in names]))

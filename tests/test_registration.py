@@ -5,7 +5,7 @@ import pytest
 from conftest import sphere
 
 from gencorres.geometry.mesh import vertex_normals
-from gencorres.registration.arap import arap_icp, procrustes_rotations
+from gencorres.registration.arap import arap_icp, landmark_arap, procrustes_rotations
 from gencorres.registration.guided import guided_fit, knn_graph, path_to, shortest_path_parents
 
 
@@ -105,6 +105,40 @@ def test_arap_icp_recovers_a_known_body_deformation():
     res = arap_icp(S, SF, P, N)
     err = np.linalg.norm(res.V - GT, axis=1).mean() / height
     assert err < 0.01, f"mean vertex error {100 * err:.2f}% of height"
+
+
+def test_landmarks_of_a_rigid_motion_on_one_half_carry_the_whole_mesh():
+    """landmark_arap: a rigid motion has zero ARAP energy, so the vertices of one half of
+    an ellipsoid pulled to where that motion takes them carry the other half along with
+    it (from the rest shape: the rotations spread by alternation, a hundred iterations
+    for a turn of a radian), and a free vertex's target is never read (NaN there)."""
+    from scipy.spatial.transform import Rotation
+
+    V, F = sphere(resolution=16)
+    V = V * np.array([1.0, 0.6, 1.4])
+    R = Rotation.from_rotvec([0.4, -0.2, 0.9]).as_matrix()
+    moved = V @ R.T + [0.3, -0.1, 0.2]
+    w = (V[:, 2] > 0).astype(float)  # (n,) the upper half pinned
+    assert 0.3 < w.mean() < 0.7
+    targets = np.where(w[:, None] > 0, moved, np.nan)
+    X = landmark_arap(V, F, targets, w, iters=100)
+    assert np.abs(X - moved).max() < 1e-3 * np.ptp(V), np.abs(X - moved).max()
+
+
+def test_landmarks_on_a_third_of_a_body_recover_its_new_pose():
+    """A known deformation recovered: a body in a relaxed pose, a third of its vertices
+    (at random, with noise of 0.3 % of the height) pulled to where the second pose puts
+    them; the rest follow as rigidly as possible, within 1 % of the height on average."""
+    S, SF, _, _, GT, height = _body_pair("relaxed")
+    rng = np.random.default_rng(0)
+    w = (rng.random(len(S)) < 1 / 3).astype(float)
+    targets = GT + rng.normal(scale=0.003 * height, size=GT.shape)
+    X = landmark_arap(S, SF, targets, w)
+    free = w == 0
+    err = np.linalg.norm(X - GT, axis=1) / height
+    moved = np.linalg.norm(S - GT, axis=1) / height
+    assert moved[free].mean() > 0.03  # the pose did move them
+    assert err[free].mean() < 0.01, f"free vertices {100 * err[free].mean():.2f}% of height"
 
 
 def test_guided_path_beats_direct_registration_on_a_large_pose_change():
