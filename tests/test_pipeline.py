@@ -708,7 +708,7 @@ def _fit_error(run, names, fits: dict, gt_dir) -> dict:
 
 
 def test_stage2_fits_made_again_from_the_maps_lie_nearer_the_truth(fitted, synth_set, tmp_path,
-                                                                     capsys):
+                                                                     capsys, monkeypatch):
     """[stage2] from_maps (on in the quick and paper profiles): each fit made again from the
     voted maps to the template's input (RUN/stage2/mapped, one per input, the template's
     own fit as it is), here on a copy of the tiny run, whose stage II fits lie far from the
@@ -744,8 +744,12 @@ def test_stage2_fits_made_again_from_the_maps_lie_nearer_the_truth(fitted, synth
     (run.stage(2) / "report.json").write_text(json.dumps({**rep, "from_maps": r}))  # as
     res = invoke("-q", "refine", run.path)  # register writes it
     assert res.exit_code == 0, res.output
+    from gencorres import progress
     from gencorres.cli import _fit_summary
 
+    assert run.report()["stage2_from_maps"]["pairs"] == r["pairs"]
+    monkeypatch.setattr(progress, "QUIET", False)  # `-q` above left it on
+    capsys.readouterr()
     _fit_summary(run.path, run.report())
     assert f"stage II fits made again from {r['pairs']} maps" in capsys.readouterr().out
     res = invoke("eval", run.path, "--gt", synth_set, "--pairs", "template")
