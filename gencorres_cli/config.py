@@ -123,10 +123,10 @@ _STAGE2 = {
     # last, every fit made again from the collection's maps: each shape's map to the
     # template's input refined (ZoomOut) and voted on as `eval`'s maps are ([maps]), and
     # the template deformed as rigidly as possible onto where they put its vertices; stage
-    # III learns from these (stage2/mapped). On hard12's raw scans the fits' own
-    # template-to-all error went 5.5 -> 1.8 (x100 of the diagonal), as good as the final
-    # maps; costs the maps of the check's hub pairs once more (docs/benchmarks.md, "Stage
-    # II's fits made again from the maps")
+    # III learns from these (stage2/mapped). On the same stage I and II, all pairs,
+    # generator / final: hard12's raw scans 9.54 / 2.98 -> 3.04 / 2.80, its 5k clouds 7.16
+    # / 4.12 -> 4.32 / 3.00; costs the maps of the check's hub pairs once more (40-50 pairs
+    # on 12 shapes; docs/benchmarks.md, "Stage II's fits made again from the maps")
     "from_maps": True,
     "max_residual": 1.0,  # quality test: mean distance to the input, in mean edge lengths
     "min_coverage": 0.5,  # quality test: share of template vertices with a kept pair
