@@ -471,7 +471,7 @@ def run_maps(run, groups: dict, refine: str | None = None) -> dict:
     maps, infos, raw = pipeline.pair_maps(run, every, refiner)
     fits = None  # stage II's own fits' maps, where stage III did not learn from them
     if (run.stage(2) / "mapped").is_dir() and run.report().get("outputs_from") == "stage3":
-        fits = pipeline.fit_maps(run, every, run.stage(2) / "shapes")
+        fits = pipeline.fit_maps(run, every, run.stage(2) / "shapes", refiner.cfg)
         fits = {p: np.where(raw[p] < 0, -1, T) for p, T in fits.items()}  # the same rows
     result = {}
     for out, pairs in groups.items():

@@ -498,26 +498,15 @@ def map_between(src: tuple, dst: tuple, located: Located | None = None,
     return idx
 
 
-def fit_maps(run: Run, pairs: list, meshes: Path) -> dict:
-    """The maps between run shapes that meshes in template topology give (``map_between``
-    through ``meshes``/NAME.ply, no refinement; never onto a loose vertex): `eval` scores
-    stage II's own fits (RUN/stage2/shapes) so beside the generator's maps, where the
-    mesh generator learnt from the fits made again from the maps ([stage2] from_maps).
-    -> {(Y, X): (n_Y,)}."""
-    from gencorres.geometry.mesh import surface_vertex
-
-    cache, where, near, snap, out = {}, {}, {}, {}, {}
-    for Y, X in pairs:
-        for n in (Y, X):
-            if n not in cache:
-                cache[n] = generated(run, n, meshes)
-        if Y not in where:
-            where[Y] = Located(*cache[Y][:3])
-        if X not in near:
-            near[X] = Nearest(cache[X][0])
-            snap[X] = surface_vertex(cache[X][0], cache[X][3])
-        out[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
-    return out
+def fit_maps(run: Run, pairs: list, meshes: Path, cfg_maps: dict) -> dict:
+    """The maps between run shapes that meshes in template topology give (``PairMaps``
+    through ``meshes``/NAME.ply with the refinement off: the generator's step, never onto
+    a loose vertex): `eval` scores stage II's own fits (RUN/stage2/shapes) so beside the
+    generator's maps, where the mesh generator learnt from the fits made again from the
+    maps ([stage2] from_maps). -> {(Y, X): (n_Y,)}."""
+    made = PairMaps(run, Refiner({**cfg_maps, "refine": "none"}), meshes=meshes)
+    made.refine(pairs)
+    return made.raw
 
 
 REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
