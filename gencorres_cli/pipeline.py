@@ -723,6 +723,19 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     return maps, infos, raw
 
 
+def hub_pairs_of(run: Run, names: list, failed, hubs: int, links: int) -> tuple[list, np.ndarray]:
+    """The check's pairs of ``names`` (``synchronize.hub_pairs`` over their stage I codes,
+    no hub among ``failed``): ([(Y, X)], D (S, S) the codes' distances)."""
+    from gencorres.registration.synchronize import hub_pairs
+    from gencorres.stage1 import latents
+
+    every, mu = latents(run)
+    mu = mu[[every.index(n) for n in names]]  # (S, d) the inputs' codes
+    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
+    bad = [names.index(n) for n in failed]
+    return [(names[i], names[j]) for i, j in hub_pairs(D, hubs, links, bad)], D
+
+
 def check(run: Run, cfg_maps: dict) -> dict:
     """The outputs' maps checked against each other without ground truth: each shape mapped
     to a few others (``synchronize.hub_pairs`` over stage I's codes: ``[maps] check_hubs``
@@ -740,8 +753,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
     every partner named or failed), "outputs_digest" (``Run.outputs_digest``: which
     outputs it checked), "seconds", "infos" (``PairMaps.vote``'s, per pair); "skipped" (why)
     where the configuration turns the check off."""
-    from gencorres.registration.synchronize import hub_pairs, spread
-    from gencorres.stage1 import latents
+    from gencorres.registration.synchronize import spread
 
     refiner = Refiner(cfg_maps)
     hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
@@ -751,11 +763,7 @@ def check(run: Run, cfg_maps: dict) -> dict:
         return {**base, "skipped": "[maps] refine = 'none', sync = false, disagree = 0 or "
                                    "check_hubs = 0"}
     names, failed = run.names(), run.failed()
-    every, mu = latents(run)
-    mu = mu[[every.index(n) for n in names]]  # (S, d) the inputs' codes
-    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
-    pairs = [(names[i], names[j])
-             for i, j in hub_pairs(D, hubs, links, [names.index(n) for n in failed])]
+    pairs, D = hub_pairs_of(run, names, failed, hubs, links)
     t = time.perf_counter()
     made = PairMaps(run, refiner, stoppable=True)
     made.refine(pairs)

@@ -883,8 +883,6 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
     from gencorres.geometry.nearest import Nearest
     from gencorres.geometry.points import inliers
     from gencorres.registration.arap import landmark_arap
-    from gencorres.registration.synchronize import hub_pairs
-    from gencorres.stage1 import latents
 
     out = run.stage(2) / "mapped"
     T = run.template_name()
@@ -898,12 +896,8 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
         shutil.rmtree(out, ignore_errors=True)  # stage III learns from the fits themselves
         return {"skipped": why}
     t = time.perf_counter()
-    every, mu = latents(run)
-    mu = mu[[every.index(n) for n in names]]  # (S, d)
-    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
     hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
-    bad = [names.index(n) for n in failed]
-    pairs = [(names[i], names[j]) for i, j in hub_pairs(D, hubs, links, bad)] if hubs else []
+    pairs = pipeline.hub_pairs_of(run, names, failed, hubs, links)[0] if hubs else []
     pairs = list(dict.fromkeys(pairs + [(n, T) for n in names if n != T]))
     made = pipeline.PairMaps(run, pipeline.Refiner(cfg_maps), stoppable=True,
                              meshes=run.stage(2) / "shapes", failed=failed)
@@ -912,7 +906,8 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
     norms, area = run.normalizations(), surface_area(V, F)
     with np.load(run.stage(2) / "fits" / f"{T}.npz") as f:
         near_t = Nearest(f["X"])  # the template on its own input
-    P_T = norms[T].to_unit(run.input_shape(T).V)  # (n_T, 3)
+    # every input is in a pair: its vertices and faces as the maps read them (``generated``)
+    P_T = norms[T].to_unit(made.cache[T][0])  # (n_T, 3)
     moved, mapped, X_new = {}, {}, {}
     for n in names:
         with np.load(run.stage(2) / "fits" / f"{n}.npz") as f:
@@ -920,8 +915,9 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
         if n == T:
             X_new[n] = X
             continue
-        P = norms[n].to_unit(run.input_shape(n).V)  # (n_S, 3)
-        keep = inliers(P) if run.input_shape(n).F is None else np.arange(len(P))
+        V_in, F_in = made.cache[n][0], made.cache[n][3]
+        P = norms[n].to_unit(V_in)  # (n_S, 3)
+        keep = inliers(P) if F_in is None else np.arange(len(P))
         tau = near_t(P_T[maps[(n, T)][keep]])[0]  # (k,) template vertex of each kept vertex
         cnt = np.bincount(tau, minlength=len(V)).astype(np.float64)  # (n_t,)
         targets = np.stack([np.bincount(tau, weights=P[keep, k], minlength=len(V))
