@@ -534,9 +534,10 @@ def register(run_dir, template_file, workers, steps, knn, device):
          f"used for {report['fallback_used']}; refits from neighbours kept for "
          f"{report.get('neighbour_refits_kept', 0)}; template {report['template']}")
     made = report.get("from_maps") or {}
-    echo(f"fits made again from the maps: {made['skipped']}" if "skipped" in made else
-         f"fits made again from {made['pairs']} maps in {made['seconds']:.0f} s"
-         if made else "fits made again from the maps: not in this report")
+    if "skipped" in made:
+        echo(f"fits made again from the maps: skipped ({made['skipped']})")
+    elif made:
+        echo(f"fits made again from {made['pairs']} maps in {made['seconds']:.0f} s")
 
 
 @cli.command()

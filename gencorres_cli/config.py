@@ -202,6 +202,9 @@ _STAGE3_QUICK = {
     # gain (hard12 meshes 2.95 -> 2.69, its clouds 8.97 -> 8.30), the final ones do not
     # (1.96 -> 1.96, 4.01 -> 4.39; docs/benchmarks.md, "Stage III kept near stage II's fits")
     "anchor": 0.0,
+    # the anchor on the part of each vertex's displacement in the fit's tangent plane only
+    # (the Chamfer term may still move it along the normal): mesh_generator.anchor_term
+    "anchor_tangent": False,
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code
     # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes

@@ -137,6 +137,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     from gencorres.geometry.nearest import Nearest
     from gencorres.models.mesh_generator import (
         MeshGenerator,
+        anchor_term,
         chamfer,
         codes_init,
         generate_all,
@@ -177,6 +178,12 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         log.info("resuming stage III at epoch %d", epoch0)
 
     Xt = torch.as_tensor(X_init, dtype=torch.float32, device=dev)  # (S, n, 3)
+    Nt = None  # (S, n, 3) unit normals of the fits, where the anchor holds the tangent part
+    if c["anchor"] and c.get("anchor_tangent", False):
+        from gencorres.geometry.mesh import vertex_normals
+
+        Nt = torch.as_tensor(np.stack([vertex_normals(X, F) for X in X_init]),
+                             dtype=torch.float32, device=dev)
     Pt = [torch.as_tensor(p, dtype=torch.float32, device=dev) for p, _ in P]  # (p, 3) each
     near = [Nearest(p) for p, _ in P]
     E1, E2 = c["regress_epochs"], c["refine_epochs"]
@@ -230,7 +237,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
                     rd_scale = f_all / max(r_all, 1e-30)
                 loss = fit + c["lambda_d"] * rd_scale * reg
                 if c["anchor"] and len(pos):
-                    loss = loss + c["anchor"] * ((Y - Xt[mine]) ** 2).sum(-1).mean() * w
+                    loss = loss + c["anchor"] * anchor_term(Y, Xt[mine],
+                                                            None if Nt is None else Nt[mine]) * w
             opt.zero_grad(set_to_none=True)
             if loss.requires_grad:
                 loss.backward()

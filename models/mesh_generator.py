@@ -249,6 +249,19 @@ def chamfer(Y: torch.Tensor, P: torch.Tensor, nearest_P, normals_Y=None) -> torc
     return ((Y - P[iy]) ** 2).sum(-1).mean() + ((P - Y[ip]) ** 2).sum(-1).mean()
 
 
+def anchor_term(Y: torch.Tensor, X: torch.Tensor, N: torch.Tensor | None = None) -> torch.Tensor:
+    """``[stage3] anchor``'s term: the mean squared distance of the generated vertices Y
+    (b, n, 3) from the stage II fits X (b, n, 3) they were regressed onto; with the fits'
+    unit vertex normals N (b, n, 3) (``anchor_tangent``) only the part of Y - X in each
+    vertex's tangent plane, so that the Chamfer term may still move the surface along its
+    normal onto the input while each vertex keeps the place on the body that the fit (the
+    correspondence) gave it."""
+    d = Y - X  # (b, n, 3)
+    if N is not None:
+        d = d - (d * N).sum(-1, keepdim=True) * N
+    return (d ** 2).sum(-1).mean()
+
+
 class _Quadratic(torch.autograd.Function):
     """Per column k of X (m, c): X_k^T L X_k for a fixed symmetric scipy matrix L (m, m);
     the gradient is 2 L X. scipy's CSR product is several times faster than torch's sparse

@@ -11,6 +11,7 @@ from gencorres.geometry.nearest import Nearest
 from gencorres.models.mesh_generator import (
     ChebConv,
     MeshGenerator,
+    anchor_term,
     build_hierarchy,
     chamfer,
     codes_init,
@@ -110,6 +111,23 @@ def test_chamfer_is_zero_on_identical_sets_and_carries_gradients():
     loss = chamfer(Y, P, near)
     loss.backward()
     assert float(loss.detach()) > 0 and Y.grad.abs().sum() > 0
+
+
+def test_the_tangent_anchor_lets_a_vertex_move_along_its_normal_and_not_across():
+    from gencorres.geometry.mesh import vertex_normals
+
+    V, F = sphere(resolution=10)
+    N = vertex_normals(V, F)  # (n, 3) unit
+    X, Nt = torch.as_tensor(V[None]), torch.as_tensor(N[None])
+    grown = X + 0.2 * Nt  # along the normals only
+    assert float(anchor_term(grown, X, Nt)) == pytest.approx(0.0, abs=1e-10)
+    assert float(anchor_term(grown, X)) == pytest.approx(0.04, rel=1e-6)
+    # a rotation about z slides every vertex in its tangent plane: both anchors see it all
+    c, s = np.cos(0.1), np.sin(0.1)
+    turned = X @ torch.as_tensor([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    full = float(anchor_term(turned, X))
+    assert full > 1e-3
+    assert float(anchor_term(turned, X, Nt)) == pytest.approx(full, rel=0.02)
 
 
 def _linear_generator(V0, directions):
