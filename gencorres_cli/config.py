@@ -198,13 +198,18 @@ _STAGE3_QUICK = {
     "lr": 1e-3,
     "latent_lr": 1e-2,
     "lambda_d": 1.0,  # weight of r_d relative to the Chamfer term (see stage3.py)
-    # weight of the regression to stage II kept during refinement. At 1 the generator's maps
-    # gain (hard12 meshes 2.95 -> 2.69, its clouds 8.97 -> 8.30), the final ones do not
-    # (1.96 -> 1.96, 4.01 -> 4.39; docs/benchmarks.md, "Stage III kept near stage II's fits")
-    "anchor": 0.0,
-    # the anchor on the part of each vertex's displacement in the fit's tangent plane only
-    # (the Chamfer term may still move it along the normal): mesh_generator.anchor_term
-    "anchor_tangent": False,
+    # weight of the regression to stage II's fits kept during refinement (relative to the
+    # Chamfer term), on the part of each vertex's displacement in the fit's tangent plane
+    # only (anchor_tangent; the Chamfer term may still move it along the normal:
+    # mesh_generator.anchor_term). Without it the Chamfer term slides the vertices along
+    # the surface, away from the correspondences that the fits made again from the maps
+    # ([stage2] from_maps) carry: with it, on the same stages I and II, all pairs,
+    # generator / final: hard12's raw scans 3.04 / 2.80 -> 2.81 / 2.77, its 5k clouds 4.32
+    # / 3.00 -> 3.80 / 2.99 (the whole displacement anchored: 3.90 / 3.02; on the fits
+    # before from_maps existed, the whole displacement: the clouds' final 4.01 -> 4.39);
+    # docs/benchmarks.md, "Stage III held to the fits made again from the maps"
+    "anchor": 1.0,
+    "anchor_tangent": True,
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code
     # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes
@@ -384,6 +389,7 @@ PROFILES = {
                         "template_faces": 3000, "fallback_parents": 1,
                         "neighbour_refits": 0, "from_maps": False},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
+                        "anchor": 0.0,  # measured with from_maps only, off here
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
              "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT, "align": _ALIGN},

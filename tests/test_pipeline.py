@@ -491,14 +491,17 @@ def test_partial_auto_marks_maps_onto_a_mesh_with_a_rim_only(tmp_path):
 def test_refine_alone_makes_its_generator_the_run_s_outputs(fitted, tmp_path):
     """`refine RUN --force` after an edit of RUN/config.toml redoes stage III and publishes
     it: RUN/shapes and RUN/maps are the new stage III's (which `match`, `eval` and `show`
-    read), not the last fit's."""
+    read), not the last fit's. (Edited too: the tangent anchor to stage II's fits on, the
+    quick profile's stage III, which the tiny one leaves off.)"""
     run = tmp_path / "run"
     shutil.copytree(fitted, run)
     cfg = (run / "config.toml").read_text()
-    assert "refine_epochs = 20" in cfg
-    (run / "config.toml").write_text(cfg.replace("refine_epochs = 20", "refine_epochs = 3"))
+    assert "refine_epochs = 20" in cfg and "anchor = 0.0" in cfg and "anchor_tangent = true" in cfg
+    (run / "config.toml").write_text(cfg.replace("refine_epochs = 20", "refine_epochs = 3")
+                                     .replace("anchor = 0.0", "anchor = 1.0"))
     res = invoke("-q", "refine", run, "--force")
     assert res.exit_code == 0, res.output
+    assert json.loads((run / "stage3" / "report.json").read_text())["config"]["anchor"] == 1.0
     name = sorted(p.name for p in (run / "stage3" / "shapes").iterdir())[0]
     new = (run / "stage3" / "shapes" / name).read_bytes()
     assert new != (fitted / "shapes" / name).read_bytes()  # another generator
