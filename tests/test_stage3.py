@@ -6,7 +6,12 @@ import pytest
 import torch
 from conftest import grid, sphere
 
-from gencorres.geometry.mesh import barycentric_matrix, closest_barycentric, unique_edges
+from gencorres.geometry.mesh import (
+    barycentric_matrix,
+    closest_barycentric,
+    unique_edges,
+    vertex_normals,
+)
 from gencorres.geometry.nearest import Nearest
 from gencorres.models.mesh_generator import (
     ChebConv,
@@ -114,8 +119,6 @@ def test_chamfer_is_zero_on_identical_sets_and_carries_gradients():
 
 
 def test_the_tangent_anchor_lets_a_vertex_move_along_its_normal_and_not_across():
-    from gencorres.geometry.mesh import vertex_normals
-
     V, F = sphere(resolution=10)
     N = vertex_normals(V, F)  # (n, 3) unit
     X, Nt = torch.as_tensor(V[None]), torch.as_tensor(N[None])
