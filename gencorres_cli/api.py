@@ -351,6 +351,7 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     run.require_finished()
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
+    refiner.keep_points = pipeline.generator_on_points(run, refiner.cfg)
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
     from gencorres.geometry.mesh import surface_vertex
 

@@ -636,6 +636,8 @@ def _fit_summary(out: Path, report: dict):
     made = report.get("stage2_from_maps")
     for key, label in (("stage1_chamfer_pct_height", "stage I reconstruction"),
                        ("stage2_chamfer_pct_height",
+                        "the fits stage III's last round learnt from"
+                        if report.get("stage3_rounds") else
                         "stage II fit" + (" (made again from the maps)" if made else "")),
                        ("stage3_chamfer_pct_height", "stage III fit")):
         if key in report:
@@ -662,6 +664,10 @@ def _fit_summary(out: Path, report: dict):
         echo(f"  stage II fits made again from {made['pairs']} maps; moved most: "
              + ", ".join(f"{n} {d:.3f}" for n, d in made["moved_most"])
              + f" of sqrt(area) (stage II's own: {out}/stage2/shapes)")
+    for r in report.get("stage3_rounds") or []:
+        echo(f"  stage III round {r['round']} learnt from the fits made again from "
+             f"{r['pairs']} maps of round {r['round'] - 1}; moved most: "
+             + ", ".join(f"{n} {d:.3f}" for n, d in r["moved_most"]) + " of sqrt(area)")
     echo(f"  shapes: {out}/shapes/NAME.ply   maps: {out}/maps/NAME.txt")
     _warn_failed(report.get("failed") or {}, out)
     chk = Run(out).check_report()

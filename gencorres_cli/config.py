@@ -210,6 +210,12 @@ _STAGE3_QUICK = {
     # docs/benchmarks.md, "Stage III held to the fits made again from the maps"
     "anchor": 1.0,
     "anchor_tangent": True,
+    # rounds of training: after each but the last, the maps between its generated meshes
+    # make every fit again (as [stage2] from_maps does from stage II's fits) and the next
+    # round learns from those (stage3.py). 2 on hard12, all pairs, generator / final: 5k
+    # clouds 3.80 / 2.99 -> 2.73 / ..., merged-limb scans 2.57 / 2.62 -> ...; stage III's
+    # minutes twice, plus the maps (docs/benchmarks.md, "Stage III in two rounds")
+    "rounds": 2,
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code
     # and a random other, t in [-0.2, 1.2]), with this weight relative to r_d at the codes
@@ -323,6 +329,16 @@ _MAPS = {
     # votes on clouds, two rounds")
     "sync_votes": "auto",
     "sync_rounds": 2,
+    # maps with a point cloud: "generator" (the generator's own map, through the template),
+    # "refined" (ZoomOut and the consensus, as between meshes), or "auto": the generator's
+    # where stage III learnt in more than one round ([stage3] rounds), else refined. A
+    # cloud's Laplacian basis (tufted local triangulations across touching limbs) gives
+    # ZoomOut a fixed point far from the truth: from the true maps themselves it lands at
+    # 3.07 on hard12's 5k clouds (meshes 2.07). A generator learnt in two rounds lies
+    # below it (all pairs: 2.73 against 2.98 refined); learnt in one, above (3.80 against
+    # 2.99). The check still refines them, to name a fit gone wrong (docs/benchmarks.md,
+    # "Stage III in two rounds")
+    "points": "auto",
     # then the pairs with a point cloud ("points"; "all", "off") refined again from the
     # consensus maps (ZoomOut from again_from eigenfunctions to k_final, smoothed) and voted
     # on again: a cloud's ZoomOut depends on its start, and the consensus is a better one.
@@ -390,6 +406,7 @@ PROFILES = {
                         "neighbour_refits": 0, "from_maps": False},
              "stage3": {**_STAGE3_QUICK, "latent": 8, "width": 8, "levels": 3,
                         "anchor": 0.0,  # measured with from_maps only, off here
+                        "rounds": 1,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
              "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT, "align": _ALIGN},
@@ -414,6 +431,7 @@ CHOICES = {
     ("maps", "domain"): ("input", "generated", "auto"),
     ("maps", "sync_votes"): ("auto", "equal", "distortion"),
     ("maps", "sync_again"): ("points", "all", "off"),
+    ("maps", "points"): ("auto", "generator", "refined"),
 }
 
 

@@ -89,6 +89,8 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
         r3 = json.loads(s3.read_text())
         report["stage2_chamfer_pct_height"] = r3["mean_chamfer_pct_height_stage2"]
         report["stage3_chamfer_pct_height"] = r3["mean_chamfer_pct_height"]
+        if r3.get("rounds"):  # what stage III's later rounds learnt from ([stage3] rounds)
+            report["stage3_rounds"] = r3["rounds"]
     write_json(run.path / "report.json", report)
     return report
 
@@ -208,6 +210,10 @@ class Refiner:
                                  f"{self.smooth_steps}: give a weight of 0 or more (0: off) "
                                  "and at least one step")
         self.domain = choice("maps", "domain", cfg_maps.get("domain", "input"))
+        choice("maps", "points", cfg_maps.get("points", "auto"))
+        # maps with a point cloud kept as the generator made them (``generator_on_points``;
+        # set by the caller, which knows the run: the check leaves it off)
+        self.keep_points = False
         self.bases: dict = {}
         self.views: dict = {}
 
@@ -224,6 +230,11 @@ class Refiner:
         from gencorres.geometry.mesh import rim
 
         return bool(rim(len(VB), FB).any())
+
+    def keeps(self, src: tuple, dst: tuple) -> bool:
+        """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
+        generator's, unrefined: ``keep_points`` and A or B a point cloud."""
+        return self.keep_points and any(s[3] is None or not len(s[3]) for s in (src, dst))
 
     def basis(self, key, V, F):
         from gencorres.registration import spectral
@@ -243,6 +254,8 @@ class Refiner:
 
         if not self.on:
             return T0, {"kept": False, "why": "refine = none"}
+        if self.keeps(src, dst):
+            return T0, {"kept": False, "why": POINTS_KEPT}
         a_in, b_out = self.generated_view(key_A, src), self.generated_view(key_B, dst)
         if a_in is not None or b_out is not None:
             # on the generated meshes instead (template topology, the scan's shape), T0
@@ -619,7 +632,8 @@ class PairMaps:
                     # a map never points at a loose vertex of X (no surface there)
                     snap[X] = surface_vertex(cache[X][0], cache[X][3])
                 self.raw[(Y, X)] = snap[X][map_between(cache[Y], cache[X], where[Y], near[X])]
-                if (Y, X) in self.known:  # refined before, for the same outputs (``reuse``)
+                if (Y, X) in self.known and not self.refiner.keeps(cache[Y], cache[X]):
+                    # refined before, for the same outputs (``reuse``)
                     self.maps[(Y, X)], info = self.known.pop((Y, X))
                     self.reused += 1
                 else:
@@ -663,7 +677,8 @@ class PairMaps:
                                            rounds=self.refiner.sync_rounds)
         mode = self.refiner.sync_again if again else "off"
         redo = [] if mode == "off" else [  # the pairs with a point cloud (no faces), or all
-            p for p in fixed if mode == "all" or cloud(p[0]) or cloud(p[1])]
+            p for p in fixed if (mode == "all" or cloud(p[0]) or cloud(p[1]))
+            and not self.refiner.keeps(self.cache[p[0]], self.cache[p[1]])]
         if redo:
             from gencorres.training import Interrupted, stop_requested
 
@@ -697,14 +712,31 @@ class PairMaps:
         return maps, infos
 
 
+POINTS_KEPT = "a point cloud: the generator's map ([maps] points)"
+
+
+def generator_on_points(run: Run, cfg_maps: dict) -> bool:
+    """Whether a map with a point cloud is the generator's own map ([maps] points):
+    "generator", "refined", or "auto": the generator's where stage III learnt in more than
+    one round (RUN/stage3/report.json has "rounds"; ``[stage3] rounds``), whose maps lie
+    below the fixed point of ZoomOut in a cloud's Laplacian basis (docs/benchmarks.md,
+    "Stage III in two rounds")."""
+    mode = choice("maps", "points", cfg_maps.get("points", "auto"))
+    if mode == "auto":
+        return bool((run.stage_report(3) or {}).get("rounds"))
+    return mode == "generator"
+
+
 def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict]:
     """Maps between run shapes for (Y, X) pairs (``PairMaps``): refined pair by pair, then
     (``[maps] sync``) each replaced by the consensus of the paths through the other shapes
-    (registration/synchronize.py); last, -1 where B lacks A's part ([maps] partial).
+    (registration/synchronize.py), a pair with a point cloud the generator's own map where
+    ``generator_on_points`` says so; last, -1 where B lacks A's part ([maps] partial).
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
     pairs = list(dict.fromkeys(pairs))
+    refiner.keep_points = generator_on_points(run, refiner.cfg)
     made = PairMaps(run, refiner)
     made.reuse(run.path / "check" / REFINED)
     made.refine(pairs)
@@ -713,6 +745,9 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
                  len(pairs), run.path / "check" / REFINED)
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
     raw, cache = dict(made.raw), made.cache
+    for p in pairs:  # a pair with a point cloud: the generator's map, not the paths' vote
+        if refiner.keeps(cache[p[0]], cache[p[1]]):
+            maps[p] = raw[p]
     partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}
     if any(partial.values()):  # last: -1 where B lacks the part (the maps above need all rows)
         for (Y, X) in (p for p in pairs if partial[p[1]]):

@@ -872,35 +872,66 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
     on the worst body; docs/benchmarks.md, "Stage II's fits made again from the maps").
 
     Writes RUN/stage2/mapped/NAME.npz (X (n_t, 3), normalized frame) for every input, the
-    template's own fit as it is; nothing where it is off, under torchrun (one process's
-    minutes of maps: the other ranks would wait past the barrier's timeout), where the
-    template is no input (a template file: no map reaches it) or the maps are not refined
-    ([maps] refine = "none"). Returns what it did: {"skipped": why} or {"pairs",
-    "seconds", "moved": {name: mean displacement / sqrt(template area)}, "mapped":
-    {name: share of the template's vertices that some vertex of the shape maps to}}."""
-    from gencorres import pipeline
+    template's own fit as it is; nothing where it is off or where ``maps_skipped`` says
+    why (torchrun, a template file, maps not refined). Returns what it did: {"skipped":
+    why} or ``remade_from_maps``'s report. Stage III's later rounds (``[stage3] rounds``)
+    make the fits again in the same way from its generator's maps."""
     from gencorres.config import for_run
+
+    out = run.stage(2) / "mapped"
+    cfg_maps = for_run(run)["maps"]
+    why = ("[stage2] from_maps = false" if not cfg.get("from_maps", True)
+           else maps_skipped(run, names, cfg_maps))
+    if why:
+        shutil.rmtree(out, ignore_errors=True)  # stage III learns from the fits themselves
+        return {"skipped": why}
+    X_new, report = remade_from_maps(run, names, V, F, failed, run.stage(2) / "shapes",
+                                     cfg_maps)
+    shutil.rmtree(out, ignore_errors=True)
+    for n, X in X_new.items():
+        write_npz(out / f"{n}.npz", X=X)
+    moved = report["moved"]
+    far = sorted(moved, key=moved.get, reverse=True)[:3]
+    log.info("stage II's fits made again from %d maps; moved most: %s", report["pairs"],
+             ", ".join(f"{n} {moved[n]:.3f}" for n in far))
+    return report
+
+
+def maps_skipped(run: Run, names: list, cfg_maps: dict) -> str | None:
+    """Why the fits cannot be made again from the collection's maps in this run (None:
+    they can): under torchrun (one process's minutes of maps: the other ranks would wait
+    past the barrier's timeout), where the template is no input (a template file: no map
+    reaches it), where the maps are not refined ([maps] refine = "none"), or for one
+    shape."""
+    T = run.template_name()
+    return ("under torchrun" if distributed.world_size() > 1 else
+            f"the template ({T}) is no input" if T not in names else
+            "[maps] refine = 'none'" if cfg_maps.get("refine", "zoomout") == "none" else
+            "one shape" if len(names) < 2 else None)
+
+
+def remade_from_maps(run: Run, names: list, V: np.ndarray, F: np.ndarray, failed,
+                     meshes, cfg_maps: dict) -> tuple[dict, dict]:
+    """Stage II's fits made again from the collection's maps (``fits_from_maps`` says how),
+    the maps started from the meshes in ``meshes`` (a folder of NAME.ply in template
+    topology, input frame: stage II's fits, RUN/stage2/shapes, or a stage III round's
+    generated meshes, RUN/stage3/shapes), each landmark fit from the shape's stage II fit.
+    Only where ``maps_skipped`` said None. -> ({name: X (n_t, 3), normalized frame; the
+    template's own stage II fit as it is}, {"pairs", "seconds", "moved": {name: mean
+    displacement from its stage II fit / sqrt(template area)}, "mapped": {name: share of
+    the template's vertices that some vertex of the shape maps to}})."""
+    from gencorres import pipeline
     from gencorres.geometry.nearest import Nearest
     from gencorres.geometry.points import inliers
     from gencorres.registration.arap import landmark_arap
 
-    out = run.stage(2) / "mapped"
     T = run.template_name()
-    cfg_maps = for_run(run)["maps"]
-    why = ("[stage2] from_maps = false" if not cfg.get("from_maps", True) else
-           "under torchrun" if distributed.world_size() > 1 else
-           f"the template ({T}) is no input" if T not in names else
-           "[maps] refine = 'none'" if cfg_maps.get("refine", "zoomout") == "none" else
-           "one shape" if len(names) < 2 else None)
-    if why:
-        shutil.rmtree(out, ignore_errors=True)  # stage III learns from the fits themselves
-        return {"skipped": why}
     t = time.perf_counter()
     hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
     pairs = pipeline.hub_pairs_of(run, names, failed, hubs, links)[0] if hubs else []
     pairs = list(dict.fromkeys(pairs + [(n, T) for n in names if n != T]))
     made = pipeline.PairMaps(run, pipeline.Refiner(cfg_maps), stoppable=True,
-                             meshes=run.stage(2) / "shapes", failed=failed)
+                             meshes=meshes, failed=failed)
     made.refine(pairs)
     maps = made.vote()[0] if made.refiner.sync else made.maps
     norms, area = run.normalizations(), surface_area(V, F)
@@ -925,14 +956,8 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
         X_new[n] = landmark_arap(V, F, targets, (cnt > 0).astype(np.float64), init=X)
         moved[n] = round(float(np.linalg.norm(X_new[n] - X, axis=1).mean() / np.sqrt(area)), 4)
         mapped[n] = round(float((cnt > 0).mean()), 4)
-    shutil.rmtree(out, ignore_errors=True)
-    for n, X in X_new.items():
-        write_npz(out / f"{n}.npz", X=X)
-    far = sorted(moved, key=moved.get, reverse=True)[:3]
-    log.info("stage II's fits made again from %d maps; moved most: %s", len(pairs),
-             ", ".join(f"{n} {moved[n]:.3f}" for n in far))
-    return {"pairs": len(pairs), "seconds": round(time.perf_counter() - t, 1),
-            "moved": moved, "mapped": mapped}
+    return X_new, {"pairs": len(pairs), "seconds": round(time.perf_counter() - t, 1),
+                   "moved": moved, "mapped": mapped}
 
 
 def replaces(r: dict, old: dict, r_failed: bool) -> bool:

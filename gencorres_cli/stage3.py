@@ -8,15 +8,27 @@ results, then refined by Chamfer to the inputs plus lambda_d r_d (paper section 
     RUN/stage3/shapes/NAME.ply   the generated mesh of NAME, template topology, input frame
     RUN/stage3/maps/NAME.txt     for each vertex of NAME, its template vertex (0-based)
     RUN/stage3/report.json       Chamfer to the inputs (% of height), stage II vs stage III
+    RUN/stage3/again/NAME.npz    ``[stage3] rounds`` > 1: the fits made again from the last
+                                 round's generator (X (n_t, 3), normalized frame), which
+                                 the next round learns from; round.json says which round
 
 The weight lambda_d is relative: at the first refinement epoch the r_d term is scaled to
 lambda_d times the Chamfer term (the two have unrelated units, and the paper's absolute
 weight depends on its data scaling), and that scale is then held fixed.
+
+``[stage3] rounds`` > 1: after a round, the maps between its generated meshes (refined and
+voted on as stage II's ``from_maps`` does from stage II's fits) make every fit again, and
+the next round learns the generator afresh from those: the generator smooths the fits'
+errors over the shape space, so its maps are better than the fits it learnt from, and the
+fits made from them are better again (hard12's 5k clouds, all pairs: the generator's maps
+3.80 -> 2.73; docs/benchmarks.md, "Stage III in two rounds").
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import shutil
 import time
 
 import numpy as np
@@ -24,6 +36,7 @@ import torch
 
 from gencorres import distributed, progress, training
 from gencorres.config import choice
+from gencorres.errors import GencorresError
 from gencorres.fsutil import atomic_path, write_json, write_npz
 from gencorres.geometry.nearest import chamfer as chamfer_np
 from gencorres.io import write_map, write_ply
@@ -43,9 +56,10 @@ def stage_done(run: Run) -> dict | None:
     return run.stage_report(3)
 
 
-def _inputs(run: Run, seed: int = 0):
+def _inputs(run: Run, seed: int = 0, again: bool = False):
     """Stage II results X (S, n, 3) (its fits made again from the maps, RUN/stage2/mapped,
-    where it made them) and what the refinement's Chamfer term pulls each
+    where it made them; ``again``: the fits of RUN/stage3/again, made from the last
+    round's generator) and what the refinement's Chamfer term pulls each
     generated mesh onto (normalized frame): a mesh's surface samples of stage I (by area,
     on the closed surface where the scan had holes), a point cloud's own points (its
     inliers, drawn by the surface each stands for, as many as stage I's samples; ``seed``).
@@ -65,9 +79,10 @@ def _inputs(run: Run, seed: int = 0):
     # stage II's fits as made again from the collection's maps where it made them
     # ([stage2] from_maps), else as it fitted them
     sub = "mapped" if all((st2 / "mapped" / f"{n}.npz").is_file() for n in names) else "fits"
+    src = run.stage(3) / "again" if again else st2 / sub
     X = []
     for n in names:
-        with np.load(st2 / sub / f"{n}.npz") as f:
+        with np.load(src / f"{n}.npz") as f:
             X.append(f["X"])
     P = []
     norms = run.normalizations()
@@ -133,7 +148,63 @@ def encoder_codes(run: Run, names: list) -> np.ndarray:
 
 
 def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> dict:
-    """Train the mesh generator ([stage3] of ``cfg``); returns the stage report."""
+    """Train the mesh generator ([stage3] of ``cfg``), in ``[stage3] rounds`` rounds (see
+    the module's text; one where ``stage2.maps_skipped`` says why, as under torchrun);
+    returns the stage report. ``resume``: the round at hand continued from its checkpoint
+    (RUN/stage3/again/round.json says which round that is)."""
+    from gencorres.stage2 import maps_skipped
+
+    c = cfg["stage3"]
+    rounds = int(c.get("rounds", 1))
+    if rounds < 1:
+        raise GencorresError(f"[stage3] rounds = {rounds}: give 1 or more")
+    again = run.stage(3) / "again"
+    why = maps_skipped(run, run.names(), cfg["maps"]) if rounds > 1 else None
+    if why:
+        log.info("[stage3] rounds = %d: one round only (%s)", rounds, why)
+        rounds = 1
+    made = []  # what each later round learnt from
+    first = 1
+    if resume and (again / "round.json").is_file():
+        state = json.loads((again / "round.json").read_text())
+        first, made = int(state["round"]), state["made"]
+    if first == 1 and distributed.is_main():
+        shutil.rmtree(again, ignore_errors=True)
+    distributed.barrier()
+    for r in range(min(first, rounds), rounds + 1):
+        report = _train(run, cfg, resume and r == first, device, r, rounds, made)
+        if r < rounds:
+            made.append(_fits_again(run, cfg, r + 1))
+            write_json(again / "round.json", {"round": r + 1, "made": made})
+            (run.stage(3) / "checkpoint.pt").unlink(missing_ok=True)  # the next round's own
+    return report
+
+
+def _fits_again(run: Run, cfg: dict, r: int) -> dict:
+    """Every fit made again from the maps between the last round's generated meshes
+    (RUN/stage3/shapes; ``stage2.remade_from_maps``), written to RUN/stage3/again for
+    round ``r``. -> what was done: {"round", "pairs", "seconds", "moved_most": the three
+    fits moved most from stage II's, [name, mean displacement / sqrt(template area)]}."""
+    from gencorres.stage2 import remade_from_maps
+
+    with np.load(run.stage(2) / "template.npz") as t:
+        V, F = t["V"], t["F"]
+    X_new, rep = remade_from_maps(run, run.names(), V, F, run.failed(),
+                                  run.stage(3) / "shapes", cfg["maps"])
+    again = run.stage(3) / "again"
+    for n, X in X_new.items():
+        write_npz(again / f"{n}.npz", X=X)
+    far = sorted(rep["moved"].items(), key=lambda kv: -kv[1])[:3]
+    log.info("stage III round %d learns from the fits made again from %d maps of round %d; "
+             "moved most: %s", r, rep["pairs"], r - 1, ", ".join(f"{n} {m:.3f}" for n, m in far))
+    return {"round": r, "pairs": rep["pairs"], "seconds": rep["seconds"],
+            "moved_most": [list(kv) for kv in far]}
+
+
+def _train(run: Run, cfg: dict, resume: bool, device: str, r: int = 1, rounds: int = 1,
+           made: list | None = None) -> dict | None:
+    """Round ``r`` of ``rounds`` of stage III's training; the last writes the stage report
+    (with ``made``: what the later rounds learnt from) and returns it."""
     from gencorres.geometry.nearest import Nearest
     from gencorres.models.mesh_generator import (
         MeshGenerator,
@@ -149,7 +220,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     choice("stage3", "codes", c["codes"])
     st = run.stage(3)
     dev, ckpt_path, rng, tgen = training.begin(run, 3, c, resume, device)
-    names, X_init, P, V, F = _inputs(run, c["seed"])
+    names, X_init, P, V, F = _inputs(run, c["seed"], again=r > 1)
     if distributed.is_main():
         run.record_upstream(3)  # the stage II fits it is made from (Run.stale)
     S = len(names)
@@ -167,15 +238,19 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
         groups.append({"params": [Z], "lr": c["latent_lr"]})
     opt = torch.optim.Adam(groups)
     epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
-    if resume and ckpt_path.exists():
-        state = training.load_checkpoint(ckpt_path, dev, rng, tgen)
+    state = (training.load_checkpoint(ckpt_path, dev, rng, tgen)
+             if resume and ckpt_path.exists() else None)
+    if state is not None and state.get("round", 1) != r:  # an earlier round's, finished
+        state = None
+        rng, tgen = np.random.default_rng(c["seed"]), torch.Generator().manual_seed(c["seed"])
+    if state is not None:
         gen.load_state_dict(state["generator"])
         with torch.no_grad():
             Z.copy_(state["Z"])
         opt.load_state_dict(state["optimizer"])
         epoch0, rows, rd_scale = state["epoch"], state["log"], state["rd_scale"]
         acap_meshes = state["acap_meshes"]
-        log.info("resuming stage III at epoch %d", epoch0)
+        log.info("resuming stage III (round %d) at epoch %d", r, epoch0)
 
     Xt = torch.as_tensor(X_init, dtype=torch.float32, device=dev)  # (S, n, 3)
     Nt = None  # (S, n, 3) unit normals of the fits, where the anchor holds the tangent part
@@ -192,8 +267,8 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     # that a resumed run is the same run)
     L_acap = None if acap_meshes is None else _acap_list(acap_meshes, F, dev)
     t0 = time.perf_counter()
-    bar = progress.bar(E1 + E2, progress.stage_label(3, "mesh generator"), unit="epoch",
-                       initial=epoch0)
+    label = "mesh generator" + (f", round {r} of {rounds}" if rounds > 1 else "")
+    bar = progress.bar(E1 + E2, progress.stage_label(3, label), unit="epoch", initial=epoch0)
     for epoch in range(epoch0, E1 + E2):
         phase = "regress" if epoch < E1 else "refine"
         if phase == "refine" and (L_acap is None or (epoch - E1) % c["acap_every"] == 0):
@@ -260,7 +335,7 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             training.save_checkpoint(ckpt_path, {
                 "generator": gen.state_dict(), "Z": Z.detach(), "optimizer": opt.state_dict(),
                 "epoch": epoch + 1, "log": rows, "rd_scale": rd_scale,
-                "acap_meshes": acap_meshes, "config": c}, rng, tgen)
+                "acap_meshes": acap_meshes, "config": c, "round": r}, rng, tgen)
             training.write_log(st / "loss.csv", rows, LOG_FIELDS)
         if stop:
             bar.close()
@@ -274,13 +349,19 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
             torch.save({"generator": gen.state_dict(), "Z": Z.detach().cpu(), "names": names,
                         "config": c, "channels": channels(c)}, tmp)
         Y = generate_all(gen, Z.detach(), B)
-        report = finish(run, names, Y, X_init, P, F, train_s, c)
+        report = finish(run, names, Y, X_init, P, F, train_s, c,
+                        None if r < rounds else (made or []))
     distributed.barrier()
     return report or run.stage_report(3)
 
 
-def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
-    """Generated shapes and maps, and the Chamfer of stage II and III to the inputs."""
+def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict,
+           made: list | None = None) -> dict:
+    """Generated shapes and maps, and the Chamfer of the fits learnt from (stage II's, or
+    the last round's made again) and of stage III to the inputs. ``made``: None for a round
+    before the last (its shapes and maps only, which the next round's fits are made from;
+    no report, so the stage is not done), else what the later rounds learnt from (the
+    report's "rounds")."""
     from gencorres.geometry.nearest import Nearest
 
     st = run.stage(3)
@@ -302,6 +383,10 @@ def finish(run: Run, names, Y, X_init, P, F, train_s: float, c: dict) -> dict:
     report = {"train_seconds": round(train_s, 1), "shapes": len(names),
               "mean_chamfer_pct_height": m3, "mean_chamfer_pct_height_stage2": m2,
               "per_shape": per, "config": c}
+    if made is None:
+        return report
+    if made:
+        report["rounds"] = made
     write_json(st / "report.json", report)
     write_json(st / "done.json", {"epochs": c["regress_epochs"] + c["refine_epochs"]})
     return report

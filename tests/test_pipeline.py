@@ -766,3 +766,106 @@ def test_stage2_fits_made_again_from_the_maps_lie_nearer_the_truth(fitted, synth
     assert off == {"skipped": "[stage2] from_maps = false"}
     assert not (run.stage(2) / "mapped").exists() and run.digest(2) == before
     assert np.array_equal(stage3._inputs(run)[1], np.stack([load["fits"][n] for n in names]))
+
+
+def test_stage3_in_two_rounds_learns_again_from_the_fits_its_generator_s_maps_make(
+        fitted, synth_set, tmp_path, monkeypatch, capsys):
+    """[stage3] rounds = 2 (the quick and paper profiles; tiny: 1): after the first round,
+    the maps between its generated meshes make every fit again (RUN/stage3/again, one per
+    input, the template's own stage II fit as it is, round.json) and the second round
+    learns from those; the report and the fit's summary say so. A crash before the fits are
+    made again (after round 1's last checkpoint) is resumed: round 1 is not trained again,
+    round 2 starts afresh, not from round 1's checkpoint."""
+    import torch
+
+    from gencorres import stage3
+    from gencorres.run import Run
+
+    run = Run(shutil.copytree(fitted, tmp_path / "run"))
+    cfg = (run.path / "config.toml").read_text()
+    assert "rounds = 1" in cfg  # tiny
+    (run.path / "config.toml").write_text(cfg.replace("rounds = 1", "rounds = 2")
+                                          .replace("refine_epochs = 20", "refine_epochs = 4"))
+    real = stage3._fits_again
+
+    def crash(*a, **k):
+        raise RuntimeError("power cut")
+
+    monkeypatch.setattr(stage3, "_fits_again", crash)
+    with pytest.raises(RuntimeError, match="power cut"):
+        invoke("-q", "refine", run.path, "--force")
+    assert stage3.stage_done(run) is None
+    state = torch.load(run.stage(3) / "checkpoint.pt", weights_only=False)
+    assert state["round"] == 1 and state["epoch"] == 44  # round 1 finished, round 2 not begun
+    monkeypatch.setattr(stage3, "_fits_again", real)
+    res = invoke("-q", "refine", run.path, "--resume")
+    assert res.exit_code == 0, res.output
+    state = torch.load(run.stage(3) / "checkpoint.pt", weights_only=False)
+    assert state["round"] == 2 and state["epoch"] == 44
+    assert [row["epoch"] for row in state["log"]] == list(range(1, 45))  # afresh
+    names, T = run.names(), run.template_name()
+    again = {n: np.load(run.stage(3) / "again" / f"{n}.npz")["X"] for n in names}
+    fits = {n: np.load(run.stage(2) / "fits" / f"{n}.npz")["X"] for n in names}
+    assert np.array_equal(again[T], fits[T])
+    assert all(not np.allclose(again[n], fits[n]) for n in names if n != T)
+    assert json.loads((run.stage(3) / "again" / "round.json").read_text())["round"] == 2
+    np.testing.assert_array_equal(stage3._inputs(run, again=True)[1],
+                                  np.stack([again[n] for n in names]))
+    r3 = json.loads((run.stage(3) / "report.json").read_text())
+    assert [r["round"] for r in r3["rounds"]] == [2] and r3["rounds"][0]["pairs"] >= len(names) - 1
+    assert run.report()["stage3_rounds"] == r3["rounds"]
+    e2, ea = (_fit_error(run, names, f, synth_set) for f in (fits, again))
+    print("stage II fits / made again from round 1's generator:",
+          {n: (round(100 * e2[n], 2), round(100 * ea[n], 2)) for n in e2})
+    from gencorres import progress
+    from gencorres.cli import _fit_summary
+
+    monkeypatch.setattr(progress, "QUIET", False)  # `-q` above left it on
+    capsys.readouterr()
+    _fit_summary(run.path, run.report())
+    out = capsys.readouterr().out
+    assert f"stage III round 2 learnt from the fits made again from {r3['rounds'][0]['pairs']} " \
+        "maps of round 1" in out and "the fits stage III's last round learnt from" in out
+
+
+def test_maps_with_a_point_cloud_are_the_generator_s_where_stage3_learnt_in_rounds(fitted,
+                                                                                  tmp_path):
+    """[maps] points: "generator" keeps the generator's own map for every pair with a point
+    cloud (the consensus and ZoomOut change only the others); "refined" refines them as
+    between meshes; "auto" (the default) is "generator" where stage III learnt in more than
+    one round (its report's "rounds"), else "refined". Bad values are refused."""
+    from gencorres import pipeline
+    from gencorres.config import for_run
+    from gencorres.errors import GencorresError
+    from gencorres.run import Run
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    inputs = json.loads((run / "inputs.json").read_text())
+    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
+    np.save(tmp_path / "anny_000.npy", read_shape(entry["source"]).V)  # as a cloud
+    entry["source"] = str(tmp_path / "anny_000.npy")
+    (run / "inputs.json").write_text(json.dumps(inputs))
+    r = Run(run)
+    names = r.names()[:4]  # anny_000 and three meshes
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    cfg = for_run(r)["maps"]
+
+    def made(points):
+        maps, infos, raw = pipeline.pair_maps(r, pairs, pipeline.Refiner({**cfg,
+                                                                         "points": points}))
+        return {p: np.array_equal(maps[p], raw[p]) for p in pairs}, infos
+
+    cloud = [p for p in pairs if "anny_000" in p]
+    same, infos = made("generator")
+    assert all(same[p] for p in cloud) and not all(same[p] for p in pairs if p not in cloud)
+    assert all(infos[p]["why"] == pipeline.POINTS_KEPT for p in cloud)
+    refined, _ = made("refined")
+    assert not all(refined[p] for p in cloud)
+    auto = {**cfg, "points": "auto"}
+    assert not pipeline.generator_on_points(r, auto)  # stage III in one round (tiny)
+    rep = json.loads((run / "stage3" / "report.json").read_text())
+    (run / "stage3" / "report.json").write_text(json.dumps({**rep, "rounds": [{"round": 2}]}))
+    assert pipeline.generator_on_points(r, auto)
+    with pytest.raises(GencorresError, match="points"):
+        pipeline.Refiner({**cfg, "points": "mesh"})
