@@ -622,8 +622,13 @@ def refinement_summary(done: list[dict]) -> dict:
     """How many of the pairs kept their ZoomOut refinement, and what the consensus did."""
     if not done:
         return {}
-    synced = [d for d in done if d.get("via")]
+    # the pairs with a point cloud kept as the generator made them ([maps] points): their
+    # consensus was made (the paths of the others run through them) and not kept
+    mine = [d.get("why") == pipeline.POINTS_KEPT for d in done]
+    synced = [d for d, m in zip(done, mine, strict=True) if d.get("via") and not m]
     out = {"pairs": len(done), "zoomout_kept": int(sum(bool(d.get("kept")) for d in done))}
+    if any(mine):
+        out["generator_kept"] = int(sum(mine))
     if synced:
         out["consensus_paths"] = int(max(d["via"] for d in synced) + 1)
         out["consensus_moved"] = float(np.mean([d["changed"] for d in synced]))

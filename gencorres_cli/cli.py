@@ -341,6 +341,8 @@ def _print_score(summary: dict, warn: bool = True):
     ref = summary.get("refinement") or {}
     if ref:
         echo(f"  ZoomOut refinement kept for {ref['zoomout_kept']} of {ref['pairs']} pairs"
+             + (f"; the generator's own maps for the {ref['generator_kept']} with a point "
+                "cloud ([maps] points)" if ref.get("generator_kept") else "")
              + (f"; consensus of {ref['consensus_paths']} paths per pair, "
                 f"{ref['consensus_moved']:.0%} of the vertices moved"
                 if "consensus_paths" in ref else "") + f" (per pair: {summary['out']}/refine.csv)")

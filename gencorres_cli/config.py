@@ -212,9 +212,10 @@ _STAGE3_QUICK = {
     "anchor_tangent": True,
     # rounds of training: after each but the last, the maps between its generated meshes
     # make every fit again (as [stage2] from_maps does from stage II's fits) and the next
-    # round learns from those (stage3.py). 2 on hard12, all pairs, generator / final: 5k
-    # clouds 3.80 / 2.99 -> 2.73 / ..., merged-limb scans 2.57 / 2.62 -> ...; stage III's
-    # minutes twice, plus the maps (docs/benchmarks.md, "Stage III in two rounds")
+    # round learns from those (stage3.py). 2 on hard12, all pairs, the generator's maps:
+    # 5k clouds 3.80 -> 2.73, clean meshes 2.44 -> 1.94 (final 1.94 -> 1.93), merged-limb
+    # scans 2.57 -> 2.58; stage III's minutes twice, plus the maps (docs/benchmarks.md,
+    # "Stage III in two rounds"). Under torchrun, or with a template file: one round
     "rounds": 2,
     "n_dirs": 2,  # random latent directions per shape for r_d
     # r_d also at latents between and around the codes (on the line through each batch code

@@ -168,10 +168,12 @@ def refine(run: Run, cfg: dict, resume: bool = False, device: str = "auto") -> d
     if resume and (again / "round.json").is_file():
         state = json.loads((again / "round.json").read_text())
         first, made = int(state["round"]), state["made"]
+    if first > rounds:  # made for more rounds than this run now has (torchrun: one)
+        first, made = 1, []
     if first == 1 and distributed.is_main():
         shutil.rmtree(again, ignore_errors=True)
     distributed.barrier()
-    for r in range(min(first, rounds), rounds + 1):
+    for r in range(first, rounds + 1):
         report = _train(run, cfg, resume and r == first, device, r, rounds, made)
         if r < rounds:
             made.append(_fits_again(run, cfg, r + 1))

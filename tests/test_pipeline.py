@@ -310,18 +310,26 @@ def test_show_carries_the_template_colours_through_each_map(fitted, tmp_path):
                           _panel_hue_spread(png, row, 2, 2, 3))
 
 
+def _copy_with_a_cloud(fitted, tmp_path, name="anny_000"):
+    """A copy of the fitted run whose input ``name`` is read as a point cloud (its own
+    vertices in a .npy file). -> (the copy's path, those vertices (n, 3))."""
+    run = tmp_path / "run"
+    shutil.copytree(fitted, run)
+    inputs = json.loads((run / "inputs.json").read_text())
+    entry = next(e for e in inputs["shapes"] if e["name"] == name)
+    V = read_shape(entry["source"]).V
+    np.save(tmp_path / f"{name}.npy", V)
+    entry["source"] = str(tmp_path / f"{name}.npy")
+    (run / "inputs.json").write_text(json.dumps(inputs))
+    return run, V
+
+
 def test_show_colours_a_point_cloud_input_through_its_own_map(fitted, tmp_path):
     """A point-cloud input is drawn as its own points in the colours its map gives them
     (not as its generated mesh, which looks right whatever the map)."""
     import gencorres
 
-    run = tmp_path / "run"
-    shutil.copytree(fitted, run)
-    inputs = json.loads((run / "inputs.json").read_text())
-    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
-    np.save(tmp_path / "anny_000.npy", read_shape(entry["source"]).V)  # the same vertices
-    entry["source"] = str(tmp_path / "anny_000.npy")
-    (run / "inputs.json").write_text(json.dumps(inputs))
+    run, _ = _copy_with_a_cloud(fitted, tmp_path)
     real = gencorres.show(run, ["anny_000"])
     n = len(read_map(run / "maps" / "anny_000.txt"))
     (run / "maps" / "anny_000.txt").write_text("0\n" * n)
@@ -570,14 +578,7 @@ def test_stage3_pulls_a_cloud_onto_its_own_points_not_its_stage1_surface(fitted,
     from gencorres.run import Run
     from gencorres.stage3 import _inputs
 
-    run = tmp_path / "run"
-    shutil.copytree(fitted, run)
-    inputs = json.loads((run / "inputs.json").read_text())
-    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
-    V_in = read_shape(entry["source"]).V
-    np.save(tmp_path / "anny_000.npy", V_in)  # the same vertices, as a cloud
-    entry["source"] = str(tmp_path / "anny_000.npy")
-    (run / "inputs.json").write_text(json.dumps(inputs))
+    run, V_in = _copy_with_a_cloud(fitted, tmp_path)
     samples = run / "stage1" / "samples" / "anny_000.npz"
     with np.load(samples) as z:
         data = dict(z)
@@ -835,17 +836,12 @@ def test_maps_with_a_point_cloud_are_the_generator_s_where_stage3_learnt_in_roun
     between meshes; "auto" (the default) is "generator" where stage III learnt in more than
     one round (its report's "rounds"), else "refined". Bad values are refused."""
     from gencorres import pipeline
+    from gencorres.api import refinement_summary
     from gencorres.config import for_run
     from gencorres.errors import GencorresError
     from gencorres.run import Run
 
-    run = tmp_path / "run"
-    shutil.copytree(fitted, run)
-    inputs = json.loads((run / "inputs.json").read_text())
-    entry = next(e for e in inputs["shapes"] if e["name"] == "anny_000")
-    np.save(tmp_path / "anny_000.npy", read_shape(entry["source"]).V)  # as a cloud
-    entry["source"] = str(tmp_path / "anny_000.npy")
-    (run / "inputs.json").write_text(json.dumps(inputs))
+    run, _ = _copy_with_a_cloud(fitted, tmp_path)
     r = Run(run)
     names = r.names()[:4]  # anny_000 and three meshes
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
@@ -860,6 +856,7 @@ def test_maps_with_a_point_cloud_are_the_generator_s_where_stage3_learnt_in_roun
     same, infos = made("generator")
     assert all(same[p] for p in cloud) and not all(same[p] for p in pairs if p not in cloud)
     assert all(infos[p]["why"] == pipeline.POINTS_KEPT for p in cloud)
+    assert refinement_summary([infos[p] for p in pairs])["generator_kept"] == len(cloud)
     refined, _ = made("refined")
     assert not all(refined[p] for p in cloud)
     auto = {**cfg, "points": "auto"}
