@@ -77,9 +77,10 @@ def publish(run: Run, stage: int, timings: dict) -> dict:
         report["stage2_hypotheses"] = r2["hypotheses_kept"]
     made = r2.get("from_maps") or {}
     if "moved" in made:  # the fits made again from the maps ([stage2] from_maps)
+        from gencorres.stage2 import moved_most
+
         report["stage2_from_maps"] = {"pairs": made["pairs"], "seconds": made["seconds"],
-                                      "moved_most": sorted(made["moved"].items(),
-                                                           key=lambda kv: -kv[1])[:3]}
+                                      "moved_most": moved_most(made["moved"])}
     s1 = run.stage(1) / "report.json"
     if s1.is_file():
         report["stage1_chamfer_pct_height"] = json.loads(s1.read_text())[
@@ -150,6 +151,11 @@ def generated(run: Run, name: str, meshes: Path | None = None):
         Y, F = mesh.V, mesh.F
     source = run.input_shape(name)
     return source.V, Y, F, source.F
+
+
+def is_cloud(shape: tuple) -> bool:
+    """Whether a shape as from ``generated`` is a point cloud (its input has no faces)."""
+    return shape[3] is None or not len(shape[3])
 
 
 class Refiner:
@@ -224,17 +230,16 @@ class Refiner:
         to tell, so "auto" leaves its maps whole."""
         if self.partial != "auto":
             return bool(self.partial)
-        VB, FB = dst[0], dst[3]
-        if FB is None or not len(FB):
+        if is_cloud(dst):
             return False
         from gencorres.geometry.mesh import rim
 
-        return bool(rim(len(VB), FB).any())
+        return bool(rim(len(dst[0]), dst[3]).any())
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
         generator's, unrefined: ``keep_points`` and A or B a point cloud."""
-        return self.keep_points and any(s[3] is None or not len(s[3]) for s in (src, dst))
+        return self.keep_points and (is_cloud(src) or is_cloud(dst))
 
     def basis(self, key, V, F):
         from gencorres.registration import spectral
@@ -665,7 +670,7 @@ class PairMaps:
         # point cloud, whose distortion on its kNN graph ranks maps little better than
         # chance: a pair with such a leg votes equally); "equal": none
         def cloud(n):
-            return self.cache[n][3] is None or not len(self.cache[n][3])
+            return is_cloud(self.cache[n])
 
         votes = self.refiner.sync_votes
         cost = None if votes == "equal" else {

@@ -890,11 +890,15 @@ def fits_from_maps(run: Run, cfg: dict, names: list, V: np.ndarray, F: np.ndarra
     shutil.rmtree(out, ignore_errors=True)
     for n, X in X_new.items():
         write_npz(out / f"{n}.npz", X=X)
-    moved = report["moved"]
-    far = sorted(moved, key=moved.get, reverse=True)[:3]
     log.info("stage II's fits made again from %d maps; moved most: %s", report["pairs"],
-             ", ".join(f"{n} {moved[n]:.3f}" for n in far))
+             ", ".join(f"{n} {d:.3f}" for n, d in moved_most(report["moved"])))
     return report
+
+
+def moved_most(moved: dict, k: int = 3) -> list:
+    """The ``k`` fits moved most by ``remade_from_maps`` ({name: mean displacement /
+    sqrt(template area)}, its report's "moved"): [[name, displacement]], the most first."""
+    return [[n, d] for n, d in sorted(moved.items(), key=lambda kv: -kv[1])[:k]]
 
 
 def maps_skipped(run: Run, names: list, cfg_maps: dict) -> str | None:

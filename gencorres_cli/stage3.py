@@ -187,7 +187,7 @@ def _fits_again(run: Run, cfg: dict, r: int) -> dict:
     (RUN/stage3/shapes; ``stage2.remade_from_maps``), written to RUN/stage3/again for
     round ``r``. -> what was done: {"round", "pairs", "seconds", "moved_most": the three
     fits moved most from stage II's, [name, mean displacement / sqrt(template area)]}."""
-    from gencorres.stage2 import remade_from_maps
+    from gencorres.stage2 import moved_most, remade_from_maps
 
     with np.load(run.stage(2) / "template.npz") as t:
         V, F = t["V"], t["F"]
@@ -196,11 +196,10 @@ def _fits_again(run: Run, cfg: dict, r: int) -> dict:
     again = run.stage(3) / "again"
     for n, X in X_new.items():
         write_npz(again / f"{n}.npz", X=X)
-    far = sorted(rep["moved"].items(), key=lambda kv: -kv[1])[:3]
+    far = moved_most(rep["moved"])
     log.info("stage III round %d learns from the fits made again from %d maps of round %d; "
              "moved most: %s", r, rep["pairs"], r - 1, ", ".join(f"{n} {m:.3f}" for n, m in far))
-    return {"round": r, "pairs": rep["pairs"], "seconds": rep["seconds"],
-            "moved_most": [list(kv) for kv in far]}
+    return {"round": r, "pairs": rep["pairs"], "seconds": rep["seconds"], "moved_most": far}
 
 
 def _train(run: Run, cfg: dict, resume: bool, device: str, r: int = 1, rounds: int = 1,
