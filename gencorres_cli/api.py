@@ -351,14 +351,17 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     run.require_finished()
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
-    refiner.keep_points = pipeline.generator_on_points(run, refiner.cfg)
+    refiner.keep_points = True  # [maps] points
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
     from gencorres.geometry.mesh import surface_vertex
 
     snap = surface_vertex(dst[0], dst[3])  # never onto a loose vertex of B
-    T, info = refiner(specs[0].key, src, specs[1].key, dst,
-                      snap[pipeline.map_between(src, dst)], doubt=bool(bad_A or bad_B))
-    T = snap[np.asarray(T, dtype=np.int64)]
+    raw = snap[pipeline.map_between(src, dst)]
+    T, info = refiner(specs[0].key, src, specs[1].key, dst, raw, doubt=bool(bad_A or bad_B))
+    T, said = refiner.for_points(src, dst, raw, snap[np.asarray(T, dtype=np.int64)])
+    info.update(said)
+    if refiner.keeps(src, dst):
+        info["generator_kept"] = True
     if refiner.partial_for(dst):  # -1 where B lacks the part of A ([maps] partial)
         gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
         T = np.where(gone, -1, T)
@@ -624,7 +627,7 @@ def refinement_summary(done: list[dict]) -> dict:
         return {}
     # the pairs with a point cloud kept as the generator made them ([maps] points): their
     # consensus was made (the paths of the others run through them) and not kept
-    mine = [d.get("why") == pipeline.POINTS_KEPT for d in done]
+    mine = [bool(d.get("generator_kept")) for d in done]
     synced = [d for d, m in zip(done, mine, strict=True) if d.get("via") and not m]
     out = {"pairs": len(done), "zoomout_kept": int(sum(bool(d.get("kept")) for d in done))}
     if any(mine):

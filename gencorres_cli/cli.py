@@ -785,6 +785,11 @@ def match(a, b, out, run_dir, device, refine):
         echo(f"ZoomOut refinement {'kept' if info['kept'] else 'rejected'}: geodesic "
              f"distortion {info['distortion_before']:.4f} -> {info['distortion_after']:.4f}, "
              f"moved {info['moved']:.3f}")
+    if "generator_kept" in info:  # a pair with a point cloud ([maps] points)
+        moved = (f": the refinement moved it by {info['points_moved']:.2f} (x100 sqrt(area); "
+                 "[maps] points_moved)" if "points_moved" in info else "")
+        echo(("the generator's own map kept" if info["generator_kept"]
+              else "the refined map kept") + moved)
     if out.suffix.lower() == ".npy":
         import numpy as np
 

@@ -330,16 +330,21 @@ _MAPS = {
     # votes on clouds, two rounds")
     "sync_votes": "auto",
     "sync_rounds": 2,
-    # maps with a point cloud: "generator" (the generator's own map, through the template),
-    # "refined" (ZoomOut and the consensus, as between meshes), or "auto": the generator's
-    # where stage III learnt in more than one round ([stage3] rounds), else refined. A
-    # cloud's Laplacian basis (tufted local triangulations across touching limbs) gives
-    # ZoomOut a fixed point far from the truth: from the true maps themselves it lands at
-    # 3.07 on hard12's 5k clouds (meshes 2.07). A generator learnt in two rounds lies
-    # below it (all pairs: 2.73 against 2.98 refined); learnt in one, above (3.80 against
-    # 2.99). The check still refines them, to name a fit gone wrong (docs/benchmarks.md,
-    # "Stage III in two rounds")
+    # maps with a point cloud: "generator" (the generator's own map, through the template,
+    # not refined), "refined" (ZoomOut and the consensus, as between meshes), or "auto":
+    # both made, and the generator's kept unless the refinement moved it by more than
+    # points_moved (the mean distance between the two maps' points on B, x100 of
+    # sqrt(area), the errors' unit). A cloud's Laplacian basis (tufted local triangulations
+    # across touching limbs) gives ZoomOut a fixed point off the truth (from the true maps
+    # themselves 3.07 on hard12's 5k clouds; meshes 2.07), so its small moves are bias and
+    # its large ones corrections. All pairs, x100, generator / refined / auto: 5k clouds
+    # 2.73 / 2.98 / 2.73, the held-out layout's clouds 2.01 / 2.24 / 2.01, 2k clouds 7.79 /
+    # 5.02 / 5.03 (stage III in two rounds; in one: 3.80 / 2.99 / 2.98, 2.66 / 2.23 / 2.08,
+    # 15.11 / 5.77 / 5.77). Between meshes the refinement's small moves are gains (raw scans
+    # of the held-out layout 2.51 / 2.22; the rule there: 2.51): meshes are always refined
+    # (docs/benchmarks.md, "Clouds: the generator's map unless the refinement moved it far")
     "points": "auto",
+    "points_moved": 3.0,
     # then the pairs with a point cloud ("points"; "all", "off") refined again from the
     # consensus maps (ZoomOut from again_from eigenfunctions to k_final, smoothed) and voted
     # on again: a cloud's ZoomOut depends on its start, and the consensus is a better one.

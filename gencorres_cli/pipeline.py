@@ -216,9 +216,14 @@ class Refiner:
                                  f"{self.smooth_steps}: give a weight of 0 or more (0: off) "
                                  "and at least one step")
         self.domain = choice("maps", "domain", cfg_maps.get("domain", "input"))
-        choice("maps", "points", cfg_maps.get("points", "auto"))
-        # maps with a point cloud kept as the generator made them (``generator_on_points``;
-        # set by the caller, which knows the run: the check leaves it off)
+        self.points = choice("maps", "points", cfg_maps.get("points", "auto"))
+        self.points_moved = float(cfg_maps.get("points_moved", 3.0))
+        if not self.points_moved >= 0:
+            raise GencorresError(f"[maps] points_moved = {cfg_maps.get('points_moved')!r}: "
+                                 "give 0 or more (x100 of sqrt(area), as the errors)")
+        # whether [maps] points applies (``keeps``, ``for_points``): set by the callers that
+        # make the maps a user gets (``pair_maps``, ``match``); the check leaves it off, its
+        # refined maps are what names a fit gone wrong
         self.keep_points = False
         self.bases: dict = {}
         self.views: dict = {}
@@ -238,8 +243,33 @@ class Refiner:
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
-        generator's, unrefined: ``keep_points`` and A or B a point cloud."""
-        return self.keep_points and (is_cloud(src) or is_cloud(dst))
+        generator's, not refined at all: ``keep_points``, ``[maps] points = "generator"``
+        and A or B a point cloud."""
+        return (self.keep_points and self.points == "generator"
+                and (is_cloud(src) or is_cloud(dst)))
+
+    def for_points(self, src: tuple, dst: tuple, T_raw: np.ndarray,
+                   T: np.ndarray) -> tuple[np.ndarray, dict]:
+        """``[maps] points = "auto"`` (where ``keep_points``): a pair with a point cloud
+        keeps the generator's map ``T_raw`` unless its refinement ``T`` (after the vote)
+        moved it by more than ``[maps] points_moved`` (the mean distance on B between the
+        two maps' points, x100 of sqrt(area) of B's generated mesh). ZoomOut in a cloud's
+        basis moves a right map by a little toward its own fixed point, which lies off the
+        truth (small moves are its bias), and a wrong one by much (large moves are
+        corrections): docs/benchmarks.md, "Clouds: the generator's map unless the
+        refinement moved it far". src, dst: as from ``generated``; T_raw, T: (n_A,) B's
+        vertices. -> (the map kept, {"points_moved", "generator_kept"}; {} where the rule
+        does not apply)."""
+        if not (self.keep_points and self.points == "auto"
+                and (is_cloud(src) or is_cloud(dst))):
+            return T, {}
+        from gencorres.geometry.mesh import surface_area
+
+        VB = dst[0]
+        moved = float(100.0 * np.linalg.norm(VB[T] - VB[T_raw], axis=1).mean()
+                      / np.sqrt(surface_area(dst[1], dst[2])))
+        keep = moved <= self.points_moved
+        return (T_raw if keep else T), {"points_moved": round(moved, 4), "generator_kept": keep}
 
     def basis(self, key, V, F):
         from gencorres.registration import spectral
@@ -532,7 +562,7 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
                  "smoothed", "again", "no_counterpart", "disagreement_source",
-                 "disagreement_target", "disagree", "why")
+                 "disagreement_target", "disagree", "points_moved", "generator_kept", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -720,28 +750,17 @@ class PairMaps:
 POINTS_KEPT = "a point cloud: the generator's map ([maps] points)"
 
 
-def generator_on_points(run: Run, cfg_maps: dict) -> bool:
-    """Whether a map with a point cloud is the generator's own map ([maps] points):
-    "generator", "refined", or "auto": the generator's where stage III learnt in more than
-    one round (RUN/stage3/report.json has "rounds"; ``[stage3] rounds``), whose maps lie
-    below the fixed point of ZoomOut in a cloud's Laplacian basis (docs/benchmarks.md,
-    "Stage III in two rounds")."""
-    mode = choice("maps", "points", cfg_maps.get("points", "auto"))
-    if mode == "auto":
-        return bool((run.stage_report(3) or {}).get("rounds"))
-    return mode == "generator"
-
-
 def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict]:
     """Maps between run shapes for (Y, X) pairs (``PairMaps``): refined pair by pair, then
     (``[maps] sync``) each replaced by the consensus of the paths through the other shapes
-    (registration/synchronize.py), a pair with a point cloud the generator's own map where
-    ``generator_on_points`` says so; last, -1 where B lacks A's part ([maps] partial).
+    (registration/synchronize.py); a pair with a point cloud the generator's own map as
+    ``[maps] points`` says (``Refiner.keeps``, ``Refiner.for_points``); last, -1 where B
+    lacks A's part ([maps] partial).
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
     pairs = list(dict.fromkeys(pairs))
-    refiner.keep_points = generator_on_points(run, refiner.cfg)
+    refiner.keep_points = True
     made = PairMaps(run, refiner)
     made.reuse(run.path / "check" / REFINED)
     made.refine(pairs)
@@ -750,9 +769,13 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
                  len(pairs), run.path / "check" / REFINED)
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
     raw, cache = dict(made.raw), made.cache
-    for p in pairs:  # a pair with a point cloud: the generator's map, not the paths' vote
+    for p in pairs:  # a pair with a point cloud: the generator's map, as [maps] points says
         if refiner.keeps(cache[p[0]], cache[p[1]]):
             maps[p] = raw[p]
+            infos[p]["generator_kept"] = True
+        else:
+            maps[p], said = refiner.for_points(cache[p[0]], cache[p[1]], raw[p], maps[p])
+            infos[p].update(said)
     partial = {X: refiner.partial_for(cache[X]) for X in {X for _, X in pairs}}
     if any(partial.values()):  # last: -1 where B lacks the part (the maps above need all rows)
         for (Y, X) in (p for p in pairs if partial[p[1]]):

@@ -829,16 +829,19 @@ def test_stage3_in_two_rounds_learns_again_from_the_fits_its_generator_s_maps_ma
         "maps of round 1" in out and "the fits stage III's last round learnt from" in out
 
 
-def test_maps_with_a_point_cloud_are_the_generator_s_where_stage3_learnt_in_rounds(fitted,
-                                                                                  tmp_path):
+def test_maps_with_a_point_cloud_keep_the_generator_s_unless_the_refinement_moved_it_far(
+        fitted, tmp_path):
     """[maps] points: "generator" keeps the generator's own map for every pair with a point
     cloud (the consensus and ZoomOut change only the others); "refined" refines them as
-    between meshes; "auto" (the default) is "generator" where stage III learnt in more than
-    one round (its report's "rounds"), else "refined". Bad values are refused."""
+    between meshes; "auto" (the default) makes both and keeps the generator's where the
+    refined map lies within [maps] points_moved of it (mean distance on B, x100 of
+    sqrt(area)), the refined one elsewhere; meshes' pairs are refined whatever it says.
+    Bad values are refused."""
     from gencorres import pipeline
-    from gencorres.api import refinement_summary
+    from gencorres.api import match, refinement_summary
     from gencorres.config import for_run
     from gencorres.errors import GencorresError
+    from gencorres.geometry.mesh import surface_area
     from gencorres.run import Run
 
     run, _ = _copy_with_a_cloud(fitted, tmp_path)
@@ -846,23 +849,51 @@ def test_maps_with_a_point_cloud_are_the_generator_s_where_stage3_learnt_in_roun
     names = r.names()[:4]  # anny_000 and three meshes
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     cfg = for_run(r)["maps"]
+    assert cfg["points"] == "auto" and cfg["points_moved"] == 3.0
 
-    def made(points):
-        maps, infos, raw = pipeline.pair_maps(r, pairs, pipeline.Refiner({**cfg,
-                                                                         "points": points}))
-        return {p: np.array_equal(maps[p], raw[p]) for p in pairs}, infos
+    def made(points, **more):
+        return pipeline.pair_maps(r, pairs, pipeline.Refiner({**cfg, "points": points,
+                                                              **more}))
 
     cloud = [p for p in pairs if "anny_000" in p]
-    same, infos = made("generator")
-    assert all(same[p] for p in cloud) and not all(same[p] for p in pairs if p not in cloud)
+    maps, infos, raw = made("generator")
+    assert all(np.array_equal(maps[p], raw[p]) for p in cloud)
+    assert not all(np.array_equal(maps[p], raw[p]) for p in pairs if p not in cloud)
     assert all(infos[p]["why"] == pipeline.POINTS_KEPT for p in cloud)
     assert refinement_summary([infos[p] for p in pairs])["generator_kept"] == len(cloud)
-    refined, _ = made("refined")
-    assert not all(refined[p] for p in cloud)
-    auto = {**cfg, "points": "auto"}
-    assert not pipeline.generator_on_points(r, auto)  # stage III in one round (tiny)
-    rep = json.loads((run / "stage3" / "report.json").read_text())
-    (run / "stage3" / "report.json").write_text(json.dumps({**rep, "rounds": [{"round": 2}]}))
-    assert pipeline.generator_on_points(r, auto)
-    with pytest.raises(GencorresError, match="points"):
-        pipeline.Refiner({**cfg, "points": "mesh"})
+    refined, _, _ = made("refined")
+    assert not all(np.array_equal(refined[p], raw[p]) for p in cloud)
+    # "auto": each cloud pair's move measured between the refined and the generator's map
+    moved = {}
+    for Y, X in cloud:
+        Y_X, F = r.generated(X)
+        V_X = r.input_shape(X).V
+        moved[(Y, X)] = 100 * np.linalg.norm(V_X[refined[(Y, X)]] - V_X[raw[(Y, X)]],
+                                             axis=1).mean() / np.sqrt(surface_area(Y_X, F))
+    assert max(moved.values()) > 0
+    limit = float(np.median(list(moved.values())))  # some pairs on each side
+    maps, infos, _ = made("auto", points_moved=limit)
+    for p in pairs:
+        if p in cloud:
+            assert abs(infos[p]["points_moved"] - moved[p]) < 1e-3, (p, infos[p], moved[p])
+            near = moved[p] <= limit
+            assert infos[p]["generator_kept"] == near
+            assert np.array_equal(maps[p], raw[p] if near else refined[p]), p
+        else:  # meshes: refined, whatever the rule says
+            assert "points_moved" not in infos[p] and np.array_equal(maps[p], refined[p])
+    kept = sum(moved[p] <= limit for p in cloud)
+    assert refinement_summary([infos[p] for p in pairs]).get("generator_kept", 0) == kept
+    # `match` (one pair, no vote) applies the same rule, and says which map it kept
+    out = tmp_path / "a2b.txt"
+    res = invoke("match", "anny_000", names[1], out, "--model", run)
+    assert res.exit_code == 0, res.output
+    T, info = match(run, "anny_000", names[1], return_info=True)
+    assert np.array_equal(read_map(out), T)
+    assert info["generator_kept"] == (info["points_moved"] <= cfg["points_moved"])
+    said = "the generator's own map kept" if info["generator_kept"] else "the refined map kept"
+    assert f"{said}: the refinement moved it by {info['points_moved']:.2f}" in res.output
+    if info["generator_kept"]:
+        assert np.array_equal(T, raw[("anny_000", names[1])])
+    for bad in ({"points": "mesh"}, {"points_moved": -1}):
+        with pytest.raises(GencorresError, match="points"):
+            pipeline.Refiner({**cfg, **bad})
