@@ -239,11 +239,9 @@ def _train(run: Run, cfg: dict, resume: bool, device: str, r: int = 1, rounds: i
         groups.append({"params": [Z], "lr": c["latent_lr"]})
     opt = torch.optim.Adam(groups)
     epoch0, rows, rd_scale, acap_meshes = 0, [], None, None
-    state = (training.load_checkpoint(ckpt_path, dev, rng, tgen)
+    # an earlier round's checkpoint (that round finished) is not this round's: left unread
+    state = (training.load_checkpoint(ckpt_path, dev, rng, tgen, expect={"round": r})
              if resume and ckpt_path.exists() else None)
-    if state is not None and state.get("round", 1) != r:  # an earlier round's, finished
-        state = None
-        rng, tgen = np.random.default_rng(c["seed"]), torch.Generator().manual_seed(c["seed"])
     if state is not None:
         gen.load_state_dict(state["generator"])
         with torch.no_grad():

@@ -88,14 +88,19 @@ def save_checkpoint(path, state: dict, rng: np.random.Generator, gen: torch.Gene
         torch.save(state, tmp)
 
 
-def load_checkpoint(path, dev, rng: np.random.Generator, gen: torch.Generator) -> dict:
+def load_checkpoint(path, dev, rng: np.random.Generator, gen: torch.Generator,
+                    expect: dict | None = None) -> dict | None:
     """Read a checkpoint of :func:`save_checkpoint` and restore its random states into
-    ``rng``, ``gen`` and torch's global generator; returns the state."""
+    ``rng``, ``gen`` and torch's global generator; returns the state. ``expect``: entries
+    the state must hold (a missing one counts as 1: a checkpoint from before it was
+    written); where one differs, nothing is restored and None is returned."""
     try:
         state = torch.load(path, map_location=dev, weights_only=False)
     except Exception as exc:  # noqa: BLE001 - a truncated or foreign file
         raise GencorresError(f"{path}: unreadable checkpoint ({type(exc).__name__}); start "
                              "the stage over with --force")
+    if any(state.get(k, 1) != v for k, v in (expect or {}).items()):
+        return None
     from gencorres import distributed
 
     n = state.get("world_size", 1)

@@ -166,3 +166,32 @@ def test_quadratic_form_gradient_matches_finite_differences():
     assert np.allclose(quadratic_form(X, L).detach().numpy(),
                        np.einsum("ik,ij,jk->k", X.detach().numpy(), L.toarray(),
                                  X.detach().numpy()))
+
+
+def test_a_checkpoint_of_another_round_is_left_unread(tmp_path):
+    """``training.load_checkpoint(..., expect={"round": r})``: a checkpoint written for
+    another round restores nothing (the stage's generators and torch's global one stay as
+    a fresh start made them) and gives None; its own round's restores all three."""
+    from gencorres.training import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    rng, gen = np.random.default_rng(1), torch.Generator().manual_seed(1)
+    torch.manual_seed(1)
+    save_checkpoint(path, {"round": 1, "epoch": 3}, rng, gen)
+    saved = (rng.random(), torch.rand(1, generator=gen).item(), torch.rand(1).item())
+
+    def fresh():
+        torch.manual_seed(7)
+        return np.random.default_rng(7), torch.Generator().manual_seed(7)
+
+    rng3, gen3 = fresh()
+    untouched = (rng3.random(), torch.rand(1, generator=gen3).item(), torch.rand(1).item())
+    rng2, gen2 = fresh()
+    assert load_checkpoint(path, "cpu", rng2, gen2, expect={"round": 2}) is None
+    assert (rng2.random(), torch.rand(1, generator=gen2).item(), torch.rand(1).item()) \
+        == untouched
+    rng2, gen2 = fresh()
+    state = load_checkpoint(path, "cpu", rng2, gen2, expect={"round": 1})
+    assert state["epoch"] == 3
+    assert (rng2.random(), torch.rand(1, generator=gen2).item(), torch.rand(1).item()) \
+        == saved
