@@ -846,7 +846,7 @@ def test_maps_with_a_point_cloud_keep_the_generator_s_unless_the_refinement_move
 
     run, _ = _copy_with_a_cloud(fitted, tmp_path)
     r = Run(run)
-    names = r.names()[:4]  # anny_000 and three meshes
+    names = r.names()[:3]  # anny_000 and two meshes: two pairs with the cloud, one without
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     cfg = for_run(r)["maps"]
     assert cfg["points"] == "auto" and cfg["points_moved"] == 3.0
