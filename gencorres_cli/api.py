@@ -360,8 +360,6 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     T, info = refiner(specs[0].key, src, specs[1].key, dst, raw, doubt=bool(bad_A or bad_B))
     T, said = refiner.for_points(src, dst, raw, snap[np.asarray(T, dtype=np.int64)])
     info.update(said)
-    if refiner.keeps(src, dst):
-        info["generator_kept"] = True
     if refiner.partial_for(dst):  # -1 where B lacks the part of A ([maps] partial)
         gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
         T = np.where(gone, -1, T)

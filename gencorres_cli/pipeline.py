@@ -245,8 +245,12 @@ class Refiner:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
         generator's, not refined at all: ``keep_points``, ``[maps] points = "generator"``
         and A or B a point cloud."""
-        return (self.keep_points and self.points == "generator"
-                and (is_cloud(src) or is_cloud(dst)))
+        return self._points_rule("generator", src, dst)
+
+    def _points_rule(self, mode: str, src: tuple, dst: tuple) -> bool:
+        """Whether ``[maps] points = mode`` applies to the pair: ``keep_points`` and A or B
+        a point cloud."""
+        return self.keep_points and self.points == mode and (is_cloud(src) or is_cloud(dst))
 
     def for_points(self, src: tuple, dst: tuple, T_raw: np.ndarray,
                    T: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -260,8 +264,7 @@ class Refiner:
         refinement moved it far". src, dst: as from ``generated``; T_raw, T: (n_A,) B's
         vertices. -> (the map kept, {"points_moved", "generator_kept"}; {} where the rule
         does not apply)."""
-        if not (self.keep_points and self.points == "auto"
-                and (is_cloud(src) or is_cloud(dst))):
+        if not self._points_rule("auto", src, dst):
             return T, {}
         from gencorres.geometry.mesh import surface_area
 
@@ -290,7 +293,7 @@ class Refiner:
         if not self.on:
             return T0, {"kept": False, "why": "refine = none"}
         if self.keeps(src, dst):
-            return T0, {"kept": False, "why": POINTS_KEPT}
+            return T0, {"kept": False, "why": POINTS_KEPT, "generator_kept": True}
         a_in, b_out = self.generated_view(key_A, src), self.generated_view(key_B, dst)
         if a_in is not None or b_out is not None:
             # on the generated meshes instead (template topology, the scan's shape), T0
@@ -770,9 +773,8 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
     raw, cache = dict(made.raw), made.cache
     for p in pairs:  # a pair with a point cloud: the generator's map, as [maps] points says
-        if refiner.keeps(cache[p[0]], cache[p[1]]):
+        if refiner.keeps(cache[p[0]], cache[p[1]]):  # its info says so (``Refiner``)
             maps[p] = raw[p]
-            infos[p]["generator_kept"] = True
         else:
             maps[p], said = refiner.for_points(cache[p[0]], cache[p[1]], raw[p], maps[p])
             infos[p].update(said)
