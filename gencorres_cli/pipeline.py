@@ -287,7 +287,8 @@ class Refiner:
         the pair failed its fit (a map from scratch is tried whatever the distortion).
         ``again``: T0 is a consensus map, refined once more from it (ZoomOut from
         ``[maps] again_from`` eigenfunctions to k_final, then smoothed; no candidates, no
-        check: ``PairMaps.vote``)."""
+        check: ``PairMaps.vote``). Vertices of A outside its Laplacian basis (loose
+        vertices, islands, a cloud's strays: ``spectral.basis``) keep T0."""
         from gencorres.registration import spectral
 
         if not self.on:
@@ -354,6 +355,13 @@ class Refiner:
                                         self.k_max, self.smooth_steps)
             info["smoothed"] = float((S != T).mean())
             T = S
+        off = A.M <= 0  # (n_A,) outside the basis: loose vertices, islands, a cloud's strays
+        if off.any():
+            # they only copied the rows of their nearest vertex of the basis's piece, so the
+            # refined map sends a vertex inside a hole where the hole's rim goes; T0 (the
+            # generator's, through A's generated mesh, which spans the hole) places it
+            T = np.where(off, T0, T)
+            info["outside_basis"] = round(float(off.mean()), 5)
         return T, info
 
     def _zoomout(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray, A, B,
@@ -565,7 +573,8 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
                  "smoothed", "again", "no_counterpart", "disagreement_source",
-                 "disagreement_target", "disagree", "points_moved", "generator_kept", "why")
+                 "disagreement_target", "disagree", "points_moved", "generator_kept",
+                 "outside_basis", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -684,6 +693,21 @@ class PairMaps:
                     raise Interrupted(f"stopped after {k + 1} of {len(todo)} maps (none "
                                       "kept); the same command makes them again")
 
+    def surface(self) -> dict:
+        """{name: (k,) its vertices on the surface} for every shape seen whose map may
+        point elsewhere (a scan's loose vertices, a cloud's strays: ``surface_vertex``);
+        shapes with none are left out (every vertex allowed)."""
+        from gencorres.geometry.mesh import surface_vertex
+
+        on = {}
+        for n, c in self.cache.items():
+            if n not in self.snap:
+                self.snap[n] = surface_vertex(c[0], c[3])
+            keep = np.flatnonzero(self.snap[n] == np.arange(len(self.snap[n])))
+            if len(keep) < len(self.snap[n]):
+                on[n] = keep
+        return on
+
     def vote(self, again: bool = True) -> tuple[dict, dict]:
         """Every map made so far replaced by the consensus of the paths through the other
         shapes (registration/synchronize.consensus): no path through a failed fit, nor
@@ -710,9 +734,10 @@ class PairMaps:
             p: i["distortion_after"] for p, i in self.infos.items() if "distortion_after" in i
             and not (votes == "auto" and (cloud(p[0]) or cloud(p[1])))}
         V = {n: c[0] for n, c in self.cache.items()}
+        on = self.surface()  # the vertices a voted map may point at
         fixed, median, doubted = consensus(self.maps, V, cost, avoid=self.failed,
                                            disagree=self.refiner.disagree,
-                                           rounds=self.refiner.sync_rounds)
+                                           rounds=self.refiner.sync_rounds, on=on)
         mode = self.refiner.sync_again if again else "off"
         redo = [] if mode == "off" else [  # the pairs with a point cloud (no faces), or all
             p for p in fixed if (mode == "all" or cloud(p[0]) or cloud(p[1]))
@@ -734,7 +759,8 @@ class PairMaps:
                                 f"stopped after {n_pass * len(redo) + k + 1} of {todo} maps "
                                 "made again (none kept); the same command makes them again")
                     fixed = more_rounds(fixed, self.maps, Z, V, cost,
-                                        self.failed | set(doubted), self.refiner.sync_rounds)
+                                        self.failed | set(doubted), self.refiner.sync_rounds,
+                                        on)
             for p in redo:
                 fixed[p]["again"] = True
         maps, infos = {}, {}

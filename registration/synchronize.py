@@ -43,11 +43,13 @@ import numpy as np
 from gencorres.geometry.nearest import nearest
 
 
-def invert(T_AB: np.ndarray, V_B: np.ndarray) -> np.ndarray:
+def invert(T_AB: np.ndarray, V_B: np.ndarray, on_A: np.ndarray | None = None) -> np.ndarray:
     """A map B -> A from a map A -> B: each vertex b of B goes to the vertex a of A whose
-    image V_B[T_AB[a]] is nearest b. (n_A,), (n_B, 3) -> (n_B,). A bijection is inverted
-    exactly."""
-    return nearest(V_B, V_B[T_AB])
+    image V_B[T_AB[a]] is nearest b, a among ``on_A`` ((k,) indices: A's surface vertices;
+    default all). (n_A,), (n_B, 3) -> (n_B,). A bijection is inverted exactly."""
+    if on_A is None:
+        return nearest(V_B, V_B[T_AB])
+    return on_A[nearest(V_B, V_B[T_AB[on_A]])]
 
 
 def compose(T_AC: np.ndarray, T_CB: np.ndarray) -> np.ndarray:
@@ -57,10 +59,10 @@ def compose(T_AC: np.ndarray, T_CB: np.ndarray) -> np.ndarray:
 
 class Legs:
     """Maps between the names of a collection, direct where given, else by ``invert`` of the
-    reverse map (each inverted once)."""
+    reverse map (each inverted once, onto the vertices ``on`` allows)."""
 
-    def __init__(self, maps: dict, V: dict):
-        self.maps, self.V, self.inverted = maps, V, {}
+    def __init__(self, maps: dict, V: dict, on: dict | None = None):
+        self.maps, self.V, self.on, self.inverted = maps, V, on or {}, {}
 
     def has(self, X, Y) -> bool:
         return (X, Y) in self.maps or (Y, X) in self.maps
@@ -69,7 +71,8 @@ class Legs:
         if (X, Y) in self.maps:
             return self.maps[(X, Y)]
         if (X, Y) not in self.inverted:
-            self.inverted[(X, Y)] = invert(self.maps[(Y, X)], self.V[X])  # Y -> X, inverted
+            self.inverted[(X, Y)] = invert(self.maps[(Y, X)], self.V[X],  # Y -> X, inverted
+                                           self.on.get(Y))
         return self.inverted[(X, Y)]
 
 
@@ -159,7 +162,7 @@ def hub_pairs(D: np.ndarray, hubs: int = 8, links: int = 4, avoid=()) -> list:
 
 
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
-                min_via: int = 2, avoid=()) -> dict:
+                min_via: int = 2, avoid=(), on: dict | None = None) -> dict:
     """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
     Intermediates C are the other names with both legs A - C and C - B among the maps
     (either direction), at most ``max_via`` of them (evenly spread over the sorted names);
@@ -175,13 +178,16 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     leg has no cost (a map left unchecked: `[maps] check = false`) the pair's paths vote
     equally.
 
+    ``on``: name -> (k,) the vertices a map may point at (a scan's surface vertices, not
+    its loose ones nor a cloud's strays: ``geometry/mesh.surface_vertex``); default all.
+
     Returns (A, B) -> {"T": (n_A,) map, "via": how many paths voted besides the direct map
     (0: kept as it was), "changed": share of A's vertices whose image changed,
     "consistency_before", "consistency_after": ``disagreement`` of the direct and of the
     new map with the composed ones}."""
-    legs = Legs(maps, V)
+    legs = Legs(maps, V, on)
     names = sorted({n for p in maps for n in p})
-    cost = cost or {}
+    cost, on = cost or {}, on or {}
 
     def leg_cost(X, Y) -> float:
         return cost.get((X, Y), cost.get((Y, X), np.nan))
@@ -202,7 +208,8 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
         P = np.stack([V[B][T] for T in [T_AB, *composed]])  # (m, n_A, 3)
         c = np.array([leg_cost(A, B)] + [leg_cost(A, C) + leg_cost(C, B) for C in via])
         w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
-        T = nearest(geometric_median(P, w), V[B])  # (n_A,)
+        x = geometric_median(P, w)  # (n_A, 3)
+        T = nearest(x, V[B]) if on.get(B) is None else on[B][nearest(x, V[B][on[B]])]
         diag = float(np.linalg.norm(V[B].max(0) - V[B].min(0)))
         out[(A, B)] = {"T": T, "via": len(via), "changed": float((T != T_AB).mean()),
                        "consistency_before": disagreement(P[0], P[1:], diag),
@@ -211,7 +218,8 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
 
 
 def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
-              disagree: float = 0.0, rounds: int = 1) -> tuple[dict, dict, dict]:
+              disagree: float = 0.0, rounds: int = 1,
+              on: dict | None = None) -> tuple[dict, dict, dict]:
     """``synchronize`` with the shapes of ``avoid`` (failed fits) no intermediates, and,
     where ``disagree`` > 0, also the shapes whose maps disagree with the collection, named
     one at a time, the worst first: each pass, every shape's median disagreement
@@ -237,7 +245,7 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
     last pass with no named shape and none of ``avoid``, none where no such pair had a
     path; {name: median} of the named shapes, none of ``avoid``)."""
     avoid, named = set(avoid), {}
-    fixed = synchronize(maps, V, cost, avoid=avoid)
+    fixed = synchronize(maps, V, cost, avoid=avoid, on=on)
     while True:
         left = avoid | set(named)
         median, _ = disagreeing({p: r for p, r in fixed.items() if not set(p) & left}, 0.0)
@@ -246,14 +254,14 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
             # a failed fit's median too, over all its pairs (every path but avoid's)
             failed = {n: m for n, m in disagreeing(fixed, 0.0)[0].items() if n in avoid}
             fixed = more_rounds(fixed, maps, {p: r["T"] for p, r in fixed.items()}, V, cost,
-                                avoid | set(named), int(rounds) - 1)
+                                avoid | set(named), int(rounds) - 1, on)
             return fixed, {**median, **failed, **named}, named
         named[worst] = median[worst]
-        fixed = synchronize(maps, V, cost, avoid=avoid | set(named))
+        fixed = synchronize(maps, V, cost, avoid=avoid | set(named), on=on)
 
 
 def more_rounds(fixed: dict, maps: dict, start: dict, V: dict, cost: dict | None, avoid,
-                rounds: int) -> dict:
+                rounds: int, on: dict | None = None) -> dict:
     """``fixed`` (``synchronize``'s results for the maps as given, ``maps``) with the maps
     of ``rounds`` rounds of ``synchronize`` from ``start`` (each round's maps the direct
     maps and the legs of the next; none of ``avoid`` a path): "T", "consistency_after" and
@@ -263,7 +271,7 @@ def more_rounds(fixed: dict, maps: dict, start: dict, V: dict, cost: dict | None
     if rounds <= 0:
         return fixed
     for _ in range(rounds):
-        res = synchronize(start, V, cost, avoid=avoid)
+        res = synchronize(start, V, cost, avoid=avoid, on=on)
         start = {p: r["T"] for p, r in res.items()}
     return {p: {**fixed[p], "T": r["T"], "consistency_after": r["consistency_after"],
                 "changed": float((r["T"] != maps[p]).mean())} for p, r in res.items()}

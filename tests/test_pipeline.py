@@ -496,6 +496,39 @@ def test_partial_auto_marks_maps_onto_a_mesh_with_a_rim_only(tmp_path):
         resolve("tiny", tmp_path / "c.toml")
 
 
+def test_vertices_outside_the_basis_keep_the_generator_s_map():
+    """A scan with a hole whose vertices stay, unconnected (loose: no surface there): the
+    Laplacian basis is the largest piece's, the loose vertices only copy their nearest
+    rim vertex's rows, so ZoomOut would send each where the rim goes; the refinement keeps
+    the generator's map T0 for them and refines the rest, and refine.csv says how many."""
+    from conftest import sphere
+
+    from gencorres.config import resolve
+    from gencorres.pipeline import REFINE_FIELDS, Refiner
+
+    V, F = sphere(1.0, 24)
+    hole = np.linalg.norm(V - V[np.argmax(V[:, 0])], axis=1) < 0.45
+    F_in = F[~hole[F].any(1)]  # the hole's faces removed, its vertices kept (loose)
+    shape = (V, V, F, F_in)
+    refine = Refiner({**resolve("tiny")["maps"], "smooth": 0.0})
+    loose = ~np.isin(np.arange(len(V)), F_in)
+    # the generator's map of the scan onto its copy: the identity, a quarter of the surface
+    # vertices sent to their nearest neighbour instead (ZoomOut mends most of those)
+    rng = np.random.default_rng(0)
+    T0 = np.arange(len(V))
+    noisy = np.flatnonzero(~loose & (rng.random(len(V)) < 0.25))
+    T0[noisy] = np.argsort(np.linalg.norm(V[noisy][:, None] - V[None], axis=2), 1)[:, 1]
+    T, info = refine("A", shape, "B", (V + 0.0, V, F, F_in), T0)
+    assert info["kept"] and (T[noisy] == noisy).mean() > 0.5  # refined
+    assert loose.sum() > 20 and np.array_equal(T[loose], T0[loose])
+    assert info["outside_basis"] == pytest.approx(loose.mean(), abs=1e-5)
+    assert "outside_basis" in REFINE_FIELDS
+    # what the basis gives them instead: the rows of vertices on the surface (their rim's)
+    b = refine.basis("A", V, F_in)
+    gap = np.abs(b.Phi[loose][:, None] - b.Phi[~loose][None]).max(2).min(1)  # (n_loose,)
+    assert np.allclose(gap, 0.0) and np.all(b.M[loose] == 0)
+
+
 def test_refine_alone_makes_its_generator_the_run_s_outputs(fitted, tmp_path):
     """`refine RUN --force` after an edit of RUN/config.toml redoes stage III and publishes
     it: RUN/shapes and RUN/maps are the new stage III's (which `match`, `eval` and `show`

@@ -196,3 +196,29 @@ def test_hub_pairs_link_every_shape_to_its_nearest_hubs():
     assert hub_pairs(D[:6, :6], hubs=8, links=4) == every  # as many hubs as shapes: all
     assert len(hub_pairs(D[:8, :8], hubs=6, links=4)) == 15 + 2 * 4  # of 28
     assert hub_pairs(D, hubs=2, links=3) == [(i, j) for i in range(30) for j in range(i + 1, 30)]
+
+
+def test_maps_voted_or_inverted_point_only_at_the_vertices_allowed():
+    """``on`` (a scan's surface vertices, not its loose ones): the consensus's nearest
+    vertex to each median and every inverted leg lie among them; without it, random maps
+    onto points with a third of them loose hit those too (the test can fail)."""
+    rng = np.random.default_rng(3)
+    names = ["A", "B", "C", "D"]
+    V = {n: rng.random((300, 3)) for n in names}
+    maps = {(a, b): rng.integers(0, 300, 300) for i, a in enumerate(names)
+            for b in names[i + 1:]}
+    on = {n: np.sort(rng.choice(300, 200, replace=False)) for n in names}
+    loose = {n: np.setdiff1d(np.arange(300), on[n]) for n in names}
+    free = synchronize(maps, V)
+    assert any(np.isin(r["T"], loose[p[1]]).any() for p, r in free.items())
+    held = synchronize(maps, V, on=on)
+    for (A, B), r in held.items():
+        assert np.isin(r["T"], on[B]).all(), (A, B)
+    fixed, _, _ = consensus(maps, V, rounds=2, on=on)  # the rounds keep to them too
+    assert all(np.isin(r["T"], on[p[1]]).all() for p, r in fixed.items())
+    T_BA = invert(maps[("A", "B")], V["B"], on["A"])
+    assert np.isin(T_BA, on["A"]).all()
+    back = V["B"][maps[("A", "B")]]  # each allowed a's image; b goes to the nearest one
+    d = np.linalg.norm(V["B"][:, None] - back[on["A"]][None], axis=2)
+    chosen = np.linalg.norm(V["B"] - V["B"][maps[("A", "B")][T_BA]], axis=1)
+    assert np.allclose(chosen, d.min(1))  # (ties: several a share an image)
