@@ -321,7 +321,8 @@ class Refiner:
             # then each vertex of A sent where its nearest subsample vertices go (their
             # images averaged by inverse distance, the nearest vertex of B to that): finer
             # than the subsample's spacing on both sides
-            full_B, full_key_B = dst[0], key_B
+            full_B, full_key_B, full_T0 = dst[0], key_B, T0
+            off = self.outside_basis(key_A, src[0], src[3])  # (n_A,) of the full shape
             if a_sub is not None:
                 src, key_A, T0 = a_sub[0], ("subsample", key_A), T0[a_sub[2]]
             if b_sub is not None:
@@ -333,6 +334,9 @@ class Refiner:
                 T = self.nearest_on(full_key_B, full_B)(P)[0]
             else:
                 T = b_sub[2][T]
+            if off.any():  # as below, on the full shape (the subsample has few of them)
+                T = np.where(off, full_T0, T)
+                info["outside_basis"] = round(float(off.mean()), 5)
             info["subsample"] = "+".join(k for k, v in (("A", a_sub), ("B", b_sub)) if v)
             return T, info
         try:
@@ -472,6 +476,18 @@ class Refiner:
             self.views[("subsample", key)] = ((Vs, Y, F, Fs), near(V)[0], Nearest(V)(Vs)[0],
                                               (nb, w))
         return self.views[("subsample", key)]
+
+    def outside_basis(self, key, V: np.ndarray, F: np.ndarray | None) -> np.ndarray:
+        """(n,) bool: the vertices of a shape outside the piece its Laplacian basis is
+        solved on (``spectral.core``: loose vertices, islands, a cloud's strays), computed
+        once per key."""
+        if ("outside", key) not in self.views:
+            from gencorres.registration import spectral
+
+            off = np.ones(len(V), dtype=bool)
+            off[spectral.core(V, F)[1]] = False
+            self.views[("outside", key)] = off
+        return self.views[("outside", key)]
 
     def nearest_on(self, key, V: np.ndarray) -> Nearest:
         """A nearest-vertex index of V, built once per key."""

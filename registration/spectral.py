@@ -84,14 +84,7 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     triangles join parts of the body that lie apart (on the hard set's clouds with 2 %
     strays the first nonzero eigenvalues were 10.1, 13.6, 15.9 against 4.1, 4.5, 6.8
     without them, the spectrum of a body whose limbs are glued)."""
-    if F is not None and len(F):
-        from gencorres.geometry.mesh import largest_component
-
-        _, Fc, kept = largest_component(V, F)  # a loose vertex is a piece of one
-    else:
-        from gencorres.geometry.points import inliers
-
-        Fc, kept = None, inliers(V)
+    Fc, kept = core(V, F)
     if len(kept) == len(V):
         return _basis(V, F, k)
     b = _basis(V[kept], Fc, k)
@@ -100,6 +93,21 @@ def basis(V: np.ndarray, F: np.ndarray | None, k: int = 100) -> Basis:
     m = np.zeros(len(V))
     m[kept] = b.M
     return Basis(b.evals, b.Phi[row], m)
+
+
+def core(V: np.ndarray, F: np.ndarray | None):
+    """The part of a shape that its Laplacian basis is solved on (:func:`basis`): a mesh's
+    largest connected piece (a loose vertex is a piece of one), a point cloud's inliers
+    (``geometry/points.inliers``). (n, 3), (m, 3) or None -> (the piece's faces in its own
+    vertex numbering (m_c, 3) or None, kept (n_c,) indices into V)."""
+    if F is not None and len(F):
+        from gencorres.geometry.mesh import largest_component
+
+        _, Fc, kept = largest_component(V, F)
+        return Fc, kept
+    from gencorres.geometry.points import inliers
+
+    return None, inliers(V)
 
 
 def _basis(V: np.ndarray, F: np.ndarray | None, k: int) -> Basis:

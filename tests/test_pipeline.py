@@ -529,6 +529,28 @@ def test_vertices_outside_the_basis_keep_the_generator_s_map():
     assert np.allclose(gap, 0.0) and np.all(b.M[loose] == 0)
 
 
+def test_a_large_scan_s_loose_vertices_keep_the_generator_s_map_through_its_subsample():
+    """A shape above ``[maps] max_vertices`` is refined on a decimated copy, which has no
+    loose vertices; carried back, the full scan's loose vertices would take the map of
+    their nearest subsample vertices (the hole's rim). They keep T0, as in the basis."""
+    from conftest import sphere
+
+    from gencorres.config import resolve
+    from gencorres.pipeline import Refiner
+
+    V, F = sphere(1.0, 24)
+    hole = np.linalg.norm(V - V[np.argmax(V[:, 0])], axis=1) < 0.45
+    F_in = F[~hole[F].any(1)]
+    loose = ~np.isin(np.arange(len(V)), F_in)
+    refine = Refiner({**resolve("tiny")["maps"], "smooth": 0.0,
+                      "max_vertices": len(V) - 1, "subsample": len(V) // 2})
+    T0 = np.arange(len(V))[::-1].copy()  # any map: the loose vertices must keep theirs
+    T, info = refine("A", (V, V, F, F_in), "B", (V + 0.0, V, F, F_in), T0)
+    assert info["subsample"] == "A+B" and loose.sum() > 20
+    assert np.array_equal(T[loose], T0[loose])
+    assert info["outside_basis"] == pytest.approx(loose.mean(), abs=1e-5)
+
+
 def test_refine_alone_makes_its_generator_the_run_s_outputs(fitted, tmp_path):
     """`refine RUN --force` after an edit of RUN/config.toml redoes stage III and publishes
     it: RUN/shapes and RUN/maps are the new stage III's (which `match`, `eval` and `show`
