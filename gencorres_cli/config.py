@@ -330,6 +330,17 @@ _MAPS = {
     # votes on clouds, two rounds")
     "sync_votes": "auto",
     "sync_rounds": 2,
+    # the generator's own map of a refined pair votes in the pair's consensus beside the
+    # refined map (weighted by its own distortion, as the refined map by its; no leg of
+    # other paths): true, false, or "auto": where either shape is a mesh with a rim (holes,
+    # a missing part), whose bent Laplacian basis makes ZoomOut err where the generator
+    # does not. The same refined maps, all pairs x100, off -> on: hard12's holed scans
+    # 4.82 -> 4.39 (the generator's maps alone 4.56); the tiny profile's 6 clean bodies
+    # 2.79 -> 2.38; but hard12's merged-limb scans 2.62 -> 2.72 (one body whose fit was off
+    # in a part, repaired by the refinement and the paths, pulled back: +1.07 on its 11
+    # pairs), so "auto" leaves watertight meshes and clouds as they were
+    # (docs/benchmarks.md, "The generator's map votes too")
+    "sync_generator": "auto",
     # maps with a point cloud: "generator" (the generator's own map, through the template,
     # not refined), "refined" (ZoomOut and the consensus, as between meshes), or "auto":
     # both made, and the generator's kept unless the refinement moved it by more than

@@ -158,6 +158,16 @@ def is_cloud(shape: tuple) -> bool:
     return shape[3] is None or not len(shape[3])
 
 
+def has_rim(shape: tuple) -> bool:
+    """Whether a shape as from ``generated`` is a mesh with a rim: a boundary edge or a
+    loose vertex (holes, a missing hand). A point cloud has no rim to tell: False."""
+    if is_cloud(shape):
+        return False
+    from gencorres.geometry.mesh import rim
+
+    return bool(rim(len(shape[0]), shape[3]).any())
+
+
 class Refiner:
     """ZoomOut refinement of the generator's maps, as the run's ``[maps]`` section says,
     with each shape's Laplacian basis computed once (keyed by name or file)."""
@@ -190,6 +200,11 @@ class Refiner:
         self.disagree = float(cfg_maps.get("disagree", 0.0))  # 0: no shape named by its maps
         self.sync_votes = choice("maps", "sync_votes", cfg_maps.get("sync_votes", "auto"))
         self.sync_rounds = int(cfg_maps.get("sync_rounds", 2))
+        # where the generator's own map of a refined pair votes in its consensus too
+        self.sync_generator = cfg_maps.get("sync_generator", "auto")
+        if self.sync_generator not in (True, False, "auto"):
+            raise GencorresError(f"[maps] sync_generator = {self.sync_generator!r}: choose "
+                                 "true, false or 'auto'")
         # after the consensus, which pairs are refined again from its maps and voted on
         self.sync_again = choice("maps", "sync_again", cfg_maps.get("sync_again", "points"))
         k1 = min(int(cfg_maps.get("again_from", 30)), self.k_max)
@@ -235,11 +250,16 @@ class Refiner:
         to tell, so "auto" leaves its maps whole."""
         if self.partial != "auto":
             return bool(self.partial)
-        if is_cloud(dst):
-            return False
-        from gencorres.geometry.mesh import rim
+        return has_rim(dst)
 
-        return bool(rim(len(dst[0]), dst[3]).any())
+    def generator_votes(self, src: tuple, dst: tuple) -> bool:
+        """Whether the generator's own map of a refined pair votes in the pair's consensus
+        beside the refined map ([maps] sync_generator; "auto": where either shape is a mesh
+        with a rim, whose Laplacian basis its holes bend). ``src``, ``dst``: as from
+        ``generated``."""
+        if self.sync_generator != "auto":
+            return bool(self.sync_generator)
+        return has_rim(src) or has_rim(dst)
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
@@ -588,7 +608,7 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "smoothed", "again", "no_counterpart", "disagreement_source",
+                 "generator_voted", "smoothed", "again", "no_counterpart", "disagreement_source",
                  "disagreement_target", "disagree", "points_moved", "generator_kept",
                  "outside_basis", "why")
 
@@ -751,9 +771,18 @@ class PairMaps:
             and not (votes == "auto" and (cloud(p[0]) or cloud(p[1])))}
         V = {n: c[0] for n, c in self.cache.items()}
         on = self.surface()  # the vertices a voted map may point at
+        # [maps] sync_generator: where the refinement moved the generator's map, that map
+        # votes beside it (weighted by its own distortion where the pair's votes are): on a
+        # scan with holes ZoomOut in the bent Laplacian basis errs where the generator does
+        # not, and the median of both with the paths beats either
+        also = {p: (self.raw[p], float(self.infos[p].get("distortion_before", np.nan))
+                    if cost and p in cost else np.nan)
+                for p in self.maps if p in self.raw
+                and self.refiner.generator_votes(self.cache[p[0]], self.cache[p[1]])
+                and not np.array_equal(self.maps[p], self.raw[p])}
         fixed, median, doubted = consensus(self.maps, V, cost, avoid=self.failed,
                                            disagree=self.refiner.disagree,
-                                           rounds=self.refiner.sync_rounds, on=on)
+                                           rounds=self.refiner.sync_rounds, on=on, also=also)
         mode = self.refiner.sync_again if again else "off"
         redo = [] if mode == "off" else [  # the pairs with a point cloud (no faces), or all
             p for p in fixed if (mode == "all" or cloud(p[0]) or cloud(p[1]))
@@ -776,7 +805,7 @@ class PairMaps:
                                 "made again (none kept); the same command makes them again")
                     fixed = more_rounds(fixed, self.maps, Z, V, cost,
                                         self.failed | set(doubted), self.refiner.sync_rounds,
-                                        on)
+                                        on, also)
             for p in redo:
                 fixed[p]["again"] = True
         maps, infos = {}, {}
@@ -785,6 +814,7 @@ class PairMaps:
             infos[p] = {**self.infos[p], **{k: r[k] for k in (
                 "via", "changed", "consistency_before", "consistency_after")},
                 "again": bool(r.get("again", False)),
+                "generator_voted": bool(r.get("also", False)),
                 # each shape's median over every pair mapped (one number, whatever the group)
                 "disagreement_source": median.get(p[0], float("nan")),
                 "disagreement_target": median.get(p[1], float("nan")),

@@ -80,7 +80,14 @@ def geometric_median(P: np.ndarray, w: np.ndarray | None = None, iters: int = 10
                      eps: float = 1e-9) -> np.ndarray:
     """Per point, the weighted geometric median argmin_x sum_i w_i |x - P_i| of m candidate
     positions: P (m, n, 3), w (m,) (default equal) -> (n, 3). Weiszfeld's iterations from
-    the coordinate-wise median."""
+    the coordinate-wise median.
+
+    Where that start is a candidate (maps of several paths often land on the same vertex)
+    the plain step divides by a distance of eps and stays there whatever the others
+    weigh: a vote for the image most paths share. Vardi and Zhang's (2000) step, which
+    leaves such a point where the others outweigh it, was tried and is worse (all pairs
+    x100: hard12's merged-limb scans 2.62 -> 2.68, its holed scans 4.82 -> 4.88;
+    docs/benchmarks.md, "The generator's map votes too")."""
     w = np.ones(len(P)) if w is None else np.asarray(w, dtype=np.float64)
     x = np.median(P, axis=0)  # (n, 3)
     for _ in range(iters):
@@ -162,7 +169,8 @@ def hub_pairs(D: np.ndarray, hubs: int = 8, links: int = 4, avoid=()) -> list:
 
 
 def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24,
-                min_via: int = 2, avoid=(), on: dict | None = None) -> dict:
+                min_via: int = 2, avoid=(), on: dict | None = None,
+                also: dict | None = None) -> dict:
     """For each pair (A, B) of ``maps``, the consensus map (see the module's text).
     Intermediates C are the other names with both legs A - C and C - B among the maps
     (either direction), at most ``max_via`` of them (evenly spread over the sorted names);
@@ -181,13 +189,21 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
     ``on``: name -> (k,) the vertices a map may point at (a scan's surface vertices, not
     its loose ones nor a cloud's strays: ``geometry/mesh.surface_vertex``); default all.
 
+    ``also``: (A, B) -> (T (n_A,), cost): one more candidate of the pair's own that votes in
+    its median, weighted by its cost as the direct map is by its own (NaN: the pair's
+    votes equal; "also" in the result says whether it voted); it is no leg of other
+    paths and not in the consistencies (the generator's map beside its refinement:
+    ``[maps] sync_generator``). Tried and not kept: letting it vote only where it lands no
+    farther from the paths than the direct map (docs/benchmarks.md, "The generator's map
+    votes too").
+
     Returns (A, B) -> {"T": (n_A,) map, "via": how many paths voted besides the direct map
     (0: kept as it was), "changed": share of A's vertices whose image changed,
     "consistency_before", "consistency_after": ``disagreement`` of the direct and of the
     new map with the composed ones}."""
     legs = Legs(maps, V, on)
     names = sorted({n for p in maps for n in p})
-    cost, on = cost or {}, on or {}
+    cost, on, also = cost or {}, on or {}, also or {}
 
     def leg_cost(X, Y) -> float:
         return cost.get((X, Y), cost.get((Y, X), np.nan))
@@ -202,24 +218,30 @@ def synchronize(maps: dict, V: dict, cost: dict | None = None, max_via: int = 24
         if len(via) < min_via:
             out[(A, B)] = {"T": T_AB, "via": 0, "changed": 0.0,
                            "consistency_before": float("nan"),
-                           "consistency_after": float("nan")}
+                           "consistency_after": float("nan"), "also": False}
             continue
         composed = [compose(legs(A, C), legs(C, B)) for C in via]
         P = np.stack([V[B][T] for T in [T_AB, *composed]])  # (m, n_A, 3)
         c = np.array([leg_cost(A, B)] + [leg_cost(A, C) + leg_cost(C, B) for C in via])
-        w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
-        x = geometric_median(P, w)  # (n_A, 3)
-        T = nearest(x, V[B]) if on.get(B) is None else on[B][nearest(x, V[B][on[B]])]
         diag = float(np.linalg.norm(V[B].max(0) - V[B].min(0)))
+        before = disagreement(P[0], P[1:], diag)
+        P_vote = P
+        if (A, B) in also:  # (m + 1, n_A, 3): the pair's own other candidate votes too
+            T_also, c_also = also[(A, B)]
+            P_vote, c = np.concatenate([P, V[B][T_also][None]]), np.append(c, c_also)
+        w = 1.0 / c ** 2 if np.isfinite(c).all() and (c > 0).all() else np.ones(len(c))
+        x = geometric_median(P_vote, w)  # (n_A, 3)
+        T = nearest(x, V[B]) if on.get(B) is None else on[B][nearest(x, V[B][on[B]])]
         out[(A, B)] = {"T": T, "via": len(via), "changed": float((T != T_AB).mean()),
-                       "consistency_before": disagreement(P[0], P[1:], diag),
-                       "consistency_after": disagreement(V[B][T], P[1:], diag)}
+                       "consistency_before": before,
+                       "consistency_after": disagreement(V[B][T], P[1:], diag),
+                       "also": (A, B) in also}
     return out
 
 
 def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
-              disagree: float = 0.0, rounds: int = 1,
-              on: dict | None = None) -> tuple[dict, dict, dict]:
+              disagree: float = 0.0, rounds: int = 1, on: dict | None = None,
+              also: dict | None = None) -> tuple[dict, dict, dict]:
     """``synchronize`` with the shapes of ``avoid`` (failed fits) no intermediates, and,
     where ``disagree`` > 0, also the shapes whose maps disagree with the collection, named
     one at a time, the worst first: each pass, every shape's median disagreement
@@ -245,7 +267,7 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
     last pass with no named shape and none of ``avoid``, none where no such pair had a
     path; {name: median} of the named shapes, none of ``avoid``)."""
     avoid, named = set(avoid), {}
-    fixed = synchronize(maps, V, cost, avoid=avoid, on=on)
+    fixed = synchronize(maps, V, cost, avoid=avoid, on=on, also=also)
     while True:
         left = avoid | set(named)
         median, _ = disagreeing({p: r for p, r in fixed.items() if not set(p) & left}, 0.0)
@@ -254,14 +276,14 @@ def consensus(maps: dict, V: dict, cost: dict | None = None, avoid=(),
             # a failed fit's median too, over all its pairs (every path but avoid's)
             failed = {n: m for n, m in disagreeing(fixed, 0.0)[0].items() if n in avoid}
             fixed = more_rounds(fixed, maps, {p: r["T"] for p, r in fixed.items()}, V, cost,
-                                avoid | set(named), int(rounds) - 1, on)
+                                avoid | set(named), int(rounds) - 1, on, also)
             return fixed, {**median, **failed, **named}, named
         named[worst] = median[worst]
-        fixed = synchronize(maps, V, cost, avoid=avoid | set(named), on=on)
+        fixed = synchronize(maps, V, cost, avoid=avoid | set(named), on=on, also=also)
 
 
 def more_rounds(fixed: dict, maps: dict, start: dict, V: dict, cost: dict | None, avoid,
-                rounds: int, on: dict | None = None) -> dict:
+                rounds: int, on: dict | None = None, also: dict | None = None) -> dict:
     """``fixed`` (``synchronize``'s results for the maps as given, ``maps``) with the maps
     of ``rounds`` rounds of ``synchronize`` from ``start`` (each round's maps the direct
     maps and the legs of the next; none of ``avoid`` a path): "T", "consistency_after" and
@@ -271,7 +293,7 @@ def more_rounds(fixed: dict, maps: dict, start: dict, V: dict, cost: dict | None
     if rounds <= 0:
         return fixed
     for _ in range(rounds):
-        res = synchronize(start, V, cost, avoid=avoid, on=on)
+        res = synchronize(start, V, cost, avoid=avoid, on=on, also=also)
         start = {p: r["T"] for p, r in res.items()}
     return {p: {**fixed[p], "T": r["T"], "consistency_after": r["consistency_after"],
                 "changed": float((r["T"] != maps[p]).mean())} for p, r in res.items()}

@@ -952,3 +952,32 @@ def test_maps_with_a_point_cloud_keep_the_generator_s_unless_the_refinement_move
     for bad in ({"points": "mesh"}, {"points_moved": -1}):
         with pytest.raises(GencorresError, match="points"):
             pipeline.Refiner({**cfg, **bad})
+
+
+def test_the_generator_s_map_votes_where_a_shape_of_the_pair_has_a_rim():
+    """[maps] sync_generator "auto": a pair with a holed scan (a boundary, or loose
+    vertices) lets the generator's map vote in its consensus; closed meshes and point
+    clouds do not; true and false say so for every pair, and another value is refused."""
+    from conftest import sphere
+
+    from gencorres.config import resolve
+    from gencorres.errors import GencorresError
+    from gencorres.pipeline import Refiner
+
+    V, F = sphere(1.0, 16)
+    hole = np.linalg.norm(V - V[np.argmax(V[:, 0])], axis=1) < 0.45
+    closed, cloud = (V, V, F, F), (V, V, F, None)
+    holed = (V, V, F, F[~hole[F].any(1)])  # the hole's vertices left loose
+    keep = np.flatnonzero(~hole)  # the same hole as a boundary: its vertices dropped
+    new = np.full(len(V), -1)
+    new[keep] = np.arange(len(keep))
+    cut = (V[keep], V, F, new[F[~hole[F].any(1)]])
+    maps = resolve("tiny")["maps"]
+    auto = Refiner(maps)
+    assert auto.sync_generator == "auto"
+    assert auto.generator_votes(holed, closed) and auto.generator_votes(closed, cut)
+    assert not auto.generator_votes(closed, closed) and not auto.generator_votes(cloud, closed)
+    assert Refiner({**maps, "sync_generator": True}).generator_votes(closed, cloud)
+    assert not Refiner({**maps, "sync_generator": False}).generator_votes(holed, cut)
+    with pytest.raises(GencorresError, match="sync_generator"):
+        Refiner({**maps, "sync_generator": "yes"})

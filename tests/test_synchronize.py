@@ -222,3 +222,27 @@ def test_maps_voted_or_inverted_point_only_at_the_vertices_allowed():
     d = np.linalg.norm(V["B"][:, None] - back[on["A"]][None], axis=2)
     chosen = np.linalg.norm(V["B"] - V["B"][maps[("A", "B")][T_BA]], axis=1)
     assert np.allclose(chosen, d.min(1))  # (ties: several a share an image)
+
+
+def test_the_pair_s_own_other_map_votes_but_is_no_leg_and_no_consistency():
+    """``also`` (the generator's map beside its refinement): shape 0's direct map to 1 is
+    flipped, and so is the path through 2 (its leg 0 -> 2 too), against the two right
+    paths (through 3 and 4): a tie. The pair's other candidate, right, breaks it; the
+    consistencies and every other pair's map stay the same (it is no leg of theirs)."""
+    V, truth, mirror = collection(5, seed=3)
+    maps = {p: T for p, T in truth.items() if p[0] < p[1]}
+    for c in "12":
+        maps[("0", c)] = compose(mirror, truth[("0", c)])
+    plain = synchronize(maps, V)
+    assert not np.array_equal(plain[("0", "1")]["T"], truth[("0", "1")])
+    also = {("0", "1"): (truth[("0", "1")], np.nan)}
+    voted = synchronize(maps, V, also=also)
+    assert np.array_equal(voted[("0", "1")]["T"], truth[("0", "1")])
+    for p in maps:
+        assert voted[p]["consistency_before"] == plain[p]["consistency_before"], p
+        if p != ("0", "1"):
+            assert np.array_equal(voted[p]["T"], plain[p]["T"]), p
+    assert voted[("0", "1")]["also"] and not plain[("0", "1")]["also"]
+    # and through ``consensus``, which passes it to every round
+    fixed, _, _ = consensus(maps, V, also=also)
+    assert np.array_equal(fixed[("0", "1")]["T"], truth[("0", "1")])
