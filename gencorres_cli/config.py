@@ -488,7 +488,7 @@ def resolve(profile: str = "quick", config_file=None, overrides: dict | None = N
 
 # keys that take a bool or "auto" (the default "auto" is a string, so the type check of
 # the other keys would refuse true and false)
-BOOL_OR_AUTO = {("maps", "partial")}
+BOOL_OR_AUTO = {("maps", "partial"), ("maps", "sync_generator")}
 
 
 def _merge(cfg: dict, user: dict, where: str):

@@ -10,6 +10,7 @@ other and not with it; and where every map is right, each still carries its own 
 noise. So every map is replaced by the consensus of all of them:
 
     S_AB       = {T_AB} + {T_CB o T_AC : C an intermediate shape}     (maps A -> B)
+                 (+ the pair's own other candidate, ``synchronize``'s ``also``)
     w_T        = 1, or 1 / cost(T)^2, cost = the sum of the legs' distortions   (optional)
     x_a        = argmin_x sum over T in S_AB of w_T |x - V_B[T a]|    (geometric median)
     T'_AB[a]   = the vertex of B nearest x_a

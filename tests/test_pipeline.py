@@ -981,3 +981,15 @@ def test_the_generator_s_map_votes_where_a_shape_of_the_pair_has_a_rim():
     assert not Refiner({**maps, "sync_generator": False}).generator_votes(holed, cut)
     with pytest.raises(GencorresError, match="sync_generator"):
         Refiner({**maps, "sync_generator": "yes"})
+
+
+def test_sync_generator_takes_true_false_or_auto_from_a_configuration_file(tmp_path):
+    from gencorres.config import resolve
+    from gencorres.errors import GencorresError
+
+    for text, value in (("false", False), ("true", True), ('"auto"', "auto")):
+        (tmp_path / "c.toml").write_text(f"[maps]\nsync_generator = {text}\n")
+        assert resolve("quick", tmp_path / "c.toml")["maps"]["sync_generator"] == value
+    (tmp_path / "c.toml").write_text('[maps]\nsync_generator = "yes"\n')
+    with pytest.raises(GencorresError, match="sync_generator"):
+        resolve("quick", tmp_path / "c.toml")
