@@ -252,14 +252,17 @@ class Refiner:
             return bool(self.partial)
         return has_rim(dst)
 
-    def generator_votes(self, src: tuple, dst: tuple) -> bool:
+    def generator_votes(self, key_A, src: tuple, key_B, dst: tuple) -> bool:
         """Whether the generator's own map of a refined pair votes in the pair's consensus
         beside the refined map ([maps] sync_generator; "auto": where either shape is a mesh
-        with a rim, whose Laplacian basis its holes bend). ``src``, ``dst``: as from
-        ``generated``."""
+        with a rim, whose Laplacian basis its holes bend; each shape's rim found once per
+        key). ``src``, ``dst``: as from ``generated``."""
         if self.sync_generator != "auto":
             return bool(self.sync_generator)
-        return has_rim(src) or has_rim(dst)
+        for key, shape in ((key_A, src), (key_B, dst)):
+            if ("rim", key) not in self.views:
+                self.views[("rim", key)] = has_rim(shape)
+        return self.views[("rim", key_A)] or self.views[("rim", key_B)]
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
@@ -354,7 +357,8 @@ class Refiner:
                 T = self.nearest_on(full_key_B, full_B)(P)[0]
             else:
                 T = b_sub[2][T]
-            if off.any():  # as below, on the full shape (the subsample has few of them)
+            if off.any():  # as below, on the full shape (the subsample has few of them),
+                # and with T0's own vertices of B (not carried through B's subsample)
                 T = np.where(off, full_T0, T)
                 info["outside_basis"] = round(float(off.mean()), 5)
             info["subsample"] = "+".join(k for k, v in (("A", a_sub), ("B", b_sub)) if v)
@@ -778,7 +782,7 @@ class PairMaps:
         also = {p: (self.raw[p], float(self.infos[p].get("distortion_before", np.nan))
                     if cost and p in cost else np.nan)
                 for p in self.maps if p in self.raw
-                and self.refiner.generator_votes(self.cache[p[0]], self.cache[p[1]])
+                and self.refiner.generator_votes(p[0], self.cache[p[0]], p[1], self.cache[p[1]])
                 and not np.array_equal(self.maps[p], self.raw[p])}
         fixed, median, doubted = consensus(self.maps, V, cost, avoid=self.failed,
                                            disagree=self.refiner.disagree,

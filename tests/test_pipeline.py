@@ -975,10 +975,14 @@ def test_the_generator_s_map_votes_where_a_shape_of_the_pair_has_a_rim():
     maps = resolve("tiny")["maps"]
     auto = Refiner(maps)
     assert auto.sync_generator == "auto"
-    assert auto.generator_votes(holed, closed) and auto.generator_votes(closed, cut)
-    assert not auto.generator_votes(closed, closed) and not auto.generator_votes(cloud, closed)
-    assert Refiner({**maps, "sync_generator": True}).generator_votes(closed, cloud)
-    assert not Refiner({**maps, "sync_generator": False}).generator_votes(holed, cut)
+    assert auto.generator_votes("holed", holed, "closed", closed)
+    assert auto.generator_votes("closed", closed, "cut", cut)
+    assert not auto.generator_votes("closed", closed, "closed", closed)
+    assert not auto.generator_votes("cloud", cloud, "closed", closed)
+    assert Refiner({**maps, "sync_generator": True}).generator_votes("closed", closed,
+                                                                     "cloud", cloud)
+    assert not Refiner({**maps, "sync_generator": False}).generator_votes("holed", holed,
+                                                                          "cut", cut)
     with pytest.raises(GencorresError, match="sync_generator"):
         Refiner({**maps, "sync_generator": "yes"})
 
