@@ -337,13 +337,16 @@ def _refiner(run: Run, refine: str | None) -> pipeline.Refiner:
 
 
 def match(run, a, b, *, refine: str | None = None, device: str = "auto",
-          return_info: bool = False):
+          paths: int | None = None, return_info: bool = False):
     """The map from shape ``a`` to shape ``b``: (n_A,) int64, the 0-based vertex of B for
     each vertex of A. ``a`` and ``b`` are names of shapes of the run, paths of new shape
     files, or arrays: V (n, 3) for a point cloud, or (V, F) for a mesh. New shapes are fitted
     to the run first (encoded, the template carried to them, the mesh generator's latent
-    fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. With
-    ``return_info``, returns (map, dict of what the refinement did; its "failed" holds
+    fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. Between two
+    shapes of the run the refined map is voted on as `eval`'s maps are, through the check's
+    refined maps and ``paths`` more shapes [the run's ``[maps] match_paths``; 0: the pair's
+    refined map alone] (``pipeline.match_legs``). With ``return_info``, returns (map, dict
+    of what the refinement did, its "via": how many paths voted; its "failed" holds
     {"A"/"B": what that shape's fit failed} for a shape whose template fit failed, whose
     map is not to be trusted)."""
     pick_device(device)
@@ -352,18 +355,31 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     specs = [pipeline.resolve_spec(run, s, label) for s, label in ((a, "A"), (b, "B"))]
     refiner = _refiner(run, refine)  # the configuration is checked before any work too
     refiner.keep_points = True  # [maps] points
+    if paths is None:
+        paths = int(config_mod.for_run(run)["maps"].get("match_paths", 0))
+    if paths < 0:
+        raise GencorresError(f"paths = {paths}: give 0 or more (0: the pair alone)")
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
-    from gencorres.geometry.mesh import surface_vertex
+    A, B = specs[0].name, specs[1].name
+    if A is not None and B is not None and A != B and refiner.on and refiner.sync and paths:
+        # both of the run: voted on with the paths through other shapes, as `eval` does
+        maps, infos, _ = pipeline.pair_maps(run, [(A, B)], refiner,
+                                            legs=pipeline.match_legs(run, A, B, paths))
+        T, info = maps[(A, B)], dict(infos[(A, B)])
+    else:
+        from gencorres.geometry.mesh import surface_vertex
 
-    snap = surface_vertex(dst[0], dst[3])  # never onto a loose vertex of B
-    raw = snap[pipeline.map_between(src, dst)]
-    T, info = refiner(specs[0].key, src, specs[1].key, dst, raw, doubt=bool(bad_A or bad_B))
-    T, said = refiner.for_points(src, dst, raw, snap[np.asarray(T, dtype=np.int64)])
-    info.update(said)
-    if refiner.partial_for(dst):  # -1 where B lacks the part of A ([maps] partial)
-        gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
-        T = np.where(gone, -1, T)
-        info["no_counterpart"] = float(gone.mean())
+        snap = surface_vertex(dst[0], dst[3])  # never onto a loose vertex of B
+        raw = snap[pipeline.map_between(src, dst)]
+        T, info = refiner(specs[0].key, src, specs[1].key, dst, raw,
+                          doubt=bool(bad_A or bad_B))
+        T, said = refiner.for_points(src, dst, raw, snap[np.asarray(T, dtype=np.int64)])
+        info.update(said)
+        info["via"] = 0
+        if refiner.partial_for(dst):  # -1 where B lacks the part of A ([maps] partial)
+            gone = pipeline.no_counterpart(src, dst, share=refiner.partial_share)
+            T = np.where(gone, -1, T)
+            info["no_counterpart"] = float(gone.mean())
     info["failed"] = {k: v for k, v in (("A", bad_A), ("B", bad_B)) if v}
     for k, v in info["failed"].items():
         log.warning("%s (%s): %s; this map is not to be trusted",

@@ -763,7 +763,11 @@ def _report_check(report: dict, out: Path):
               help="A finished run (`gencorres fit`).")
 @device_option
 @_refine_option
-def match(a, b, out, run_dir, device, refine):
+@click.option("--paths", type=click.IntRange(0), default=None,
+              help="Between two shapes of the run: how many other shapes' paths A -> C -> B "
+                   "vote on the map beside the check's maps (0: the pair's refined map "
+                   "alone). [default: the run's [maps] match_paths, 4]")
+def match(a, b, out, run_dir, device, refine, paths):
     """The map from shape A to shape B: line i of OUT is the 0-based vertex of B matching
     vertex i of A (an int array if OUT ends in .npy).
 
@@ -774,17 +778,24 @@ def match(a, b, out, run_dir, device, refine):
 
     The map goes through the generated meshes of A and B, then ZoomOut refines it (a few
     seconds; --refine none skips it) and the refined map is kept unless it is mirrored or
-    more than twice as distorted as the generator's; the line printed says which. (A
-    single pair gets no consensus through other shapes; `eval` maps do.)"""
+    more than twice as distorted as the generator's; the line printed says which. Between
+    two shapes of the run it is then voted on as `eval`'s maps are, with the paths through
+    other shapes (the check's refined maps, and the legs to --paths more shapes, refined
+    then: about half a minute on 5k-vertex scans); a new file's map is the pair's alone."""
     from gencorres import api
 
     if out.parent != Path("") and not out.parent.is_dir():
         raise click.BadParameter(f"{out.parent} is not a folder", param_hint="OUT")
-    idx, info = api.match(run_dir, a, b, refine=refine, device=device, return_info=True)
+    idx, info = api.match(run_dir, a, b, refine=refine, device=device, paths=paths,
+                          return_info=True)
     if "distortion_after" in info:
         echo(f"ZoomOut refinement {'kept' if info['kept'] else 'rejected'}: geodesic "
              f"distortion {info['distortion_before']:.4f} -> {info['distortion_after']:.4f}, "
              f"moved {info['moved']:.3f}")
+    if info.get("via"):
+        echo(f"voted on with {plural(info['via'], 'path')} through other shapes: "
+             f"{100 * info.get('changed', 0):.1f} % of the vertices moved"
+             + ("; the generator's own map voted too" if info.get("generator_voted") else ""))
     if "generator_kept" in info:  # a pair with a point cloud ([maps] points)
         moved = (f": the refinement moved it by {info['points_moved']:.2f} (x100 sqrt(area); "
                  "[maps] points_moved)" if "points_moved" in info else "")

@@ -634,14 +634,23 @@ def _plain(o):
 REFINED = "refined.npz"  # RUN/check/REFINED: the check's refined maps (``PairMaps.save``)
 
 
+# [maps] keys that only say how refined maps are voted on, marked, checked or matched, not
+# how one pair is refined: a saved refinement (``refined_key``) holds whatever they are
+VOTE_ONLY = frozenset({"sync", "sync_votes", "sync_rounds", "sync_generator", "sync_again",
+                       "again_from", "again_passes", "disagree", "check_hubs", "check_links",
+                       "match_paths", "partial", "partial_share", "points", "points_moved"})
+
+
 def refined_key(run: Run, cfg_maps: dict) -> str:
     """What a pair's refined map depends on, hashed: the published outputs
     (``Run.outputs_digest``), the inputs' record (files and frames), the [maps] section
-    and the failed fits (a map from scratch is tried for their pairs)."""
+    but its ``VOTE_ONLY`` keys, and the failed fits (a map from scratch is tried for their
+    pairs)."""
     import hashlib
 
     h = hashlib.sha256()
     inputs = run.path / "inputs.json"
+    cfg_maps = {k: v for k, v in cfg_maps.items() if k not in VOTE_ONLY}
     for part in (run.outputs_digest() or "", inputs.read_text() if inputs.is_file() else "",
                  json.dumps(cfg_maps, sort_keys=True, default=str),
                  ",".join(sorted(run.failed()))):
@@ -829,12 +838,15 @@ class PairMaps:
 POINTS_KEPT = "a point cloud: the generator's map ([maps] points)"
 
 
-def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict]:
+def pair_maps(run: Run, pairs: list, refiner: Refiner,
+              legs=None) -> tuple[dict, dict, dict]:
     """Maps between run shapes for (Y, X) pairs (``PairMaps``): refined pair by pair, then
     (``[maps] sync``) each replaced by the consensus of the paths through the other shapes
     (registration/synchronize.py); a pair with a point cloud the generator's own map as
     ``[maps] points`` says (``Refiner.keeps``, ``Refiner.for_points``); last, -1 where B
-    lacks A's part ([maps] partial).
+    lacks A's part ([maps] partial). ``legs``: a function of the check's refined pairs
+    (``PairMaps.known``, [(Y, X)]) giving more pairs that are refined and voted on beside
+    ``pairs`` only as the legs of their paths (``match_legs``), not returned.
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
@@ -842,12 +854,15 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     refiner.keep_points = True
     made = PairMaps(run, refiner)
     made.reuse(run.path / "check" / REFINED)
-    made.refine(pairs)
+    extra = [] if legs is None or not refiner.sync else [
+        p for p in dict.fromkeys(legs(list(made.known))) if p not in pairs]
+    made.refine(pairs + extra)
     if made.reused:
         log.info("%d of the %d pairs' refinements taken from the check (%s)", made.reused,
-                 len(pairs), run.path / "check" / REFINED)
+                 len(pairs) + len(extra), run.path / "check" / REFINED)
     maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
-    raw, cache = dict(made.raw), made.cache
+    maps, infos = {p: maps[p] for p in pairs}, {p: infos[p] for p in pairs}
+    raw, cache = {p: made.raw[p] for p in pairs}, made.cache
     for p in pairs:  # a pair with a point cloud: the generator's map, as [maps] points says
         if refiner.keeps(cache[p[0]], cache[p[1]]):  # its info says so (``Refiner``)
             maps[p] = raw[p]
@@ -864,17 +879,48 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner) -> tuple[dict, dict, dict
     return maps, infos, raw
 
 
-def hub_pairs_of(run: Run, names: list, failed, hubs: int, links: int) -> tuple[list, np.ndarray]:
-    """The check's pairs of ``names`` (``synchronize.hub_pairs`` over their stage I codes,
-    no hub among ``failed``): ([(Y, X)], D (S, S) the codes' distances)."""
-    from gencorres.registration.synchronize import hub_pairs
+def code_distances(run: Run, names: list) -> np.ndarray:
+    """(S, S) the distances between the stage I codes of ``names``."""
     from gencorres.stage1 import latents
 
     every, mu = latents(run)
     mu = mu[[every.index(n) for n in names]]  # (S, d) the inputs' codes
-    D = np.linalg.norm(mu[:, None] - mu[None], axis=2)  # (S, S)
+    return np.linalg.norm(mu[:, None] - mu[None], axis=2)
+
+
+def hub_pairs_of(run: Run, names: list, failed, hubs: int, links: int) -> tuple[list, np.ndarray]:
+    """The check's pairs of ``names`` (``synchronize.hub_pairs`` over their stage I codes,
+    no hub among ``failed``): ([(Y, X)], D (S, S) the codes' distances)."""
+    from gencorres.registration.synchronize import hub_pairs
+
+    D = code_distances(run, names)
     bad = [names.index(n) for n in failed]
     return [(names[i], names[j]) for i, j in hub_pairs(D, hubs, links, bad)], D
+
+
+def match_legs(run: Run, A: str, B: str, paths: int):
+    """For ``pair_maps``'s ``legs``: what ``match A B`` between two run shapes votes over
+    besides the pair itself, as `eval`'s maps are voted on: the check's refined pairs (read
+    back, no work) and the legs A - C, C - B to the ``paths`` shapes C nearest both in stage
+    I's codes (no failed fit, no shape the check named), each in the direction the check
+    has it, else refined now (at most 2 x ``paths`` pairs). On hard12's holed scans, all 66
+    pairs so matched one by one, x100: 4.44 with 4 paths, 4.49 with the check's pairs
+    alone, against 4.39 for `eval`'s vote over every pair and 7.53 for the pair alone
+    (docs/benchmarks.md, "`match` votes too"). -> a function of the check's pairs."""
+    names = run.names()
+    bad = set(run.failed()) | set(run.disagreeing())
+    D = code_distances(run, names)
+    i, j = names.index(A), names.index(B)
+    near = sorted((k for k, n in enumerate(names) if n not in bad and k not in (i, j)),
+                  key=lambda k: (D[i, k] + D[j, k], names[k]))
+    Cs = [names[k] for k in near[:max(int(paths), 0)]]
+
+    def legs(known: list) -> list:
+        have = set(known)
+        return known + [(X, Y) if (X, Y) in have or (Y, X) not in have else (Y, X)
+                        for C in Cs for X, Y in ((A, C), (C, B))]
+
+    return legs
 
 
 def check(run: Run, cfg_maps: dict) -> dict:

@@ -152,6 +152,53 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
     assert "encoding" not in res.output
 
 
+def test_match_between_run_shapes_is_voted_on_through_other_shapes(fitted, synth_set,
+                                                                    tmp_path):
+    """``match A B`` between two shapes of the run votes on the pair's refined map with the
+    paths through other shapes, as `eval`'s maps are (the check's refined maps and legs to
+    the nearest shapes), and ``--paths 0`` keeps the pair's refined map alone: the vote
+    moves the map and it scores no worse against the truth; the legs avoid failed fits."""
+    import gencorres
+    from gencorres import pipeline
+    from gencorres.dataset import load_gt
+    from gencorres.eval.protocol import score_pairs
+    from gencorres.run import Run
+
+    a, b = "anny_001", "anny_004"
+    alone, said_alone = gencorres.match(fitted, a, b, paths=0, return_info=True)
+    voted, said = gencorres.match(fitted, a, b, return_info=True)
+    assert said_alone["via"] == 0 and said["via"] >= 2, (said_alone, said)
+    assert not np.array_equal(alone, voted)
+    meshes, gt = load_gt(synth_set, [a, b])
+    err = {k: 100 * float(score_pairs(meshes, gt, {(a, b): T}, "heat")[(a, b)]["err"].mean())
+           for k, T in (("alone", alone), ("voted", voted))}
+    print(f"match {a} -> {b}, error x100: {err}")
+    assert err["voted"] <= err["alone"] + 0.05, err
+    out = tmp_path / "a2b.txt"
+    res = invoke("match", a, b, out, "--model", fitted)
+    assert res.exit_code == 0 and "through other shapes" in res.output, res.output
+    n_B = len(read_shape(synth_set / "off" / f"{b}.off").V)
+    assert np.array_equal(read_map(out, len(voted), n_B), voted)
+    res = CliRunner().invoke(cli, ["match", a, b, str(out), "--model", str(fitted),
+                                   "--paths", "-1"])
+    assert res.exit_code == 2 and "--paths" in res.output, res.output
+    # the legs: the check's pairs as they are, then A - C and C - B to the nearest shapes,
+    # each in the direction the check has it; never through a failed fit
+    run = Run(fitted)
+    others = [n for n in run.names() if n not in (a, b)]
+    known = [(others[0], a)]
+    legs = pipeline.match_legs(run, a, b, 2)(known)
+    assert legs[0] == known[0] and len(legs) == 5
+    Cs = {n for p in legs[1:] for n in p} - {a, b}
+    assert len(Cs) == 2 and all({a, c} in map(set, legs) and {c, b} in map(set, legs)
+                                for c in Cs)
+    assert (a, others[0]) not in legs[1:]  # the check's direction kept
+    failed_one = sorted(Cs)[0]
+    run.failed = lambda: {failed_one: ["made to fail by the test"]}
+    legs = pipeline.match_legs(run, a, b, 2)([])
+    assert len(legs) == 4 and failed_one not in {n for p in legs for n in p}
+
+
 def test_a_new_file_gets_the_frame_of_the_input_it_copies(fitted, synth_set):
     """``match`` of a file the run does not know finds its frame as the fit found the
     inputs': a turned and scaled copy of an input lands where that input does."""
@@ -736,6 +783,9 @@ def test_eval_takes_the_maps_the_check_refined_and_they_are_the_ones_it_would_ma
     # another basis size, or --refine none: nothing taken
     assert pipeline.PairMaps(run, pipeline.Refiner({**cfg, "k_final": 30})).reuse(saved) == 0
     assert pipeline.PairMaps(run, pipeline.Refiner({**cfg, "refine": "none"})).reuse(saved) == 0
+    # a key that only says how the maps are voted on or matched: all taken
+    assert pipeline.PairMaps(run, pipeline.Refiner({**cfg, "sync_generator": True,
+                                                    "match_paths": 0})).reuse(saved) > 0
     # a map file published again (another inode, same bytes would hash alike: new bytes)
     m = run.path / "maps" / f"{run.names()[0]}.txt"
     m.write_text(m.read_text() + "\n")
