@@ -342,10 +342,10 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     each vertex of A. ``a`` and ``b`` are names of shapes of the run, paths of new shape
     files, or arrays: V (n, 3) for a point cloud, or (V, F) for a mesh. New shapes are fitted
     to the run first (encoded, the template carried to them, the mesh generator's latent
-    fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. Between two
-    shapes of the run the refined map is voted on as `eval`'s maps are, through the check's
-    refined maps and ``paths`` more shapes [the run's ``[maps] match_paths``; 0: the pair's
-    refined map alone] (``pipeline.match_legs``). With ``return_info``, returns (map, dict
+    fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. Where A or B
+    is a shape of the run, the refined map is voted on as `eval`'s maps are, through the
+    check's refined maps and ``paths`` more shapes of the run [its ``[maps] match_paths``;
+    0: the pair's refined map alone] (``pipeline.match_legs``). With ``return_info``, returns (map, dict
     of what the refinement did, its "via": how many paths voted; its "failed" holds
     {"A"/"B": what that shape's fit failed} for a shape whose template fit failed, whose
     map is not to be trusted)."""
@@ -360,19 +360,23 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     if paths < 0:
         raise GencorresError(f"paths = {paths}: give 0 or more (0: the pair alone)")
     (src, bad_A), (dst, bad_B) = (pipeline.shape_for_match(run, s, device) for s in specs)
-    A, B = specs[0].name, specs[1].name
-    if A is not None and B is not None and A != B and refiner.on and refiner.sync and paths:
-        # both of the run: voted on with the paths through other shapes, as `eval` does
+    A, B = specs[0].key, specs[1].key
+    if (A != B and refiner.on and refiner.sync and paths
+            and (specs[0].name is not None or specs[1].name is not None)):
+        # voted on with the paths through the run's shapes, as `eval` does (a new file is
+        # one more shape of the vote, under its key)
+        new = {s.key: (shape, bool(bad)) for s, shape, bad in
+               ((specs[0], src, bad_A), (specs[1], dst, bad_B)) if s.name is None}
         maps, infos, _ = pipeline.pair_maps(run, [(A, B)], refiner,
-                                            legs=pipeline.match_legs(run, A, B, paths))
+                                            legs=pipeline.match_legs(run, A, B, paths),
+                                            shapes=new)
         T, info = maps[(A, B)], dict(infos[(A, B)])
-    else:
+    else:  # the pair alone (--paths 0, --refine none, two new files)
         from gencorres.geometry.mesh import surface_vertex
 
         snap = surface_vertex(dst[0], dst[3])  # never onto a loose vertex of B
         raw = snap[pipeline.map_between(src, dst)]
-        T, info = refiner(specs[0].key, src, specs[1].key, dst, raw,
-                          doubt=bool(bad_A or bad_B))
+        T, info = refiner(A, src, B, dst, raw, doubt=bool(bad_A or bad_B))
         T, said = refiner.for_points(src, dst, raw, snap[np.asarray(T, dtype=np.int64)])
         info.update(said)
         info["via"] = 0

@@ -764,9 +764,9 @@ def _report_check(report: dict, out: Path):
 @device_option
 @_refine_option
 @click.option("--paths", type=click.IntRange(0), default=None,
-              help="Between two shapes of the run: how many other shapes' paths A -> C -> B "
-                   "vote on the map beside the check's maps (0: the pair's refined map "
-                   "alone). [default: the run's [maps] match_paths, 4]")
+              help="How many other shapes' paths A -> C -> B vote on the map beside the "
+                   "check's maps, where A or B is a shape of the run (0: the pair's refined "
+                   "map alone). [default: the run's [maps] match_paths, 4]")
 def match(a, b, out, run_dir, device, refine, paths):
     """The map from shape A to shape B: line i of OUT is the 0-based vertex of B matching
     vertex i of A (an int array if OUT ends in .npy).
@@ -778,10 +778,10 @@ def match(a, b, out, run_dir, device, refine, paths):
 
     The map goes through the generated meshes of A and B, then ZoomOut refines it (a few
     seconds; --refine none skips it) and the refined map is kept unless it is mirrored or
-    more than twice as distorted as the generator's; the line printed says which. Between
-    two shapes of the run it is then voted on as `eval`'s maps are, with the paths through
-    other shapes (the check's refined maps, and the legs to --paths more shapes, refined
-    then: about half a minute on 5k-vertex scans); a new file's map is the pair's alone."""
+    more than twice as distorted as the generator's; the line printed says which. Where A
+    or B is a shape of the run, the map is then voted on as `eval`'s maps are, with the
+    paths through other shapes of the run (the check's refined maps, and the legs to
+    --paths more shapes, refined then: about half a minute on 5k-vertex scans)."""
     from gencorres import api
 
     if out.parent != Path("") and not out.parent.is_dir():

@@ -384,9 +384,10 @@ _MAPS = {
     # pairs named, and no other (docs/benchmarks.md). check_hubs = 0: no check
     "check_hubs": 8,
     "check_links": 4,
-    # `match A B` between two shapes of the run: the pair's refined map voted on as
-    # `eval`'s are, through the check's refined maps (RUN/check/refined.npz, no work) and
-    # the legs to the match_paths shapes nearest both in stage I's codes (refined then
+    # `match A B` where A or B is a shape of the run (the other may be a new file): the
+    # pair's refined map voted on as `eval`'s are, through the check's refined maps
+    # (RUN/check/refined.npz, no work) and the legs to the match_paths shapes of the run
+    # nearest both in stage I's codes (refined then
     # unless the check has them; about 8 s a pair on 5k vertices). hard12's holed scans,
     # every pair matched one by one, x100: 7.53 (0: the pair alone) -> 4.44 (4), `eval`'s
     # vote over all pairs 4.39 (docs/benchmarks.md, "`match` votes too")

@@ -838,21 +838,27 @@ class PairMaps:
 POINTS_KEPT = "a point cloud: the generator's map ([maps] points)"
 
 
-def pair_maps(run: Run, pairs: list, refiner: Refiner,
-              legs=None) -> tuple[dict, dict, dict]:
+def pair_maps(run: Run, pairs: list, refiner: Refiner, legs=None,
+              shapes: dict | None = None) -> tuple[dict, dict, dict]:
     """Maps between run shapes for (Y, X) pairs (``PairMaps``): refined pair by pair, then
     (``[maps] sync``) each replaced by the consensus of the paths through the other shapes
     (registration/synchronize.py); a pair with a point cloud the generator's own map as
     ``[maps] points`` says (``Refiner.keeps``, ``Refiner.for_points``); last, -1 where B
     lacks A's part ([maps] partial). ``legs``: a function of the check's refined pairs
     (``PairMaps.known``, [(Y, X)]) giving more pairs that are refined and voted on beside
-    ``pairs`` only as the legs of their paths (``match_legs``), not returned.
+    ``pairs`` only as the legs of their paths (``match_legs``), not returned. ``shapes``:
+    {key: (shape as from ``generated``, whether its fit failed)} for shapes that are not
+    the run's (``match``'s new files), named in ``pairs`` by key.
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
     pairs = list(dict.fromkeys(pairs))
     refiner.keep_points = True
     made = PairMaps(run, refiner)
+    for key, (shape, bad) in (shapes or {}).items():
+        made.cache[key] = shape
+        if bad:
+            made.failed.add(key)
     made.reuse(run.path / "check" / REFINED)
     extra = [] if legs is None or not refiner.sync else [
         p for p in dict.fromkeys(legs(list(made.known))) if p not in pairs]
@@ -899,20 +905,21 @@ def hub_pairs_of(run: Run, names: list, failed, hubs: int, links: int) -> tuple[
 
 
 def match_legs(run: Run, A: str, B: str, paths: int):
-    """For ``pair_maps``'s ``legs``: what ``match A B`` between two run shapes votes over
-    besides the pair itself, as `eval`'s maps are voted on: the check's refined pairs (read
-    back, no work) and the legs A - C, C - B to the ``paths`` shapes C nearest both in stage
-    I's codes (no failed fit, no shape the check named), each in the direction the check
-    has it, else refined now (at most 2 x ``paths`` pairs). On hard12's holed scans, all 66
-    pairs so matched one by one, x100: 4.44 with 4 paths, 4.49 with the check's pairs
-    alone, against 4.39 for `eval`'s vote over every pair and 7.53 for the pair alone
-    (docs/benchmarks.md, "`match` votes too"). -> a function of the check's pairs."""
+    """For ``pair_maps``'s ``legs``: what ``match A B`` votes over besides the pair itself,
+    as `eval`'s maps are voted on: the check's refined pairs (read back, no work) and the
+    legs A - C, C - B to the ``paths`` shapes C of the run nearest both in stage I's codes
+    (nearest the one of the run where the other is a new file; no failed fit, no shape the
+    check named), each in the direction the check has it, else refined now (at most 2 x
+    ``paths`` pairs). On hard12's holed scans, all 66 pairs so matched one by one, x100:
+    4.44 with 4 paths, 4.49 with the check's pairs alone, against 4.39 for `eval`'s vote
+    over every pair and 7.53 for the pair alone (docs/benchmarks.md, "`match` votes too").
+    -> a function of the check's pairs."""
     names = run.names()
     bad = set(run.failed()) | set(run.disagreeing())
     D = code_distances(run, names)
-    i, j = names.index(A), names.index(B)
-    near = sorted((k for k, n in enumerate(names) if n not in bad and k not in (i, j)),
-                  key=lambda k: (D[i, k] + D[j, k], names[k]))
+    ours = [names.index(n) for n in (A, B) if n in names]
+    near = sorted((k for k, n in enumerate(names) if n not in bad and n not in (A, B)),
+                  key=lambda k: (sum(D[i, k] for i in ours), names[k]))
     Cs = [names[k] for k in near[:max(int(paths), 0)]]
 
     def legs(known: list) -> list:

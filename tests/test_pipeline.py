@@ -128,7 +128,8 @@ def test_match_run_shapes_and_new_files(fitted, synth_set, tmp_path):
     # a new shape given as arrays, on the other side: run shape A -> arrays of B (each new
     # shape is fitted to the run first, minutes for a user: one as a file, one as arrays)
     SB = read_shape(synth_set / "off" / f"{b}.off")
-    m3 = gencorres.match(fitted, a, (SB.V @ Q.T + 0.01, SB.F))
+    m3, said = gencorres.match(fitted, a, (SB.V @ Q.T + 0.01, SB.F), return_info=True)
+    assert said["via"] >= 2, said  # voted on through the run's shapes, the new one's too
     # scored against the ground truth, the new shapes' maps are as good as the run
     # shapes' (the tiny profile's generator is coarse, so they are not the same map)
     from gencorres.dataset import load_gt
