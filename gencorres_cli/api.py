@@ -345,10 +345,10 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     fitted). ``refine``: "zoomout" or "none" [the run's ``[maps] refine``]. Where A or B
     is a shape of the run, the refined map is voted on as `eval`'s maps are, through the
     check's refined maps and ``paths`` more shapes of the run [its ``[maps] match_paths``;
-    0: the pair's refined map alone] (``pipeline.match_legs``). With ``return_info``, returns (map, dict
-    of what the refinement did, its "via": how many paths voted; its "failed" holds
-    {"A"/"B": what that shape's fit failed} for a shape whose template fit failed, whose
-    map is not to be trusted)."""
+    0: the pair's refined map alone] (``pipeline.match_legs``). With ``return_info``,
+    returns (map, dict of what the refinement did, its "via": how many paths voted; its
+    "failed" holds {"A"/"B": what that shape's fit failed} for a shape whose template fit
+    failed, whose map is not to be trusted)."""
     pick_device(device)
     run = open_run(run)
     run.require_finished()
