@@ -322,12 +322,15 @@ _MAPS = {
     "sync": True,
     # how the paths vote: "equal", weighted by "distortion" (1 / cost^2, cost the sum of
     # the legs' isometric distortions), or "auto": weighted, but a pair with a point cloud
-    # in a leg (its distortion is measured on a kNN graph) votes equally; and how many
-    # rounds (each round's maps the legs of the next). Refined maps of finished runs, all
-    # pairs, x100, one round -> two, weighted: clean meshes 1.94 -> 1.92, faust20 (12
-    # shapes) 1.38 -> 1.37, merged-limb scans 2.70 -> 2.62; 5k clouds equal votes, two
-    # rounds 4.36 against 5.00 weighted once (docs/benchmarks.md, "The consensus: equal
-    # votes on clouds, two rounds")
+    # in a leg (its distortion is measured on a kNN graph) or a closed scan with handles
+    # the template lacks (merged limbs: its geodesics take short cuts) votes equally; and
+    # how many rounds (each round's maps the legs of the next). Refined maps of finished
+    # runs, all pairs, x100, one round -> two, weighted: clean meshes 1.94 -> 1.92,
+    # faust20 (12 shapes) 1.38 -> 1.37, merged-limb scans 2.70 -> 2.62; 5k clouds equal
+    # votes, two rounds 4.36 against 5.00 weighted once (docs/benchmarks.md, "The
+    # consensus: equal votes on clouds, two rounds"); merged-limb scans weighted -> "auto"
+    # 2.62 -> 2.57 and 2.62 -> 2.57 on two fits; holed scans (they keep the weights) 4.41,
+    # equal 4.56 (docs/benchmarks.md, "Merged scans vote equally")
     "sync_votes": "auto",
     "sync_rounds": 2,
     # the generator's own map of a refined pair votes in the pair's consensus beside the

@@ -168,6 +168,18 @@ def has_rim(shape: tuple) -> bool:
     return bool(rim(len(shape[0]), shape[3]).any())
 
 
+def has_handles(shape: tuple) -> bool:
+    """Whether a shape as from ``generated`` is a closed mesh (no rim: ``has_rim``) with
+    more handles than its generated mesh (the template's topology): limbs merged where
+    they touched, whose geodesics take short cuts across the merges."""
+    if is_cloud(shape) or has_rim(shape):
+        return False
+    from gencorres.geometry.mesh import handles_and_holes
+
+    V, Y, F, FV = shape
+    return handles_and_holes(V, FV)[0] > handles_and_holes(Y, F)[0]
+
+
 class Refiner:
     """ZoomOut refinement of the generator's maps, as the run's ``[maps]`` section says,
     with each shape's Laplacian basis computed once (keyed by name or file)."""
@@ -263,6 +275,17 @@ class Refiner:
             if ("rim", key) not in self.views:
                 self.views[("rim", key)] = has_rim(shape)
         return self.views[("rim", key_A)] or self.views[("rim", key_B)]
+
+    def votes_equally(self, key, shape: tuple) -> bool:
+        """Whether the pairs with this shape vote equally in the consensus ([maps]
+        sync_votes; "auto": a point cloud, whose distortion is measured on its kNN graph,
+        or a closed mesh with handles the template lacks (``has_handles``), whose geodesics
+        take short cuts across its merges: either ranks maps poorly), found once per key."""
+        if self.sync_votes != "auto":
+            return self.sync_votes == "equal"
+        if ("equal", key) not in self.views:
+            self.views[("equal", key)] = is_cloud(shape) or has_handles(shape)
+        return self.views[("equal", key)]
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
@@ -774,14 +797,18 @@ class PairMaps:
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
         # votes weighted by it ([maps] sync_votes = "distortion"; "auto": not a map with a
         # point cloud, whose distortion on its kNN graph ranks maps little better than
-        # chance: a pair with such a leg votes equally); "equal": none
+        # chance, nor with a closed scan whose merged limbs give its geodesics short cuts:
+        # a pair with such a leg votes equally, ``Refiner.votes_equally``); "equal": none
         def cloud(n):
             return is_cloud(self.cache[n])
+
+        def equal(n):
+            return self.refiner.votes_equally(n, self.cache[n])
 
         votes = self.refiner.sync_votes
         cost = None if votes == "equal" else {
             p: i["distortion_after"] for p, i in self.infos.items() if "distortion_after" in i
-            and not (votes == "auto" and (cloud(p[0]) or cloud(p[1])))}
+            and not (equal(p[0]) or equal(p[1]))}
         V = {n: c[0] for n, c in self.cache.items()}
         on = self.surface()  # the vertices a voted map may point at
         # [maps] sync_generator: where the refinement moved the generator's map, that map

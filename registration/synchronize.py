@@ -18,8 +18,8 @@ noise. So every map is replaced by the consensus of all of them:
 The geometric median (Weiszfeld's iterations) ignores a minority of paths that have a
 wrong leg, and averages the noise of the others; the weights let a reliable direct map
 stand where a shape has more unreliable maps than reliable ones (on point clouds, whose
-distortion is measured on a kNN graph, equal votes do better: ``[maps] sync_votes =
-"auto"``). Made again from its
+distortion is measured on a kNN graph, and on scans whose merged limbs give their geodesics
+short cuts, equal votes do better: ``[maps] sync_votes = "auto"``). Made again from its
 own result (``consensus``'s ``rounds``), the paths' legs are consensus maps. This is map
 synchronization by cycle consistency in a simple robust form (compare Nguyen et al. 2011,
 "An optimization approach to improving collections of shape maps", and Huang et al.

@@ -1038,6 +1038,49 @@ def test_the_generator_s_map_votes_where_a_shape_of_the_pair_has_a_rim():
         Refiner({**maps, "sync_generator": "yes"})
 
 
+def _torus(R=1.0, r=0.4, n=24, m=12):
+    """A closed grid torus (genus 1): V (n m, 3), F (2 n m, 3)."""
+    u, v = np.meshgrid(np.arange(n) * 2 * np.pi / n, np.arange(m) * 2 * np.pi / m,
+                       indexing="ij")
+    V = np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u),
+                  r * np.sin(v)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(m), indexing="ij")
+    a, b = i * m + j, ((i + 1) % n) * m + j
+    c, d = ((i + 1) % n) * m + (j + 1) % m, i * m + (j + 1) % m
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([a, c, d], -1).reshape(-1, 3)])
+    return V, F
+
+
+def test_scans_with_handles_the_template_lacks_vote_equally_in_the_consensus():
+    """[maps] sync_votes "auto": a pair with a point cloud, or with a closed mesh that has
+    more handles than its generated mesh (limbs merged into the body: its geodesics take
+    short cuts, so its distortion ranks maps poorly), votes equally; a closed mesh of the
+    template's genus, or one with holes, by its maps' distortion; "equal" and
+    "distortion" say so for every shape."""
+    from conftest import sphere
+
+    from gencorres.config import resolve
+    from gencorres.pipeline import Refiner, has_handles
+
+    S, FS = sphere(1.0, 16)
+    T, FT = _torus()
+    assert has_handles((T, S, FS, FT))  # a torus fitted by a sphere-topology template
+    assert not has_handles((T, T, FT, FT))  # the template has the handle too
+    assert not has_handles((S, S, FS, FS))
+    assert not has_handles((T, S, FS, FT[5:]))  # open: a rim (the holes' rule instead)
+    assert not has_handles((T, S, FS, None))  # a cloud (votes equally all the same)
+    maps = resolve("tiny")["maps"]
+    auto = Refiner(maps)
+    assert auto.votes_equally("merged", (T, S, FS, FT))
+    assert auto.votes_equally("cloud", (S, S, FS, None))
+    assert not auto.votes_equally("closed", (S, S, FS, FS))
+    assert not auto.votes_equally("holed", (T, S, FS, FT[5:]))
+    assert Refiner({**maps, "sync_votes": "equal"}).votes_equally("closed", (S, S, FS, FS))
+    assert not Refiner({**maps, "sync_votes": "distortion"}).votes_equally(
+        "merged", (T, S, FS, FT))
+
+
 def test_sync_generator_takes_true_false_or_auto_from_a_configuration_file(tmp_path):
     from gencorres.config import resolve
     from gencorres.errors import GencorresError
