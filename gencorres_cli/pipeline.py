@@ -780,7 +780,7 @@ class PairMaps:
                 on[n] = keep
         return on
 
-    def vote(self, again: bool = True) -> tuple[dict, dict]:
+    def vote(self, again: bool = True, again_only=None) -> tuple[dict, dict]:
         """Every map made so far replaced by the consensus of the paths through the other
         shapes (registration/synchronize.consensus): no path through a failed fit, nor
         through a shape whose maps disagree with the collection ([maps] disagree; named in
@@ -791,7 +791,9 @@ class PairMaps:
         avoided (the naming and the disagreements stay the first vote's); that ``[maps]
         again_passes`` times, each pass from the last one's consensus. The refined maps
         are kept as they were (a later ``refine`` and ``vote`` votes again over all of
-        them). Returns ({(Y, X): map}, {(Y, X): info with what the vote did})."""
+        them). ``again_only``: a set of pairs, the only ones made again (default: as
+        ``sync_again`` says). Returns ({(Y, X): map}, {(Y, X): info with what the vote
+        did})."""
         from gencorres.registration.synchronize import consensus, more_rounds
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
@@ -826,7 +828,8 @@ class PairMaps:
         mode = self.refiner.sync_again if again else "off"
         redo = [] if mode == "off" else [  # the pairs with a point cloud (no faces), or all
             p for p in fixed if (mode == "all" or cloud(p[0]) or cloud(p[1]))
-            and not self.refiner.keeps(self.cache[p[0]], self.cache[p[1]])]
+            and not self.refiner.keeps(self.cache[p[0]], self.cache[p[1]])
+            and (again_only is None or p in again_only)]
         if redo:
             from gencorres.training import Interrupted, stop_requested
 
@@ -887,13 +890,18 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner, legs=None,
         if bad:
             made.failed.add(key)
     made.reuse(run.path / "check" / REFINED)
+    checked = set(made.known)  # the check's pairs (``refine`` takes them out of known)
     extra = [] if legs is None or not refiner.sync else [
         p for p in dict.fromkeys(legs(list(made.known))) if p not in pairs]
     made.refine(pairs + extra)
     if made.reused:
         log.info("%d of the %d pairs' refinements taken from the check (%s)", made.reused,
                  len(pairs) + len(extra), run.path / "check" / REFINED)
-    maps, infos = made.vote() if refiner.sync else (dict(made.maps), made.infos)
+    # with legs, only the pairs asked for and their new legs are made again from the
+    # consensus ([maps] sync_again), not the check's pairs (minutes on clouds per `match`)
+    only = None if not extra else set(pairs) | {p for p in extra if p not in checked}
+    maps, infos = made.vote(again_only=only) if refiner.sync else (dict(made.maps),
+                                                                   made.infos)
     maps, infos = {p: maps[p] for p in pairs}, {p: infos[p] for p in pairs}
     raw, cache = {p: made.raw[p] for p in pairs}, made.cache
     for p in pairs:  # a pair with a point cloud: the generator's map, as [maps] points says

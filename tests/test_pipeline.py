@@ -989,7 +989,8 @@ def test_maps_with_a_point_cloud_keep_the_generator_s_unless_the_refinement_move
             assert "points_moved" not in infos[p] and np.array_equal(maps[p], refined[p])
     kept = sum(moved[p] <= limit for p in cloud)
     assert refinement_summary([infos[p] for p in pairs]).get("generator_kept", 0) == kept
-    # `match` (one pair, no vote) applies the same rule, and says which map it kept
+    # `match` (voted on through the others, as `eval`) applies the same rule, and says which
+    # map it kept
     out = tmp_path / "a2b.txt"
     res = invoke("match", "anny_000", names[1], out, "--model", run)
     assert res.exit_code == 0, res.output
