@@ -329,8 +329,8 @@ _MAPS = {
     # faust20 (12 shapes) 1.38 -> 1.37, merged-limb scans 2.70 -> 2.62; 5k clouds equal
     # votes, two rounds 4.36 against 5.00 weighted once (docs/benchmarks.md, "The
     # consensus: equal votes on clouds, two rounds"); merged-limb scans weighted -> "auto"
-    # 2.62 -> 2.57 and 2.62 -> 2.57 on two fits; holed scans (they keep the weights) 4.41,
-    # equal 4.56 (docs/benchmarks.md, "Merged scans vote equally")
+    # 2.62 -> 2.57 on two fits (`eval` of the second 2.62 -> 2.58); holed scans (they keep
+    # the weights) 4.41, equal 4.56 (docs/benchmarks.md, "Merged scans vote equally")
     "sync_votes": "auto",
     "sync_rounds": 2,
     # the generator's own map of a refined pair votes in the pair's consensus beside the
@@ -390,10 +390,10 @@ _MAPS = {
     # `match A B` where A or B is a shape of the run (the other may be a new file): the
     # pair's refined map voted on as `eval`'s are, through the check's refined maps
     # (RUN/check/refined.npz, no work) and the legs to the match_paths shapes of the run
-    # nearest both in stage I's codes (refined then
-    # unless the check has them; about 8 s a pair on 5k vertices). hard12's holed scans,
-    # every pair matched one by one, x100: 7.53 (0: the pair alone) -> 4.44 (4), `eval`'s
-    # vote over all pairs 4.39 (docs/benchmarks.md, "`match` votes too")
+    # nearest both in stage I's codes (refined then unless the check has them; about 8 s
+    # a pair on 5k vertices). hard12's holed scans, every pair matched one by one, x100:
+    # 7.53 (0: the pair alone) -> 4.44 (4), `eval`'s vote over all pairs 4.39; its
+    # merged-limb scans 3.07 -> 2.71 (docs/benchmarks.md, "`match` votes too")
     "match_paths": 4,
     # partial scans: mark with -1 (map files, `eval` skips them and reports coverage) the
     # vertices of A whose point on B's generated mesh lies farther than partial_share x
