@@ -703,8 +703,8 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     again. A collection of meshes under "points" gets exactly the maps of "off"; under
     "all" every pair is made again and some map moves; the naming and the disagreements
     are the first vote's whatever the setting; [maps] again_passes = 2 refines each such
-    pair twice, the second time from the first pass's consensus. (And [maps] sync_votes =
-    "auto" weighs a mesh run's votes by distortion.)"""
+    pair twice, the second time from the first pass's consensus; ``again_only`` limits
+    them. (And [maps] sync_votes = "auto" weighs a mesh run's votes by distortion.)"""
     import itertools
 
     from gencorres import config, pipeline
@@ -730,6 +730,9 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
                            equal_nan=True)
         assert i_all[p]["disagree"] == i_off[p]["disagree"]
     assert made.vote(again=False)[1][pairs[0]]["again"] is False
+    # again_only (`match` with its legs): only those pairs are made again
+    only = made.vote(again_only={pairs[0]})[1]
+    assert only[pairs[0]]["again"] and not any(only[p]["again"] for p in pairs[1:])
     # passes: the refinement called once per pair and pass, each from the last consensus
     starts, call = [], pipeline.Refiner.__call__
 
