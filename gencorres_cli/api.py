@@ -364,12 +364,12 @@ def match(run, a, b, *, refine: str | None = None, device: str = "auto",
     if (A != B and refiner.on and refiner.sync and paths
             and (specs[0].name is not None or specs[1].name is not None)):
         # voted on with the paths through the run's shapes, as `eval` does (a new file is
-        # one more shape of the vote, under its key)
-        new = {s.key: (shape, bool(bad)) for s, shape, bad in
-               ((specs[0], src, bad_A), (specs[1], dst, bad_B)) if s.name is None}
+        # one more shape of the vote, under its key; both shapes as read above)
+        have = {s.key: (shape, s.name is None and bool(bad)) for s, shape, bad in
+                ((specs[0], src, bad_A), (specs[1], dst, bad_B))}
         maps, infos, _ = pipeline.pair_maps(run, [(A, B)], refiner,
                                             legs=pipeline.match_legs(run, A, B, paths),
-                                            shapes=new)
+                                            shapes=have)
         T, info = maps[(A, B)], dict(infos[(A, B)])
     else:  # the pair alone (--paths 0, --refine none, two new files)
         from gencorres.geometry.mesh import surface_vertex

@@ -180,6 +180,15 @@ def has_handles(shape: tuple) -> bool:
     return handles_and_holes(V, FV)[0] > handles_and_holes(Y, F)[0]
 
 
+def _bool_or_auto(cfg_maps: dict, key: str):
+    """``[maps] key`` where it is true, false or "auto" (the default), else a
+    GencorresError (a dict given to ``Refiner`` is not checked by ``config.resolve``)."""
+    value = cfg_maps.get(key, "auto")
+    if value not in (True, False, "auto"):
+        raise GencorresError(f"[maps] {key} = {value!r}: choose true, false or 'auto'")
+    return value
+
+
 class Refiner:
     """ZoomOut refinement of the generator's maps, as the run's ``[maps]`` section says,
     with each shape's Laplacian basis computed once (keyed by name or file)."""
@@ -213,10 +222,7 @@ class Refiner:
         self.sync_votes = choice("maps", "sync_votes", cfg_maps.get("sync_votes", "auto"))
         self.sync_rounds = int(cfg_maps.get("sync_rounds", 2))
         # where the generator's own map of a refined pair votes in its consensus too
-        self.sync_generator = cfg_maps.get("sync_generator", "auto")
-        if self.sync_generator not in (True, False, "auto"):
-            raise GencorresError(f"[maps] sync_generator = {self.sync_generator!r}: choose "
-                                 "true, false or 'auto'")
+        self.sync_generator = _bool_or_auto(cfg_maps, "sync_generator")
         # after the consensus, which pairs are refined again from its maps and voted on
         self.sync_again = choice("maps", "sync_again", cfg_maps.get("sync_again", "points"))
         k1 = min(int(cfg_maps.get("again_from", 30)), self.k_max)
@@ -228,10 +234,7 @@ class Refiner:
         if self.again_passes < 1:
             raise GencorresError(f"[maps] again_passes = {self.again_passes}: give 1 or more "
                                  "(sync_again = \"off\" refines no pair again)")
-        self.partial = cfg_maps.get("partial", "auto")
-        if self.partial not in (True, False, "auto"):
-            raise GencorresError(f"[maps] partial = {self.partial!r}: choose true, false or "
-                                 "'auto'")
+        self.partial = _bool_or_auto(cfg_maps, "partial")
         self.partial_share = float(cfg_maps.get("partial_share", 0.04))
         self.max_vertices = int(cfg_maps["max_vertices"])
         # shapes above max_vertices: refined on this many of their vertices (0: they keep T0)
@@ -271,10 +274,8 @@ class Refiner:
         key). ``src``, ``dst``: as from ``generated``."""
         if self.sync_generator != "auto":
             return bool(self.sync_generator)
-        for key, shape in ((key_A, src), (key_B, dst)):
-            if ("rim", key) not in self.views:
-                self.views[("rim", key)] = has_rim(shape)
-        return self.views[("rim", key_A)] or self.views[("rim", key_B)]
+        return any(self.once("rim", key, lambda shape=shape: has_rim(shape))
+                   for key, shape in ((key_A, src), (key_B, dst)))
 
     def votes_equally(self, key, shape: tuple) -> bool:
         """Whether the pairs with this shape vote equally in the consensus ([maps]
@@ -283,9 +284,14 @@ class Refiner:
         take short cuts across its merges: either ranks maps poorly), found once per key."""
         if self.sync_votes != "auto":
             return self.sync_votes == "equal"
-        if ("equal", key) not in self.views:
-            self.views[("equal", key)] = is_cloud(shape) or has_handles(shape)
-        return self.views[("equal", key)]
+        return self.once("equal", key, lambda: is_cloud(shape) or has_handles(shape))
+
+    def once(self, what: str, key, make):
+        """``make()`` for this shape (``key``), made on the first call and kept in
+        ``views`` under (what, key)."""
+        if (what, key) not in self.views:
+            self.views[(what, key)] = make()
+        return self.views[(what, key)]
 
     def keeps(self, src: tuple, dst: tuple) -> bool:
         """Whether the map from ``src`` to ``dst`` (as from ``generated``) is the
@@ -528,19 +534,18 @@ class Refiner:
         """(n,) bool: the vertices of a shape outside the piece its Laplacian basis is
         solved on (``spectral.core``: loose vertices, islands, a cloud's strays), computed
         once per key."""
-        if ("outside", key) not in self.views:
+        def off():
             from gencorres.registration import spectral
 
-            off = np.ones(len(V), dtype=bool)
-            off[spectral.core(V, F)[1]] = False
-            self.views[("outside", key)] = off
-        return self.views[("outside", key)]
+            out = np.ones(len(V), dtype=bool)
+            out[spectral.core(V, F)[1]] = False
+            return out
+
+        return self.once("outside", key, off)
 
     def nearest_on(self, key, V: np.ndarray) -> Nearest:
         """A nearest-vertex index of V, built once per key."""
-        if ("nearest", key) not in self.views:
-            self.views[("nearest", key)] = Nearest(V)
-        return self.views[("nearest", key)]
+        return self.once("nearest", key, lambda: Nearest(V))
 
     def mesh_of(self, key, shape: tuple):
         """A shape as a mesh for the map from scratch: itself, or for a point cloud a
@@ -877,8 +882,9 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner, legs=None,
     lacks A's part ([maps] partial). ``legs``: a function of the check's refined pairs
     (``PairMaps.known``, [(Y, X)]) giving more pairs that are refined and voted on beside
     ``pairs`` only as the legs of their paths (``match_legs``), not returned. ``shapes``:
-    {key: (shape as from ``generated``, whether its fit failed)} for shapes that are not
-    the run's (``match``'s new files), named in ``pairs`` by key.
+    {key: (shape as from ``generated``, whether its fit failed)} for shapes at hand, named
+    in ``pairs`` by key: ``match``'s new files, and the run shapes it has read already
+    (not read again; a run shape's failed fit is the run's, whatever the flag says).
 
     Returns ({(Y, X): map (n_Y,)}, {(Y, X): dict of what was done}, {(Y, X): the
     generator's own map (n_Y,), before any refinement})."""
