@@ -371,6 +371,12 @@ _MAPS = {
     "sync_again": "points",
     "again_from": 30,
     "again_passes": 2,
+    # last, each voted map between two meshes with no rim ("auto"; true: any two meshes,
+    # false: none) polished: one ZoomOut step at polish_k eigenfunctions (k_final or more)
+    # from it. Merged-limb scans 2.57 -> 2.50 x100 all pairs; holed scans (a rim: left out
+    # by "auto") 4.41 -> 5.12 (docs/benchmarks.md, "The voted maps polished")
+    "polish": "auto",
+    "polish_k": 200,
     # a shape whose maps disagree with the paths through the other shapes (the median over
     # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
     # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.
@@ -437,7 +443,8 @@ PROFILES = {
                         "rounds": 1,
                         "regress_epochs": 40, "refine_epochs": 20, "batch": 4,
                         "acap_every": 10, "checkpoint_every": 5, "match_steps": 40},
-             "maps": {**_MAPS, "k_final": 40}, "augment": _AUGMENT, "align": _ALIGN},
+             "maps": {**_MAPS, "k_final": 40, "polish_k": 100},
+             "augment": _AUGMENT, "align": _ALIGN},
 }
 
 
@@ -499,7 +506,7 @@ def resolve(profile: str = "quick", config_file=None, overrides: dict | None = N
 
 # keys that take a bool or "auto" (the default "auto" is a string, so the type check of
 # the other keys would refuse true and false)
-BOOL_OR_AUTO = {("maps", "partial"), ("maps", "sync_generator")}
+BOOL_OR_AUTO = {("maps", "partial"), ("maps", "sync_generator"), ("maps", "polish")}
 
 
 def _merge(cfg: dict, user: dict, where: str):

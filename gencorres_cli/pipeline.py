@@ -255,6 +255,13 @@ class Refiner:
         # make the maps a user gets (``pair_maps``, ``match``); the check leaves it off, its
         # refined maps are what names a fit gone wrong
         self.keep_points = False
+        # after the vote: one ZoomOut step at polish_k eigenfunctions from each voted map
+        # between two meshes with no rim ("auto"; ``polishes``)
+        self.polish = _bool_or_auto(cfg_maps, "polish")
+        self.polish_k = int(cfg_maps.get("polish_k", 200))
+        if self.polish is not False and self.polish_k < self.k_max:
+            raise GencorresError(f"[maps] polish_k = {self.polish_k}: give k_final "
+                                 f"({self.k_max}) or more (polish = false turns it off)")
         self.bases: dict = {}
         self.views: dict = {}
 
@@ -326,21 +333,42 @@ class Refiner:
         keep = moved <= self.points_moved
         return (T_raw if keep else T), {"points_moved": round(moved, 4), "generator_kept": keep}
 
-    def basis(self, key, V, F):
+    def basis(self, key, V, F, k: int | None = None, solve: int = 0):
+        """(spectral.Basis) a shape's first ``k`` Laplacian eigenpairs (default k_final),
+        from one eigensolve per key of max(k, ``solve``) pairs: a shape that may be
+        polished (``may_polish``) is solved at polish_k once and cut to k_final for the
+        refinement."""
         from gencorres.registration import spectral
 
-        if key not in self.bases:
-            self.bases[key] = spectral.basis(V, F, k=self.k_max)
-        return self.bases[key]
+        k = k or self.k_max
+        want = max(k, solve)
+        if key not in self.bases or self.bases[key][1] < want:
+            self.bases[key] = (spectral.basis(V, F, k=want), want)
+        b = self.bases[key][0]
+        return b if b.Phi.shape[1] <= k else spectral.Basis(b.evals[:k], b.Phi[:, :k], b.M)
+
+    def may_polish(self, key, shape: tuple) -> bool:
+        """Whether a shape's maps may be polished after the vote ([maps] polish: true, a
+        mesh; "auto", a mesh with no rim, found once per key). shape: as from
+        ``generated``."""
+        if self.polish is False or is_cloud(shape):
+            return False
+        return self.polish is True or not self.once("rim", key, lambda: has_rim(shape))
+
+    def polishes(self, key_A, src: tuple, key_B, dst: tuple) -> bool:
+        """Whether the voted map from A to B is polished (``may_polish`` both)."""
+        return self.may_polish(key_A, src) and self.may_polish(key_B, dst)
 
     def __call__(self, key_A, src: tuple, key_B, dst: tuple, T0: np.ndarray,
-                 doubt: bool = False, again: bool = False):
+                 doubt: bool = False, again: bool = False, polish: bool = False):
         """-> (the map to keep (n_A,), a dict saying what was done). ``doubt``: a shape of
         the pair failed its fit (a map from scratch is tried whatever the distortion).
         ``again``: T0 is a consensus map, refined once more from it (ZoomOut from
         ``[maps] again_from`` eigenfunctions to k_final, then smoothed; no candidates, no
-        check: ``PairMaps.vote``). Vertices of A outside its Laplacian basis (loose
-        vertices, islands, a cloud's strays: ``spectral.basis``) keep T0."""
+        check: ``PairMaps.vote``). ``polish``: T0 is a voted map, given one ZoomOut step
+        at ``[maps] polish_k`` eigenfunctions (not smoothed: ``PairMaps.vote``). Vertices
+        of A outside its Laplacian basis (loose vertices, islands, a cloud's strays:
+        ``spectral.basis``) keep T0."""
         from gencorres.registration import spectral
 
         if not self.on:
@@ -357,7 +385,7 @@ class Refiner:
             if b_out is not None:
                 dst, key_B, T0 = (dst[1], dst[1], dst[2], dst[2]), ("generated", key_B), \
                     b_out[0][T0]
-            T, info = self(key_A, src, key_B, dst, T0, doubt, again)
+            T, info = self(key_A, src, key_B, dst, T0, doubt, again, polish)
             if a_in is not None:
                 T = T[a_in[0]]
             if b_out is not None:
@@ -379,7 +407,7 @@ class Refiner:
                 src, key_A, T0 = a_sub[0], ("subsample", key_A), T0[a_sub[2]]
             if b_sub is not None:
                 dst, key_B, T0 = b_sub[0], ("subsample", key_B), b_sub[1][T0]
-            T, info = self(key_A, src, key_B, dst, T0, doubt, again)
+            T, info = self(key_A, src, key_B, dst, T0, doubt, again, polish)
             if a_sub is not None:
                 nb, w = a_sub[3]  # (n_A, 3) subsample vertices of each vertex, weights
                 P = np.einsum("nk,nkd->nd", w, dst[0][T[nb]])  # (n_A, 3) on B
@@ -392,16 +420,20 @@ class Refiner:
                 info["outside_basis"] = round(float(off.mean()), 5)
             info["subsample"] = "+".join(k for k, v in (("A", a_sub), ("B", b_sub)) if v)
             return T, info
+        k = self.polish_k if polish else None
         try:
-            A, B = self.basis(key_A, VA, FA), self.basis(key_B, VB, FB)
+            A, B = (self.basis(key, V, F, k, self.polish_k if self.may_polish(key, shape) else 0)
+                    for key, V, F, shape in ((key_A, VA, FA, src), (key_B, VB, FB, dst)))
         except spectral.SpectralError as exc:
             log.warning("%s -> %s: no refinement (%s)", key_A, key_B, exc)
             return T0, {"kept": False, "why": str(exc)}
-        if again:
+        if polish:
+            T, info = spectral.zoomout(A, B, T0, [self.polish_k]), {"polished": True}
+        elif again:
             T, info = spectral.zoomout(A, B, T0, self.again_ks), {"again": True}
         else:
             T, info = self._zoomout(key_A, src, key_B, dst, T0, A, B, doubt)
-        if self.smooth_w > 0:
+        if self.smooth_w > 0 and not polish:
             # last: the map smoothed in space (registration/spectral.zoomout_smooth), B's
             # coordinates scaled by its area (a point cloud's: its generated mesh's)
             from gencorres.geometry.mesh import surface_area
@@ -640,9 +672,9 @@ REFINE_FIELDS = ("source", "target", "kept", "candidate", "distortion_before",
                  "distortion_after", "moved", "orientation_before", "orientation_after",
                  "scratch", "scratch_distortion", "scratch_orientation",
                  "via", "changed", "consistency_before", "consistency_after",
-                 "generator_voted", "smoothed", "again", "no_counterpart", "disagreement_source",
-                 "disagreement_target", "disagree", "points_moved", "generator_kept",
-                 "outside_basis", "why")
+                 "generator_voted", "smoothed", "again", "polished", "no_counterpart",
+                 "disagreement_source", "disagreement_target", "disagree", "points_moved",
+                 "generator_kept", "outside_basis", "why")
 
 
 def refine_csv(done: list[dict]) -> str:
@@ -666,7 +698,8 @@ REFINED = "refined.npz"  # RUN/check/REFINED: the check's refined maps (``PairMa
 # how one pair is refined: a saved refinement (``refined_key``) holds whatever they are
 VOTE_ONLY = frozenset({"sync", "sync_votes", "sync_rounds", "sync_generator", "sync_again",
                        "again_from", "again_passes", "disagree", "check_hubs", "check_links",
-                       "match_paths", "partial", "partial_share", "points", "points_moved"})
+                       "match_paths", "partial", "partial_share", "points", "points_moved",
+                       "polish", "polish_k"})
 
 
 def refined_key(run: Run, cfg_maps: dict) -> str:
@@ -794,11 +827,13 @@ class PairMaps:
         refined once more from their consensus maps (``Refiner``'s ``again``) and the
         consensus made again over them and the others' refined maps, the same shapes
         avoided (the naming and the disagreements stay the first vote's); that ``[maps]
-        again_passes`` times, each pass from the last one's consensus. The refined maps
-        are kept as they were (a later ``refine`` and ``vote`` votes again over all of
-        them). ``again_only``: a set of pairs, the only ones made again (default: as
-        ``sync_again`` says). Returns ({(Y, X): map}, {(Y, X): info with what the vote
-        did})."""
+        again_passes`` times, each pass from the last one's consensus. Last, where
+        ``again`` too, each voted map between two meshes ``Refiner.polishes`` polished (one
+        ZoomOut step at ``[maps] polish_k``). The refined maps are kept as they were (a
+        later ``refine`` and ``vote`` votes again over all of them). ``again_only``: a set
+        of pairs, the only ones made again (default: as ``sync_again`` says); ``again``
+        false (the check's naming): the vote alone. Returns ({(Y, X): map}, {(Y, X): info
+        with what the vote did})."""
         from gencorres.registration.synchronize import consensus, more_rounds
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
@@ -856,12 +891,34 @@ class PairMaps:
                                         on, also)
             for p in redo:
                 fixed[p]["again"] = True
+        # last, each voted map between two closed meshes polished: one ZoomOut step at
+        # polish_k (200) eigenfunctions from it. The consensus lands between the paths'
+        # ZoomOut fixed points at k_final; a step in a larger basis moves it toward the
+        # truth where the surfaces are whole (merged-limb scans 2.57 -> 2.50 x100 all
+        # pairs), and where a rim bends the basis away (holed scans 4.41 -> 5.12: "auto"
+        # leaves them; docs/benchmarks.md, "The voted maps polished")
+        polish = [] if not again else [p for p in fixed if self.refiner.polishes(
+            p[0], self.cache[p[0]], p[1], self.cache[p[1]])]
+        if polish:
+            from gencorres.training import Interrupted, stop_requested
+
+            with progress.bar(len(polish), "maps polished", unit="pair") as bar:
+                for k, (Y, X) in enumerate(polish):
+                    T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X], fixed[(Y, X)]["T"],
+                                        polish=True)
+                    fixed[(Y, X)] = {**fixed[(Y, X)], "T": self.snap[X][T], "polished": True}
+                    bar.update(1)
+                    if self.stoppable and stop_requested():
+                        raise Interrupted(f"stopped after {k + 1} of {len(polish)} maps "
+                                          "polished (none kept); the same command makes "
+                                          "them again")
         maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]
             infos[p] = {**self.infos[p], **{k: r[k] for k in (
                 "via", "changed", "consistency_before", "consistency_after")},
                 "again": bool(r.get("again", False)),
+                "polished": bool(r.get("polished", False)),
                 "generator_voted": bool(r.get("also", False)),
                 # each shape's median over every pair mapped (one number, whatever the group)
                 "disagreement_source": median.get(p[0], float("nan")),

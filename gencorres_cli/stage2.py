@@ -934,8 +934,10 @@ def remade_from_maps(run: Run, names: list, V: np.ndarray, F: np.ndarray, failed
     hubs, links = int(cfg_maps.get("check_hubs", 8)), int(cfg_maps.get("check_links", 4))
     pairs = pipeline.hub_pairs_of(run, names, failed, hubs, links)[0] if hubs else []
     pairs = list(dict.fromkeys(pairs + [(n, T) for n in names if n != T]))
-    made = pipeline.PairMaps(run, pipeline.Refiner(cfg_maps), stoppable=True,
-                             meshes=meshes, failed=failed)
+    # the voted maps unpolished ([maps] polish): the polish was measured on `eval`'s maps
+    # only, not on the fits made again from them
+    made = pipeline.PairMaps(run, pipeline.Refiner({**cfg_maps, "polish": False}),
+                             stoppable=True, meshes=meshes, failed=failed)
     made.refine(pairs)
     maps = made.vote()[0] if made.refiner.sync else made.maps
     norms, area = run.normalizations(), surface_area(V, F)

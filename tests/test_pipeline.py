@@ -716,6 +716,7 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     made = pipeline.PairMaps(run, pipeline.Refiner(dict(config.for_run(run)["maps"])))
     made.reuse(run.path / "check" / pipeline.REFINED)  # the fit's check refined them
     made.refine(pairs)
+    made.refiner.polish = False  # the polish after the vote and the passes: last
     votes = {}
     for mode in ("off", "points", "all"):
         made.refiner.sync_again = mode
@@ -759,6 +760,14 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     made.refiner.sync_votes = "distortion"
     weighted = made.vote()[0]
     assert all(np.array_equal(weighted[p], off[p]) for p in pairs)
+    # [maps] polish ("auto": closed meshes, every pair here): each voted map given one
+    # ZoomOut step at polish_k, last; none in the check's vote alone (again=False)
+    assert not any(i_off[p]["polished"] for p in pairs)
+    made.refiner.polish = "auto"
+    polished, i_polished = made.vote()
+    assert all(i_polished[p]["polished"] for p in pairs)
+    assert any(not np.array_equal(polished[p], off[p]) for p in pairs)
+    assert not any(made.vote(again=False)[1][p]["polished"] for p in pairs)
 
 
 def test_eval_takes_the_maps_the_check_refined_and_they_are_the_ones_it_would_make(

@@ -247,6 +247,40 @@ def test_refiner_keeps_the_generator_map_where_it_cannot_refine(monkeypatch):
     assert info["kept"] and (T == perm).mean() > max(0.95, (T0 == perm).mean())
 
 
+def test_the_polish_keeps_the_true_map_and_mends_a_noisy_one():
+    """[maps] polish: one ZoomOut step at polish_k eigenfunctions from a voted map. Between
+    a shape and its moved, renumbered copy the true map is a fixed point of the step, and
+    a map with a tenth of its vertices sent anywhere comes back nearly true; the basis is
+    solved once at polish_k and cut to k_final for the refinement; a point cloud, or under
+    "auto" a mesh with a rim, is not polished; polish_k under k_final is refused."""
+    from gencorres.config import PROFILES
+    from gencorres.errors import GencorresError
+    from gencorres.pipeline import Refiner
+
+    V, F = blob()
+    V_B, F_B, perm = moved_copy(V, F)
+    src, dst = (V, None, None, F), (V_B, None, None, F_B)
+    cfg = {**PROFILES["tiny"]["maps"], "polish_k": 60}  # k_final 40
+    refiner = Refiner(cfg)
+    assert refiner.polishes("a", src, "b", dst)
+    T, info = refiner("a", src, "b", dst, perm, polish=True)
+    assert info == {"polished": True} and (T == perm).mean() > 0.99
+    rng = np.random.default_rng(0)
+    noisy = perm.copy()
+    wrong = rng.random(len(V)) < 0.1
+    noisy[wrong] = rng.integers(0, len(V), wrong.sum())
+    T, _ = refiner("a", src, "b", dst, noisy, polish=True)
+    assert (T == perm).mean() > 0.97, (T == perm).mean()
+    assert refiner.bases["a"][0].Phi.shape[1] == 60  # solved once
+    assert refiner.basis("a", V, F).Phi.shape[1] == 40  # the refinement's k_final
+    holed = (V, None, None, F[:-3])  # three faces gone: a rim
+    assert not refiner.polishes("a", src, "c", holed)
+    assert not refiner.polishes("a", src, "d", (V, None, None, None))
+    assert Refiner({**cfg, "polish": True}).polishes("a", src, "c", holed)
+    with pytest.raises(GencorresError, match="polish_k = 20"):
+        Refiner({**cfg, "polish_k": 20})
+
+
 def test_a_pair_above_max_vertices_is_refined_on_subsamples():
     """Shapes above [maps] max_vertices are refined between subsamples of them (a mesh
     decimated, a cloud's farthest points) and the map carried back to every vertex: most
