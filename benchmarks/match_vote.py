@@ -73,15 +73,16 @@ def main(argv=None):
 
     check_set = {stored(p) for p in check_pairs}
 
-    def voted(sub: list, only=None) -> dict:
+    def voted(sub: list, only=None, kept=None) -> dict:
         """The vote over the maps of ``sub`` only (the real code, as `match` runs it: only
-        ``only`` made again from the consensus, where [maps] sync_again says)."""
+        ``only`` made again from the consensus, where [maps] sync_again says, and only
+        ``kept`` polished, where [maps] polish says)."""
         part = pipeline.PairMaps(run, refiner)
         part.cache = made.cache
         part.maps = {p: every[p] for p in sub}
         part.raw = {p: made.raw[p] for p in sub}
         part.infos = {p: made.infos[p] for p in sub}
-        return part.vote(again_only=only)[0]
+        return part.vote(again_only=only, kept=kept)[0]
 
     rows = {"generator's maps": {p: made.raw[p] for p in pairs}}
     for k in [int(x) for x in a.paths.split(",")]:
@@ -92,8 +93,8 @@ def main(argv=None):
                 continue
             sub = list(dict.fromkeys([(A, B)] + [stored(p) for p in pipeline.match_legs(
                 run, A, B, k)([stored(p) for p in check_pairs])]))
-            out[(A, B)] = voted(sub, {p for p in sub if p not in check_set} | {(A, B)})[
-                (A, B)]
+            out[(A, B)] = voted(sub, {p for p in sub if p not in check_set} | {(A, B)},
+                                {(A, B)})[(A, B)]
         rows[f"match, --paths {k}" + (" (the pair alone)" if k == 0 else "")] = out
         print(f"  --paths {k}: done", flush=True)
     rows["eval's vote over all pairs"] = {p: m for p, m in voted(

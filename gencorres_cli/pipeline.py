@@ -818,7 +818,7 @@ class PairMaps:
                 on[n] = keep
         return on
 
-    def vote(self, again: bool = True, again_only=None) -> tuple[dict, dict]:
+    def vote(self, again: bool = True, again_only=None, kept=None) -> tuple[dict, dict]:
         """Every map made so far replaced by the consensus of the paths through the other
         shapes (registration/synchronize.consensus): no path through a failed fit, nor
         through a shape whose maps disagree with the collection ([maps] disagree; named in
@@ -831,9 +831,10 @@ class PairMaps:
         ``again`` too, each voted map between two meshes ``Refiner.polishes`` polished (one
         ZoomOut step at ``[maps] polish_k``). The refined maps are kept as they were (a
         later ``refine`` and ``vote`` votes again over all of them). ``again_only``: a set
-        of pairs, the only ones made again (default: as ``sync_again`` says); ``again``
-        false (the check's naming): the vote alone. Returns ({(Y, X): map}, {(Y, X): info
-        with what the vote did})."""
+        of pairs, the only ones made again (default: as ``sync_again`` says); ``kept``: a
+        set of pairs, the only ones the caller keeps and so the only ones polished (default
+        all); ``again`` false (the check's naming): the vote alone. Returns ({(Y, X): map},
+        {(Y, X): info with what the vote did})."""
         from gencorres.registration.synchronize import consensus, more_rounds
 
         # the returned map's distortion (best = 0, T0, where no candidate was kept), for
@@ -897,8 +898,9 @@ class PairMaps:
         # truth where the surfaces are whole (merged-limb scans 2.57 -> 2.50 x100 all
         # pairs), and where a rim bends the basis away (holed scans 4.41 -> 5.12: "auto"
         # leaves them; docs/benchmarks.md, "The voted maps polished")
-        polish = [] if not again else [p for p in fixed if self.refiner.polishes(
-            p[0], self.cache[p[0]], p[1], self.cache[p[1]])]
+        polish = [] if not again else [p for p in fixed if (kept is None or p in kept)
+                                       and self.refiner.polishes(p[0], self.cache[p[0]],
+                                                                 p[1], self.cache[p[1]])]
         if polish:
             from gencorres.training import Interrupted, stop_requested
 
@@ -963,8 +965,8 @@ def pair_maps(run: Run, pairs: list, refiner: Refiner, legs=None,
     # with legs, only the pairs asked for and their new legs are made again from the
     # consensus ([maps] sync_again), not the check's pairs (minutes on clouds per `match`)
     only = None if not extra else set(pairs) | {p for p in extra if p not in checked}
-    maps, infos = made.vote(again_only=only) if refiner.sync else (dict(made.maps),
-                                                                   made.infos)
+    maps, infos = made.vote(again_only=only, kept=set(pairs)) if refiner.sync else (
+        dict(made.maps), made.infos)
     maps, infos = {p: maps[p] for p in pairs}, {p: infos[p] for p in pairs}
     raw, cache = {p: made.raw[p] for p in pairs}, made.cache
     for p in pairs:  # a pair with a point cloud: the generator's map, as [maps] points says

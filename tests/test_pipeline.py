@@ -768,6 +768,9 @@ def test_the_vote_refines_pairs_again_from_the_consensus_where_asked(fitted, mon
     assert all(i_polished[p]["polished"] for p in pairs)
     assert any(not np.array_equal(polished[p], off[p]) for p in pairs)
     assert not any(made.vote(again=False)[1][p]["polished"] for p in pairs)
+    kept = made.vote(kept={pairs[0]})  # `match`: only the pair asked for
+    assert kept[1][pairs[0]]["polished"] and not any(kept[1][p]["polished"] for p in pairs[1:])
+    assert np.array_equal(kept[0][pairs[0]], polished[pairs[0]])
 
 
 def test_eval_takes_the_maps_the_check_refined_and_they_are_the_ones_it_would_make(
