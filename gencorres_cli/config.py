@@ -293,10 +293,12 @@ _MAPS = {
     "k_fine": 20,  # steps of 1 up to here, then of `step`
     # the last basis size. 150 rather than 100: on hard poses ZoomOut's own fixed point
     # (started from the truth) is 1.91 against 2.10, and `eval` on hard12's meshes gives
-    # 1.98 against 2.13 all pairs, on the merged-limb scans 2.70 against 2.83 without the
-    # named body; 200 gains no more (docs/benchmarks.md, "The refinement's final basis
-    # size"). The cost: benchmarks/bench_refine.py
-    "k_final": 150,
+    # 1.98 against 2.13 all pairs (docs/benchmarks.md, "The refinement's final basis
+    # size"); 200 rather than 150 since the voted maps are polished (`polish`): the
+    # refined maps' consensus, all pairs, clean meshes 1.925 -> 1.901, merged-limb scans
+    # 2.565 -> 2.499, holed scans 4.406 -> 4.336 (docs/benchmarks.md, "The voted maps
+    # polished"). The cost: benchmarks/bench_refine.py
+    "k_final": 200,
     "step": 5,
     "check": True,  # choose between the candidates and the generator's map by geodesics
     # a map from scratch (WKS functional map + ZoomOut; registration/spectral.from_scratch)
@@ -373,10 +375,12 @@ _MAPS = {
     "again_passes": 2,
     # last, each voted map between two meshes with no rim ("auto"; true: any two meshes,
     # false: none) polished: one ZoomOut step at polish_k eigenfunctions (k_final or more)
-    # from it. Merged-limb scans 2.57 -> 2.50 x100 all pairs; holed scans (a rim: left out
-    # by "auto") 4.41 -> 5.12 (docs/benchmarks.md, "The voted maps polished")
+    # from it. All pairs x100, the consensus of maps refined to k_final 200 -> polished
+    # at 250: clean meshes 1.901 -> 1.854, merged-limb scans 2.499 -> 2.449; holed scans
+    # (a rim: left out by "auto") 4.336 -> 5.255 (docs/benchmarks.md, "The voted maps
+    # polished")
     "polish": "auto",
-    "polish_k": 200,
+    "polish_k": 250,
     # a shape whose maps disagree with the paths through the other shapes (the median over
     # its pairs of how far the direct map lands from them, in bounding-box diagonals, above
     # this) is named by `eval` and, like a failed fit, no intermediate of the consensus.

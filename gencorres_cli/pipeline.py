@@ -258,7 +258,7 @@ class Refiner:
         # after the vote: one ZoomOut step at polish_k eigenfunctions from each voted map
         # between two meshes with no rim ("auto"; ``polishes``)
         self.polish = _bool_or_auto(cfg_maps, "polish")
-        self.polish_k = int(cfg_maps.get("polish_k", 200))
+        self.polish_k = int(cfg_maps.get("polish_k", 250))
         if self.polish is not False and self.polish_k < self.k_max:
             raise GencorresError(f"[maps] polish_k = {self.polish_k}: give k_final "
                                  f"({self.k_max}) or more (polish = false turns it off)")
@@ -893,11 +893,12 @@ class PairMaps:
             for p in redo:
                 fixed[p]["again"] = True
         # last, each voted map between two closed meshes polished: one ZoomOut step at
-        # polish_k (200) eigenfunctions from it. The consensus lands between the paths'
+        # polish_k (250) eigenfunctions from it. The consensus lands between the paths'
         # ZoomOut fixed points at k_final; a step in a larger basis moves it toward the
-        # truth where the surfaces are whole (merged-limb scans 2.57 -> 2.50 x100 all
-        # pairs), and where a rim bends the basis away (holed scans 4.41 -> 5.12: "auto"
-        # leaves them; docs/benchmarks.md, "The voted maps polished")
+        # truth where the surfaces are whole (x100 all pairs: clean meshes 1.90 -> 1.85,
+        # merged-limb scans 2.50 -> 2.45), and away where a rim bends the basis (holed
+        # scans 4.34 -> 5.26: "auto" leaves them; docs/benchmarks.md, "The voted maps
+        # polished")
         polish = [] if not again else [p for p in fixed if (kept is None or p in kept)
                                        and self.refiner.polishes(p[0], self.cache[p[0]],
                                                                  p[1], self.cache[p[1]])]
