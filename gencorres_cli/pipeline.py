@@ -872,21 +872,12 @@ class PairMaps:
             and not self.refiner.keeps(self.cache[p[0]], self.cache[p[1]])
             and (again_only is None or p in again_only)]
         if redo:
-            from gencorres.training import Interrupted, stop_requested
-
             Z = dict(self.maps)  # the next vote's direct maps: the others' as refined
             passes, todo = self.refiner.again_passes, self.refiner.again_passes * len(redo)
             with progress.bar(todo, "maps again", unit="pair") as bar:
                 for n_pass in range(passes):
-                    for k, (Y, X) in enumerate(redo):
-                        T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X],
-                                            fixed[(Y, X)]["T"], again=True)
-                        Z[(Y, X)] = self.snap[X][T]
-                        bar.update(1)
-                        if self.stoppable and stop_requested():
-                            raise Interrupted(
-                                f"stopped after {n_pass * len(redo) + k + 1} of {todo} maps "
-                                "made again (none kept); the same command makes them again")
+                    Z.update(self._once_more(redo, fixed, bar, n_pass * len(redo), todo,
+                                             "made again", again=True))
                     fixed = more_rounds(fixed, self.maps, Z, V, cost,
                                         self.failed | set(doubted), self.refiner.sync_rounds,
                                         on, also)
@@ -903,18 +894,11 @@ class PairMaps:
                                        and self.refiner.polishes(p[0], self.cache[p[0]],
                                                                  p[1], self.cache[p[1]])]
         if polish:
-            from gencorres.training import Interrupted, stop_requested
-
             with progress.bar(len(polish), "maps polished", unit="pair") as bar:
-                for k, (Y, X) in enumerate(polish):
-                    T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X], fixed[(Y, X)]["T"],
-                                        polish=True)
-                    fixed[(Y, X)] = {**fixed[(Y, X)], "T": self.snap[X][T], "polished": True}
-                    bar.update(1)
-                    if self.stoppable and stop_requested():
-                        raise Interrupted(f"stopped after {k + 1} of {len(polish)} maps "
-                                          "polished (none kept); the same command makes "
-                                          "them again")
+                done = self._once_more(polish, fixed, bar, 0, len(polish), "polished",
+                                       polish=True)
+            for p, T in done.items():
+                fixed[p] = {**fixed[p], "T": T, "polished": True}
         maps, infos = {}, {}
         for p, r in fixed.items():
             maps[p] = r["T"]
@@ -928,6 +912,25 @@ class PairMaps:
                 "disagreement_target": median.get(p[1], float("nan")),
                 "disagree": ";".join(n for n in p if n in doubted)}
         return maps, infos
+
+
+    def _once_more(self, pairs: list, fixed: dict, bar, before: int, todo: int, what: str,
+                   **mode) -> dict:
+        """{(Y, X): the voted map fixed[(Y, X)]["T"] refined once more (``Refiner`` with
+        ``mode``: again=True or polish=True), pointing at X's surface} for ``pairs``, each
+        counted on ``bar``; with ``stoppable``, a stop asked for raises ``Interrupted``
+        after the pair at hand (``before`` of ``todo`` done earlier, none kept)."""
+        from gencorres.training import Interrupted, stop_requested
+
+        out = {}
+        for k, (Y, X) in enumerate(pairs):
+            T, _ = self.refiner(Y, self.cache[Y], X, self.cache[X], fixed[(Y, X)]["T"], **mode)
+            out[(Y, X)] = self.snap[X][T]
+            bar.update(1)
+            if self.stoppable and stop_requested():
+                raise Interrupted(f"stopped after {before + k + 1} of {todo} maps {what} "
+                                  "(none kept); the same command makes them again")
+        return out
 
 
 POINTS_KEPT = "a point cloud: the generator's map ([maps] points)"
